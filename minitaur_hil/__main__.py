@@ -1,0 +1,3 @@
+from minitaur_hil.cli.main import main
+
+main()
