@@ -1,0 +1,128 @@
+"""The one configuration of the SAC learner, with the paper's settings as defaults.
+
+Defaults follow Haarnoja et al. 2018 ("Learning to Walk via Deep Reinforcement Learning") and the paper-era
+softlearning code (``rail-berkeley/softlearning`` @00a8b74): 2x256 MLPs, Adam 3e-4 for policy, critics and
+temperature, gamma 0.99, tau 0.005, batch 256, target entropy -|A|, alpha = exp(beta) with beta = 0 at start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+AlphaLoss = Literal["log_alpha", "alpha"]
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Hyperparameters of soft actor-critic with automatic temperature (Algorithm 1 of the paper).
+
+    Every field is a plain JSON value so the config can be hashed, stored in checkpoints and exported
+    policies, and sent in link handshakes.
+    """
+
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of the policy and of each of the two Q networks (ReLU)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak coefficient of the target critics, applied after every gradient step (as SB3 and softlearning
+    do; Algorithm 1 prints it once per iteration)."""
+    batch_size: int = 256
+    """Transitions per gradient step."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the policy."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of both Q networks."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of beta = log alpha."""
+    adam_eps: float = 1e-8
+    """Adam epsilon (torch and SB3 default)."""
+    init_log_alpha: float = 0.0
+    """Initial beta = log alpha (alpha_0 = 1 as in the paper-era code)."""
+    target_entropy: float | None = None
+    """Minimum expected entropy H; None means -|A| (the paper's rule: -8 for the Minitaur)."""
+    alpha_loss: AlphaLoss = "log_alpha"
+    """Temperature objective. "log_alpha": -beta * stopgrad(log pi + H), the paper-era code and SB3 (gradient
+    -E[log pi + H] in beta). "alpha": -alpha * stopgrad(log pi + H), the paper's printed J(alpha) (gradient
+    carries an extra factor alpha). Same fixed point."""
+    log_std_min: float = -20.0
+    """Lower clamp of the policy's log standard deviation (SB3)."""
+    log_std_max: float = 2.0
+    """Upper clamp of the policy's log standard deviation (SB3)."""
+    utd_ratio: int = 1
+    """Gradient steps per environment step (update-to-data ratio)."""
+    actor_update_interval: int = 1
+    """Update the policy and temperature on every k-th gradient step only (1 = every step; DroQ runs use the
+    UTD ratio here so the actor is updated once per environment step)."""
+    critic_dropout: float = 0.0
+    """Dropout rate in the critics (DroQ: 0.01). Used together with critic_layer_norm."""
+    critic_layer_norm: bool = False
+    """Layer normalisation after each hidden linear layer of the critics (DroQ: True)."""
+    learning_starts: int = 1000
+    """Environment steps of uniform random actions before the first update (paper-era code: 1000)."""
+    replay_capacity: int = 1_000_000
+    """Transitions kept in the replay buffer."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Free-form JSON-able notes (e.g. the environment id); part of the hash."""
+
+    def __post_init__(self) -> None:
+        if not self.hidden_sizes or any(h <= 0 for h in self.hidden_sizes):
+            raise ValueError(f"hidden_sizes must be positive widths, got {self.hidden_sizes}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if self.batch_size <= 0 or self.utd_ratio <= 0 or self.actor_update_interval <= 0:
+            raise ValueError("batch_size, utd_ratio and actor_update_interval must be >= 1")
+        if not 0.0 <= self.critic_dropout < 1.0:
+            raise ValueError(f"critic_dropout must be in [0, 1), got {self.critic_dropout}")
+        if self.alpha_loss not in ("log_alpha", "alpha"):
+            raise ValueError(f"alpha_loss must be 'log_alpha' or 'alpha', got {self.alpha_loss!r}")
+        if self.log_std_min >= self.log_std_max:
+            raise ValueError("log_std_min must be below log_std_max")
+        if self.learning_starts < 0 or self.replay_capacity <= 0:
+            raise ValueError("learning_starts must be >= 0 and replay_capacity >= 1")
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+
+    @classmethod
+    def droq(cls, utd_ratio: int = 20, **overrides: Any) -> SACConfig:
+        """DroQ-style critics for high update-to-data runs (Smith et al. 2022): dropout 0.01 + layer norm."""
+        base: dict[str, Any] = {
+            "critic_dropout": 0.01,
+            "critic_layer_norm": True,
+            "utd_ratio": utd_ratio,
+            "actor_update_interval": utd_ratio,
+        }
+        base.update(overrides)
+        return cls(**base)
+
+    def resolved_target_entropy(self, act_dim: int) -> float:
+        """The entropy target H in nats: the configured value or -|A|."""
+        return float(-act_dim) if self.target_entropy is None else float(self.target_entropy)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able dict (tuples become lists)."""
+        d = dataclasses.asdict(self)
+        d["hidden_sizes"] = list(self.hidden_sizes)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SACConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error so typos do not pass silently."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown SACConfig fields: {sorted(unknown)}")
+        kwargs = dict(data)
+        if "hidden_sizes" in kwargs:
+            kwargs["hidden_sizes"] = tuple(kwargs["hidden_sizes"])
+        return cls(**kwargs)
+
+    def config_hash(self) -> str:
+        """sha256 (hex, 16 chars) of the canonical JSON of this config."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]

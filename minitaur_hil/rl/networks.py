@@ -1,0 +1,130 @@
+"""Policy and twin-critic networks of SAC.
+
+The twin critics are one module whose weights are stacked along a leading axis of size 2, so both Q
+functions run as one batched matmul per layer (``torch.baddbmm``) instead of two separate MLPs: fewer, larger
+kernels, which is most of the learner's speed on a small CPU.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as nnf
+
+_LOG_2 = math.log(2.0)
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+class GaussianActor(nn.Module):
+    """tanh-squashed diagonal Gaussian policy: an MLP gives the mean and log std of u, the action is tanh(u)."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden_sizes: tuple[int, ...],
+        log_std_min: float,
+        log_std_max: float,
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = obs_dim
+        for h in hidden_sizes:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        self.trunk = nn.Sequential(*layers)
+        self.mean = nn.Linear(width, act_dim)
+        self.log_std = nn.Linear(width, act_dim)
+        self.act_dim = act_dim
+        self.log_std_min = log_std_min
+        self.log_std_max = log_std_max
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and clamped log std of the pre-squash Gaussian."""
+        h = self.trunk(obs)
+        log_std = self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+        return self.mean(h), log_std
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """tanh(mean): the action used for evaluation and on the robot."""
+        mean, _ = self.forward(obs)
+        return torch.tanh(mean)
+
+    def sample(
+        self, obs: torch.Tensor, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action in (-1, 1) and its log probability (tanh Jacobian included).
+
+        ``log(1 - tanh(u)^2)`` is computed as ``2 (log 2 - u - softplus(-2u))``, exact and stable for large |u|
+        (SB3 adds 1e-6 inside the log instead, which biases the entropy of saturated actions).
+        """
+        mean, log_std = self.forward(obs)
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        u = mean + log_std.exp() * eps
+        gauss_logp = (-0.5 * eps.square() - log_std - _HALF_LOG_2PI).sum(-1)
+        squash = (2.0 * (_LOG_2 - u - nnf.softplus(-2.0 * u))).sum(-1)
+        return torch.tanh(u), gauss_logp - squash
+
+
+class TwinCritic(nn.Module):
+    """Two Q(s, a) MLPs evaluated together; weights of layer k are stored as (2, in_k, out_k).
+
+    With ``dropout > 0`` and ``layer_norm`` each hidden layer is Linear -> Dropout -> LayerNorm -> ReLU, the
+    DroQ critic (Hiraoka et al. 2022, used by "A Walk in the Park").
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden_sizes: tuple[int, ...],
+        dropout: float = 0.0,
+        layer_norm: bool = False,
+        n_critics: int = 2,
+    ) -> None:
+        super().__init__()
+        self.n_critics = n_critics
+        self.dropout = dropout
+        self.layer_norm = layer_norm
+        sizes = [obs_dim + act_dim, *hidden_sizes, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            # Same initialisation as nn.Linear: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.
+            bound = 1.0 / math.sqrt(fan_in)
+            self.weights.append(nn.Parameter(torch.empty(n_critics, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n_critics, 1, fan_out).uniform_(-bound, bound)))
+        self.ln_scales = nn.ParameterList()
+        self.ln_shifts = nn.ParameterList()
+        if layer_norm:
+            for h in hidden_sizes:
+                self.ln_scales.append(nn.Parameter(torch.ones(n_critics, 1, h)))
+                self.ln_shifts.append(nn.Parameter(torch.zeros(n_critics, 1, h)))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, detach_weights: bool = False) -> torch.Tensor:
+        """Q values of shape (n_critics, batch).
+
+        ``detach_weights`` evaluates the critics as constants of the graph: gradients reach the action (for the
+        policy loss) but not the critic parameters, so one backward pass can serve all three SAC losses.
+        """
+        x = torch.cat((obs, act), dim=-1)
+        h = x.unsqueeze(0).expand(self.n_critics, *x.shape)
+        last = len(self.weights) - 1
+        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if detach_weights:
+                w, b = w.detach(), b.detach()
+            h = torch.baddbmm(b, h, w)
+            if k == last:
+                break
+            if self.dropout > 0.0:
+                h = nnf.dropout(h, self.dropout, training=True)
+            if self.layer_norm:
+                g, s = self.ln_scales[k], self.ln_shifts[k]
+                if detach_weights:
+                    g, s = g.detach(), s.detach()
+                h = nnf.layer_norm(h, h.shape[-1:]) * g + s
+            h = nnf.relu(h)
+        return h.squeeze(-1)

@@ -1,0 +1,90 @@
+"""The deterministic policy in numpy, for the robot's computer (no torch here, by design).
+
+Reads files written by :func:`minitaur_hil.rl.export.export_policy`: tanh(mean(obs)) through the exported
+ReLU MLP, computed in float64 so it agrees with torch's float32 forward to ~1e-6.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+POLICY_FORMAT = "minitaur-hil-policy"
+POLICY_FORMAT_VERSION = 1
+
+
+class NumpyPolicy:
+    """A loaded policy: ``policy(obs) -> action`` in [-1, 1]^act_dim (deterministic)."""
+
+    def __init__(
+        self,
+        layers: list[tuple[np.ndarray, np.ndarray]],
+        mean: tuple[np.ndarray, np.ndarray],
+        meta: dict[str, Any],
+    ) -> None:
+        self._layers = [(w.astype(np.float64).T.copy(), b.astype(np.float64)) for w, b in layers]
+        self._mean = (mean[0].astype(np.float64).T.copy(), mean[1].astype(np.float64))
+        self.meta = meta
+        self.obs_dim = int(meta["obs_spec"]["dim"])
+        self.act_dim = int(meta["action_spec"]["dim"])
+        spec = meta["action_spec"]
+        self._low = np.asarray(spec["low"], dtype=np.float64) if "low" in spec else None
+        self._high = np.asarray(spec["high"], dtype=np.float64) if "high" in spec else None
+
+    @property
+    def obs_spec(self) -> dict[str, Any]:
+        spec: dict[str, Any] = self.meta["obs_spec"]
+        return spec
+
+    @property
+    def action_spec(self) -> dict[str, Any]:
+        spec: dict[str, Any] = self.meta["action_spec"]
+        return spec
+
+    @property
+    def config_hash(self) -> str:
+        return str(self.meta["config_hash"])
+
+    @classmethod
+    def load(cls, path: str | Path) -> NumpyPolicy:
+        """Load an exported policy file.
+
+        :raises ValueError: for a file of another format or version, or with inconsistent layer shapes.
+        """
+        with np.load(Path(path), allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            if meta.get("format") != POLICY_FORMAT or meta.get("version") != POLICY_FORMAT_VERSION:
+                raise ValueError(f"{path}: not a {POLICY_FORMAT} v{POLICY_FORMAT_VERSION} file")
+            layers = [
+                (z[f"trunk.{k}.weight"], z[f"trunk.{k}.bias"]) for k in range(len(meta["hidden_sizes"]))
+            ]
+            mean = (z["mean.weight"], z["mean.bias"])
+        width = int(meta["obs_spec"]["dim"])
+        for w, b in [*layers, mean]:
+            if w.ndim != 2 or w.shape[1] != width or b.shape != (w.shape[0],):
+                raise ValueError(f"{path}: layer shapes do not chain ({w.shape}, {b.shape}, input {width})")
+            width = w.shape[0]
+        if width != int(meta["action_spec"]["dim"]):
+            raise ValueError(f"{path}: output size {width} != action dim {meta['action_spec']['dim']}")
+        return cls(layers, mean, meta)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action(s) tanh(mean) for obs of shape (obs_dim,) or (n, obs_dim), as float32."""
+        x = np.asarray(obs, dtype=np.float64)
+        if x.shape[-1] != self.obs_dim:
+            raise ValueError(f"expected observation of size {self.obs_dim}, got shape {x.shape}")
+        for w, b in self._layers:
+            x = np.maximum(x @ w + b, 0.0)
+        out: np.ndarray = np.tanh(x @ self._mean[0] + self._mean[1]).astype(np.float32)
+        return out
+
+    def env_action(self, obs: np.ndarray) -> np.ndarray:
+        """The action rescaled from [-1, 1] to the action spec's [low, high] (unchanged when none given)."""
+        a = self(obs).astype(np.float64)
+        if self._low is None or self._high is None:
+            return a.astype(np.float32)
+        scaled: np.ndarray = (self._low + 0.5 * (a + 1.0) * (self._high - self._low)).astype(np.float32)
+        return scaled

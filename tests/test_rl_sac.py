@@ -1,0 +1,167 @@
+"""SACAgent: the single-backward update gives each parameter exactly its own SAC gradient; targets, flags,
+temperature, DroQ and the actor interval behave as configured."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from minitaur_hil.rl.config import SACConfig
+from minitaur_hil.rl.replay import Batch
+from minitaur_hil.rl.sac import METRIC_KEYS, SACAgent
+
+OBS, ACT, B = 6, 3, 32
+
+
+def make_batch(seed: int, n: int = B, terminated: float = 0.0) -> Batch:
+    rng = np.random.default_rng(seed)
+    return Batch(
+        rng.normal(size=(n, OBS)).astype(np.float32),
+        rng.uniform(-1, 1, size=(n, ACT)).astype(np.float32),
+        rng.normal(size=n).astype(np.float32),
+        rng.normal(size=(n, OBS)).astype(np.float32),
+        np.full(n, terminated, dtype=np.float32),
+        np.zeros(n, dtype=np.float32),
+    )
+
+
+def small_cfg(**kw: object) -> SACConfig:
+    return SACConfig(hidden_sizes=(32, 32), batch_size=B, **kw)  # type: ignore[arg-type]
+
+
+def reference_grads(agent: SACAgent, batch: Batch, gen_state: torch.Tensor) -> dict[str, list[torch.Tensor]]:
+    """The textbook SAC gradients: each loss differentiated on its own (critics not detached)."""
+    gen = torch.Generator().set_state(gen_state)
+    obs, act, rew, nobs, term = (torch.as_tensor(x) for x in batch[:5])
+    alpha = agent.log_alpha.detach().exp()
+    with torch.no_grad():
+        na, nlogp = agent.actor.sample(nobs, gen)
+        y = rew + agent.cfg.gamma * (1 - term) * (agent.critic_target(nobs, na).min(0).values - alpha * nlogp)
+    q = agent.critic(obs, act)
+    critic_loss = 0.5 * ((q[0] - y).square().mean() + (q[1] - y).square().mean())
+    a_pi, logp = agent.actor.sample(obs, gen)
+    actor_loss = (alpha * logp - agent.critic(obs, a_pi).min(0).values).mean()
+    alpha_loss = -(agent.log_alpha * (logp.detach() + agent.target_entropy)).mean()
+    return {
+        "critic": list(torch.autograd.grad(critic_loss, list(agent.critic.parameters()))),
+        "actor": list(torch.autograd.grad(actor_loss, list(agent.actor.parameters()))),
+        "alpha": list(torch.autograd.grad(alpha_loss, [agent.log_alpha])),
+    }
+
+
+@pytest.mark.parametrize("droq", [False, True])
+def test_single_backward_matches_separate_losses(droq: bool) -> None:
+    cfg = small_cfg(critic_dropout=0.0, critic_layer_norm=droq)
+    agent = SACAgent(OBS, ACT, cfg, seed=0)
+    for i in range(3):  # move away from the initial point so every term is non-trivial
+        agent.update(make_batch(i))
+    batch = make_batch(10)
+    ref_agent = SACAgent(OBS, ACT, cfg, seed=1)
+    ref_agent.load_state_dict(agent.state_dict())
+    expected = reference_grads(ref_agent, batch, agent.generator.get_state())
+    agent.update(batch)
+    got = {
+        "critic": [p.grad for p in agent.critic.parameters()],
+        "actor": [p.grad for p in agent.actor.parameters()],
+        "alpha": [agent.log_alpha.grad],
+    }
+    for group, grads in expected.items():
+        for g_ref, g in zip(grads, got[group], strict=True):
+            assert g is not None
+            torch.testing.assert_close(g, g_ref, rtol=1e-5, atol=1e-6, msg=group)
+
+
+def test_targets_follow_by_polyak_tau() -> None:
+    agent = SACAgent(OBS, ACT, small_cfg(tau=0.1), seed=0)
+    before = [p.detach().clone() for p in agent.critic_target.parameters()]
+    agent.update(make_batch(0))
+    for t0, t1, p in zip(before, agent.critic_target.parameters(), agent.critic.parameters(), strict=True):
+        torch.testing.assert_close(t1, 0.9 * t0 + 0.1 * p.detach())
+
+
+def test_terminal_does_not_bootstrap_but_truncation_does() -> None:
+    agent = SACAgent(OBS, ACT, small_cfg(), seed=0)
+    m_term = SACAgent(OBS, ACT, small_cfg(), seed=0).update(make_batch(0, terminated=1.0))
+    rew_mean = float(make_batch(0).rewards.mean())
+    assert m_term["target_q"] == pytest.approx(rew_mean, abs=1e-6)
+    truncated = make_batch(0)._replace(truncated=np.ones(B, dtype=np.float32))
+    m_trunc = agent.update(truncated)
+    assert abs(m_trunc["target_q"] - rew_mean) > 1e-3
+
+
+def test_metrics_and_temperature_moves_toward_target() -> None:
+    agent = SACAgent(OBS, ACT, small_cfg(alpha_lr=1e-2), seed=0)
+    m = agent.update(make_batch(0))
+    assert set(m) == {*METRIC_KEYS, "update_time_s"}
+    assert all(math.isfinite(v) for v in m.values())
+    assert m["target_entropy"] == -ACT
+    assert m["alpha"] == pytest.approx(1.0)  # alpha before the step
+    # A fresh policy's entropy is far above -|A|, so alpha must fall.
+    for i in range(20):
+        m = agent.update(make_batch(i))
+    assert m["entropy"] > -ACT and agent.alpha < 0.9
+
+
+def test_alpha_loss_forms_differ_by_factor_alpha() -> None:
+    a = SACAgent(OBS, ACT, small_cfg(init_log_alpha=math.log(0.5)), seed=0)
+    b = SACAgent(OBS, ACT, small_cfg(init_log_alpha=math.log(0.5), alpha_loss="alpha"), seed=0)
+    a.update(make_batch(0))
+    b.update(make_batch(0))
+    assert a.log_alpha.grad is not None and b.log_alpha.grad is not None
+    torch.testing.assert_close(b.log_alpha.grad, 0.5 * a.log_alpha.grad)
+
+
+def test_actor_update_interval_and_droq() -> None:
+    agent = SACAgent(OBS, ACT, SACConfig.droq(utd_ratio=4, hidden_sizes=(32, 32)), seed=0)
+    assert agent.cfg.critic_dropout == 0.01 and agent.cfg.critic_layer_norm
+    actor_before = [p.detach().clone() for p in agent.actor.parameters()]
+    m0 = agent.update(make_batch(0))  # update 0: actor included
+    assert math.isfinite(m0["actor_loss"])
+    actor_after0 = [p.detach().clone() for p in agent.actor.parameters()]
+    assert any(not torch.equal(x, y) for x, y in zip(actor_before, actor_after0, strict=True))
+    for i in range(1, 4):  # updates 1..3: critics only
+        m = agent.update(make_batch(i))
+        assert math.isnan(m["actor_loss"]) and math.isfinite(m["critic_loss"])
+    for x, y in zip(actor_after0, agent.actor.parameters(), strict=True):
+        assert torch.equal(x, y)
+
+
+def test_act_shapes_range_and_determinism() -> None:
+    agent = SACAgent(OBS, ACT, small_cfg(), seed=0)
+    obs = np.random.default_rng(0).normal(size=(50, OBS)).astype(np.float32)
+    a = agent.act(obs)
+    assert a.shape == (50, ACT) and a.dtype == np.float32 and np.all(np.abs(a) < 1)
+    assert agent.act(obs[0]).shape == (ACT,)
+    np.testing.assert_array_equal(agent.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+    assert not np.array_equal(agent.act(obs), agent.act(obs))
+    same = SACAgent(OBS, ACT, small_cfg(), seed=0)
+    np.testing.assert_array_equal(same.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+
+
+def test_log_prob_matches_torch_distributions() -> None:
+    agent = SACAgent(OBS, ACT, small_cfg(), seed=0)
+    obs = torch.randn(64, OBS)
+    gen = torch.Generator().manual_seed(3)
+    a, logp = agent.actor.sample(obs, gen)
+    mean, log_std = agent.actor(obs)
+    base = torch.distributions.Normal(mean, log_std.exp())
+    dist = torch.distributions.TransformedDistribution(base, [torch.distributions.TanhTransform()])
+    torch.testing.assert_close(
+        logp, dist.log_prob(a.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1), rtol=1e-3, atol=1e-3
+    )
+
+
+def test_config_validation_and_hash() -> None:
+    with pytest.raises(ValueError):
+        SACConfig(tau=0.0)
+    with pytest.raises(ValueError):
+        SACConfig(alpha_loss="beta")  # type: ignore[arg-type]
+    cfg = SACConfig()
+    assert SACConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.config_hash() == SACConfig().config_hash() != SACConfig(gamma=0.98).config_hash()
+    assert cfg.resolved_target_entropy(8) == -8.0
+    with pytest.raises(ValueError, match="unknown"):
+        SACConfig.from_dict({"gama": 0.9})
