@@ -73,6 +73,28 @@ class EpisodeArrays:
         """s_{k+1} for each step k: ``observation[1:]``."""
         return self.observation[1:]
 
+    def transitions(self, *, use_policy_input: bool = True) -> dict[str, Any]:
+        """The six arrays ``ReplayBuffer.add_episode`` / ``rebuild`` take, by field name.
+
+        States are the policy input when logged (and ``use_policy_input``), else the 12-d observation.
+        ``terminated`` / ``truncated`` are scalars: they mark the last transition only.
+
+        :raises ValueError: when the episode has no rewards logged or no complete step.
+        """
+        if self.reward is None:
+            raise ValueError(f"episode {self.index} in {self.path.name} has no /reward messages")
+        if self.steps == 0:
+            raise ValueError(f"episode {self.index} in {self.path.name} has no complete step")
+        states = self.policy_input if use_policy_input and self.policy_input is not None else self.observation
+        return {
+            "obs": states[:-1],
+            "actions": self.action,
+            "rewards": self.reward,
+            "next_obs": states[1:],
+            "terminated": self.terminated,
+            "truncated": self.truncated,
+        }
+
 
 def _floats(values: list[Any]) -> F32:
     """Rows of floats (None = NaN, as written for non-finite values) as a 2-d float32 array."""
@@ -164,3 +186,12 @@ def iter_episode_arrays(run: Path | str, *, include_partial: bool = False) -> It
     """
     for path in log_files(run, include_partial=include_partial):
         yield from episodes_in_file(path)
+
+
+def replay_items(
+    run: Path | str, *, use_policy_input: bool = True, include_partial: bool = False
+) -> Iterator[dict[str, Any]]:
+    """``ReplayBuffer.rebuild(replay_items(run_dir))``: every episode with rewards and at least one step."""
+    for episode in iter_episode_arrays(run, include_partial=include_partial):
+        if episode.reward is not None and episode.steps > 0:
+            yield episode.transitions(use_policy_input=use_policy_input)

@@ -72,6 +72,8 @@ class LogFile:
     complete: bool = False
     error: str | None = None
     undecodable: int = 0
+    counts: dict[str, int] = field(default_factory=dict)  # every message, decoded or not
+    time_range: dict[str, tuple[int, int]] = field(default_factory=dict)  # first, last log time per topic
 
     def topic(self, name: str) -> list[dict[str, Any]]:
         """The decoded messages of ``name`` in log-time order (empty if none)."""
@@ -79,17 +81,20 @@ class LogFile:
 
     @property
     def message_count(self) -> int:
-        return sum(len(v) for v in self.messages.values())
+        return sum(self.counts.values())
 
     @property
     def start_ns(self) -> int | None:
-        times = [m[0].log_time_ns for m in self.messages.values() if m]
-        return min(times) if times else None
+        return min((first for first, _ in self.time_range.values()), default=None)
 
     @property
     def end_ns(self) -> int | None:
-        times = [m[-1].log_time_ns for m in self.messages.values() if m]
-        return max(times) if times else None
+        return max((last for _, last in self.time_range.values()), default=None)
+
+    @property
+    def duration_s(self) -> float:
+        start, end = self.start_ns, self.end_ns
+        return 0.0 if start is None or end is None else (end - start) / 1e9
 
     @property
     def episodes(self) -> list[EpisodeSpan]:
@@ -153,7 +158,13 @@ def read_episode(path: Path | str, topics: Iterable[str] | None = None) -> LogFi
             )
         elif isinstance(record, Message):
             channel = channel_by_id.get(record.channel_id)
-            if channel is None or (wanted is not None and channel.topic not in wanted):
+            if channel is None:
+                continue
+            topic = channel.topic
+            result.counts[topic] = result.counts.get(topic, 0) + 1
+            first, last = result.time_range.get(topic, (record.log_time, record.log_time))
+            result.time_range[topic] = (min(first, record.log_time), max(last, record.log_time))
+            if wanted is not None and topic not in wanted:
                 continue
             try:
                 data = decode_message(record.data)
