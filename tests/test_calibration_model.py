@@ -88,7 +88,7 @@ def test_shipped_emulated_file_is_the_default() -> None:
     # pybullet Minitaur: left-side motors are mirrored (minitaur_sim.md §3), no offsets by construction.
     assert [m.direction for m in cal.motors] == [-1, -1, -1, -1, 1, 1, 1, 1]
     assert all(m.offset == 0.0 for m in cal.motors)
-    assert [m.can_id for m in cal.motors] == list(range(1, 9))
+    assert [m.can_id for m in cal.motors] == list(range(8, 16))
     assert cal.imu.roll_rate_bias == 0.0
 
 
@@ -96,7 +96,7 @@ def test_shipped_example_bench_file_shows_custom_ranges_and_rotated_imu() -> Non
     cal = shipped_calibration("example_bench.toml")
     assert cal.motor_names() == EMULATOR_ORDER
     assert cal.ranges_for("FR-L").v_max == 22.5
-    assert cal.motor("FR-L").can_id == 12
+    assert cal.motor("FR-L").can_id == 20
     assert not cal.motor("FR-L").direction_verified
     assert cal.imu.swap_roll_pitch
 
