@@ -1,0 +1,81 @@
+"""The training run's configuration (the learner's side), and the run's config hash.
+
+The robot's own settings (buses, safety, reward weights, episode length) live in
+:class:`minitaur_hil.config.RobotConfig`; this model holds what only the learner needs. The run's config hash
+covers both, so a collector whose robot file differs from the learner's is refused at the handshake.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from minitaur_hil.config import RobotConfig
+
+
+class TrainConfigError(ValueError):
+    pass
+
+
+class TrainConfig(BaseModel):
+    """Settings of a training run. Defaults reproduce the paper (160k steps, SAC paper settings)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    seed: int = Field(default=0, ge=0, description="seeds the agent, the replay sampling and the emulator")
+    total_steps: int = Field(default=160_000, ge=1, description="control steps to collect in the whole run")
+    reward_scale: float = Field(
+        default=1.0, gt=0.0, le=10_000.0, description="multiplies every reward before it enters the replay"
+    )
+    mocap_max_gap_s: float = Field(
+        default=0.05, gt=0.0, le=1.0, description="longest gap between two mocap samples bridged by interpolation, s"
+    )
+    checkpoint_keep_every: int = Field(
+        default=50, ge=1, description="keep a numbered checkpoint every N episodes (latest is always kept)"
+    )
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    torch_threads: int | None = Field(default=None, ge=1, le=256, description="torch intra-op threads")
+    sac: dict[str, Any] = Field(default_factory=dict, description="overrides of minitaur_hil.rl.config.SACConfig")
+
+    def sac_config(self) -> Any:
+        from minitaur_hil.rl.config import SACConfig
+
+        fields = dict(self.sac)
+        if "hidden_sizes" in fields:
+            fields["hidden_sizes"] = tuple(fields["hidden_sizes"])
+        try:
+            return SACConfig(**fields)
+        except (TypeError, ValueError) as exc:
+            raise TrainConfigError(f"[sac]: {exc}") from exc
+
+
+def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise TrainConfigError(f"{path}: {exc}") from exc
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        cfg = TrainConfig(**data)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise TrainConfigError(f"{path or '<train config>'}: {problems}") from exc
+    cfg.sac_config()  # validate the SAC overrides now, not at the first update
+    return cfg
+
+
+def run_config_hash(robot: RobotConfig, train: TrainConfig) -> str:
+    """The hash every record and handshake carries: robot and training settings, canonical JSON."""
+    blob = json.dumps(
+        {"robot": robot.model_dump(mode="json"), "train": train.model_dump(mode="json")},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -1,0 +1,257 @@
+"""The learner job: episodes in, rewards from mocap, durable replay, SAC updates, weights out, checkpoints.
+
+The learner is the same object in one process (the trainer hands it episodes directly) and behind ZeroMQ
+(`minitaur-hil learn`). Every accepted episode is first written, fsynced, to the run's durable replay
+(``replay/``, one msgpack envelope per episode, deduplicated by (collector, seq)); the in-memory
+:class:`~minitaur_hil.rl.replay.ReplayBuffer` is derived from it, on start and after any crash, in arrival
+order, so a resumed run samples from exactly the buffer it had. Rewards are computed here, from mocap poses
+joined to the step times, so a change of reward weights never needs new robot data.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from minitaur_hil.config import RobotConfig
+from minitaur_hil.robot.mdp import episode_rewards
+from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
+from minitaur_hil.system.config import TrainConfig
+from minitaur_hil.system.episode import Episode
+from minitaur_hil.system.join import interpolate_poses
+from minitaur_hil.system.metrics import CsvLog
+from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.spool import Inbox
+from minitaur_hil.system.wire import PROTOCOL_VERSION, WireError
+
+log = logging.getLogger(__name__)
+
+ROLL_COLUMN = 0  # robot.observation.OBS_NAMES: roll, pitch, roll rate, pitch rate, 8 motor angles
+MOTOR_COLUMNS = slice(4, 12)
+
+
+@dataclass
+class Transitions:
+    """An episode turned into replay transitions, with the count of steps that had no fresh pose."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    stale_steps: int
+    forward_m: float  # mocap progress over the fresh part of the episode
+    reward_sum: float  # unscaled
+
+
+def episode_to_transitions(ep: Episode, robot: RobotConfig, train: TrainConfig) -> Transitions:
+    """Rewards from the joined poses; transitions touching a step without a fresh tracked pose are left out."""
+    joined = interpolate_poses(ep.t, ep.mocap, train.mocap_max_gap_s)
+    n = ep.steps
+    x = np.where(joined.fresh, joined.pos[:, 0], 0.0)
+    obs_next = ep.observation[1:].astype(np.float64)
+    rewards = episode_rewards(
+        robot.reward, x, ep.action.astype(np.float64), obs_next[:, ROLL_COLUMN], obs_next[:, MOTOR_COLUMNS]
+    )
+    valid = joined.fresh[:-1] & joined.fresh[1:]
+    terminated = np.zeros(n, dtype=bool)
+    truncated = np.zeros(n, dtype=bool)
+    if n:
+        terminated[-1] = ep.terminated
+        truncated[-1] = ep.truncated
+    fresh_x = joined.pos[joined.fresh, 0]
+    forward = float(fresh_x[-1] - fresh_x[0]) if len(fresh_x) >= 2 else 0.0
+    return Transitions(
+        obs=ep.policy_input[:-1][valid],
+        actions=ep.action[valid],
+        rewards=(rewards[valid] * train.reward_scale).astype(np.float32),
+        next_obs=ep.policy_input[1:][valid],
+        terminated=terminated[valid],
+        truncated=truncated[valid],
+        stale_steps=int(n - valid.sum()),
+        forward_m=forward,
+        reward_sum=float(rewards[valid].sum()),
+    )
+
+
+EPISODE_COLUMNS = (
+    "episode", "collector", "seq", "steps", "total_steps", "return", "forward_m", "speed_m_s", "stale_steps",
+    "end_reason", "terminated", "policy_version", "policy_age_s", "updates", "alpha", "entropy",
+    "critic_loss", "actor_loss", "alpha_loss", "q1", "wall_s", "collect_s", "update_s",
+)  # fmt: skip
+UPDATE_COLUMNS = (
+    "update", "critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "target_entropy", "q1", "q2",
+    "q_pi", "target_q", "update_time_s",
+)  # fmt: skip
+
+
+class Learner:
+    """SAC on the episodes of one or more collectors.
+
+    :param run: the run directory (inbox, replay, checkpoints, metrics live there).
+    :param robot: the robot config (reward weights, episode length); its hash is the link's config hash.
+    :param train: the training settings.
+    :param resume: continue from ``run``'s latest checkpoint (and its replay) instead of starting fresh.
+    """
+
+    def __init__(self, run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool = False) -> None:
+        import torch
+
+        from minitaur_hil.rl.replay import ReplayBuffer
+        from minitaur_hil.rl.sac import SACAgent
+
+        self.run = run
+        self.robot = robot
+        self.train = train
+        self.sac_cfg = train.sac_config()
+        if train.torch_threads is not None:
+            torch.set_num_threads(train.torch_threads)
+        self.agent = SACAgent(INPUT_DIM, ACT_DIM, self.sac_cfg, device=train.device, seed=train.seed)
+        self.inbox = Inbox(run.replay)
+        self.replay = ReplayBuffer(self.sac_cfg.replay_capacity, INPUT_DIM, ACT_DIM, seed=train.seed + 1)
+        self.counters: dict[str, int] = {
+            "episodes": 0, "env_steps": 0, "updates": 0, "policy_version": 0, "inbox_applied": 0,
+        }  # fmt: skip
+        self.last_update: dict[str, float] = {}
+        self._pending_row: dict[str, Any] = {}
+        self.episodes_log = CsvLog(run.metrics, EPISODE_COLUMNS)
+        self.updates_log = CsvLog(run.updates, UPDATE_COLUMNS)
+        self.resume_extra: dict[str, Any] = {}
+        if resume:
+            self._resume()
+        elif len(self.inbox):
+            raise FileExistsError(f"{run.root} already holds a run; pass --resume or choose another --run-dir")
+        self._catch_up_inbox()
+
+    # -- data ----------------------------------------------------------------------------------------------
+    def accept(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
+        """Store an episode durably and add it to the replay. Returns True once stored (also for duplicates).
+
+        :raises WireError: for an envelope that is not a well-formed episode.
+        """
+        if envelope.get("v") != PROTOCOL_VERSION:
+            raise WireError(f"episode of protocol {envelope.get('v')!r}, expected {PROTOCOL_VERSION}")
+        Episode.from_envelope(envelope)  # validate before anything is stored
+        if (collector_id, seq) in self.inbox:
+            return True
+        self.inbox.accept(collector_id, seq, envelope)
+        self._catch_up_inbox()
+        return True
+
+    def _catch_up_inbox(self) -> None:
+        """Add every inbox episode the replay has not seen (after a crash between the two writes, too)."""
+        while self.counters["inbox_applied"] < len(self.inbox):
+            position = self.counters["inbox_applied"]
+            episode = Episode.from_envelope(self.inbox.read(position))
+            self._ingest(episode)
+            self.counters["inbox_applied"] += 1
+
+    def replay_from_inbox(self, count: int) -> None:
+        """Rebuild the in-memory replay from the first ``count`` stored episodes (used on resume)."""
+        for position in range(count):
+            tr = episode_to_transitions(Episode.from_envelope(self.inbox.read(position)), self.robot, self.train)
+            if len(tr.actions):
+                self.replay.add_episode(tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated)
+
+    def _ingest(self, ep: Episode) -> None:
+        tr = episode_to_transitions(ep, self.robot, self.train)
+        if len(tr.actions):
+            self.replay.add_episode(tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated)
+        self.counters["episodes"] += 1
+        self.counters["env_steps"] += ep.steps
+        if tr.stale_steps:
+            log.warning("episode %d of %s: %d steps without a fresh tracked pose got no reward",
+                        ep.index, ep.collector_id, tr.stale_steps)  # fmt: skip
+        self._pending_row = {
+            "episode": self.counters["episodes"],
+            "collector": ep.collector_id,
+            "seq": ep.seq,
+            "steps": ep.steps,
+            "total_steps": self.counters["env_steps"],
+            "return": tr.reward_sum,
+            "forward_m": tr.forward_m,
+            "speed_m_s": tr.forward_m / max(ep.t[-1] - ep.t[0], 1e-9) if ep.steps else 0.0,
+            "stale_steps": tr.stale_steps,
+            "end_reason": ep.end_reason,
+            "terminated": int(ep.terminated),
+            "policy_version": ep.policy_version,
+            "policy_age_s": ep.policy_age_s,
+            "collect_s": ep.stats.get("wall_s", 0.0),
+        }
+
+    # -- learning ------------------------------------------------------------------------------------------
+    def updates_owed(self) -> int:
+        """Gradient steps owed by the schedule: UTD x collected steps, once past learning_starts."""
+        if self.counters["env_steps"] < self.sac_cfg.learning_starts or len(self.replay) < self.sac_cfg.batch_size:
+            return 0
+        owed = self.sac_cfg.utd_ratio * (self.counters["env_steps"] - self.sac_cfg.learning_starts)
+        return max(0, owed - self.counters["updates"])
+
+    def update(self, max_updates: int | None = None) -> int:
+        """Run the owed gradient steps (at most ``max_updates``); returns how many ran."""
+        n = self.updates_owed()
+        if max_updates is not None:
+            n = min(n, max_updates)
+        for _ in range(n):
+            metrics = self.agent.update(self.replay.sample(self.sac_cfg.batch_size))
+            self.counters["updates"] += 1
+            self.last_update = metrics
+            self.updates_log.write({"update": self.counters["updates"], **metrics})
+        return n
+
+    def finish_episode_row(self, wall_s: float, update_s: float) -> dict[str, Any]:
+        """Write the metrics row of the last ingested episode, with the learner's current state."""
+        row = dict(self._pending_row)
+        u = self.last_update
+        row.update(
+            updates=self.counters["updates"], alpha=self.agent.alpha, entropy=u.get("entropy", float("nan")),
+            critic_loss=u.get("critic_loss", float("nan")), actor_loss=u.get("actor_loss", float("nan")),
+            alpha_loss=u.get("alpha_loss", float("nan")), q1=u.get("q1", float("nan")), wall_s=wall_s,
+            update_s=update_s,
+        )  # fmt: skip
+        self.episodes_log.write(row)
+        return row
+
+    # -- weights and checkpoints -----------------------------------------------------------------------------
+    def export_weights(self, cfg_hash: str) -> tuple[int, bytes]:
+        """Bump the policy version, export the actor, and return (version, the policy file's bytes)."""
+        from minitaur_hil.rl.export import export_policy
+        from minitaur_hil.robot.observation import HISTORY_LENGTH, OBS_NAMES
+
+        self.counters["policy_version"] += 1
+        version = self.counters["policy_version"]
+        path = export_policy(
+            self.agent,
+            self.run.policy_latest,
+            obs_spec={"dim": INPUT_DIM, "names": list(OBS_NAMES), "history": HISTORY_LENGTH},
+            action_spec={"dim": ACT_DIM, "low": [-1.0] * ACT_DIM, "high": [1.0] * ACT_DIM},
+            config_hash=cfg_hash,
+        )
+        return version, path.read_bytes()
+
+    def weights_envelope(self, cfg_hash: str) -> dict[str, Any]:
+        version, blob = self.export_weights(cfg_hash)
+        return {
+            "v": PROTOCOL_VERSION, "kind": "weights", "cfg_hash": cfg_hash, "policy_version": version,
+            "created_t": time.time(), "policy_npz": blob,
+        }  # fmt: skip
+
+    def checkpoint(self, extra: dict[str, Any] | None = None) -> Path:
+        from minitaur_hil.system.checkpointing import save_run_checkpoint
+
+        return save_run_checkpoint(self, extra or {})
+
+    def _resume(self) -> None:
+        from minitaur_hil.system.checkpointing import load_run_checkpoint
+
+        self.resume_extra = load_run_checkpoint(self)
+
+    def close(self) -> None:
+        self.episodes_log.close()
+        self.updates_log.close()

@@ -1,0 +1,70 @@
+"""The run directory (DESIGN §9)::
+
+    runs/<name>/
+      config.toml        the effective robot and training config, with the run's config hash
+      calibration.toml   the calibration in force
+      episodes/          one MCAP log per episode (written by the collector)
+      replay/            the durable replay: every accepted episode, one msgpack envelope each
+      checkpoints/       latest.pt (+ every N episodes), loaded weights-only
+      policy/            latest.npz, the exported actor the collectors run
+      metrics.csv        one row per episode; updates.csv one row per gradient step
+      spool/<collector>/ episodes a collector has not yet had acknowledged
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class RunDir:
+    root: Path
+
+    def create(self) -> RunDir:
+        for sub in (self.episodes, self.replay, self.checkpoints, self.policy_dir):
+            sub.mkdir(parents=True, exist_ok=True)
+        return self
+
+    @property
+    def config(self) -> Path:
+        return self.root / "config.toml"
+
+    @property
+    def calibration(self) -> Path:
+        return self.root / "calibration.toml"
+
+    @property
+    def episodes(self) -> Path:
+        return self.root / "episodes"
+
+    @property
+    def replay(self) -> Path:
+        return self.root / "replay"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def checkpoint_latest(self) -> Path:
+        return self.checkpoints / "latest.pt"
+
+    @property
+    def policy_dir(self) -> Path:
+        return self.root / "policy"
+
+    @property
+    def policy_latest(self) -> Path:
+        return self.policy_dir / "latest.npz"
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / "metrics.csv"
+
+    @property
+    def updates(self) -> Path:
+        return self.root / "updates.csv"
+
+    def spool(self, collector_id: str) -> Path:
+        return self.root / "spool" / collector_id

@@ -1,0 +1,114 @@
+"""The learner: rewards from joined mocap poses, stale steps flagged, durable replay, exact resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from minitaur_hil.config import load_robot_config
+from minitaur_hil.robot.mdp import episode_rewards
+from minitaur_hil.system.config import TrainConfig
+from minitaur_hil.system.episode import Episode, MocapTrack
+from minitaur_hil.system.learner import Learner, episode_to_transitions
+from minitaur_hil.system.metrics import read_csv
+from minitaur_hil.system.rundir import RunDir
+
+SMALL_SAC = {"hidden_sizes": [32, 32], "batch_size": 16, "learning_starts": 20, "replay_capacity": 10_000}
+
+
+def synthetic_episode(seq: int, steps: int = 30, speed: float = 0.3, gap: tuple[float, float] | None = None) -> Episode:
+    rng = np.random.default_rng(seq)
+    t = 0.02 * np.arange(steps + 1) + 100.0
+    mt = np.arange(t[0] - 0.01, t[-1] + 0.02, 1 / 120)
+    pos = np.stack([speed * (mt - t[0]), np.zeros_like(mt), np.full_like(mt, 0.2)], axis=1)
+    tracked = np.ones(len(mt), bool)
+    if gap is not None:
+        tracked &= ~((mt > gap[0] + t[0]) & (mt < gap[1] + t[0]))
+    return Episode(
+        collector_id="emu", seq=seq, index=seq, policy_version=0, policy_age_s=0.0, t=t,
+        policy_input=rng.standard_normal((steps + 1, 112)).astype(np.float32),
+        observation=(0.1 * rng.standard_normal((steps + 1, 12))).astype(np.float32),
+        action=rng.uniform(-1, 1, (steps, 8)).astype(np.float32),
+        terminated=seq % 2 == 1, truncated=seq % 2 == 0, end_reason="fall" if seq % 2 else "time_limit",
+        mocap=MocapTrack(mt, pos, tracked),
+    )  # fmt: skip
+
+
+def test_rewards_use_interpolated_progress() -> None:
+    robot = load_robot_config(None)
+    train = TrainConfig(reward_scale=10.0)
+    ep = synthetic_episode(0)
+    tr = episode_to_transitions(ep, robot, train)
+    assert tr.stale_steps == 0 and len(tr.rewards) == ep.steps
+    x = 0.3 * (ep.t - ep.t[0])
+    obs = ep.observation[1:].astype(np.float64)
+    expected = episode_rewards(robot.reward, x, ep.action.astype(np.float64), obs[:, 0], obs[:, 4:12])
+    np.testing.assert_allclose(tr.rewards, 10.0 * expected, rtol=1e-5, atol=1e-6)
+    assert tr.forward_m == pytest.approx(0.3 * ep.steps * 0.02, rel=1e-6)
+    assert tr.truncated[-1] and not tr.terminated.any()
+
+
+def test_steps_without_fresh_pose_get_no_reward() -> None:
+    robot = load_robot_config(None)
+    ep = synthetic_episode(2, gap=(0.1, 0.25))  # 150 ms occlusion
+    tr = episode_to_transitions(ep, robot, TrainConfig())
+    assert 0 < tr.stale_steps < ep.steps
+    assert len(tr.rewards) == ep.steps - tr.stale_steps
+    assert np.all(np.isfinite(tr.rewards))
+
+
+def make_learner(root: Path, resume: bool = False) -> Learner:
+    train = TrainConfig(seed=3, sac=SMALL_SAC, torch_threads=1)
+    return Learner(RunDir(root).create(), load_robot_config(None), train, resume=resume)
+
+
+def drive(learner: Learner, seqs: range) -> None:
+    for seq in seqs:
+        learner.accept("emu", seq, synthetic_episode(seq).to_envelope("h"))
+        learner.update()
+        learner.finish_episode_row(wall_s=0.0, update_s=0.0)
+
+
+def test_duplicates_ignored_and_metrics_written(tmp_path: Path) -> None:
+    learner = make_learner(tmp_path / "run")
+    drive(learner, range(3))
+    learner.accept("emu", 1, synthetic_episode(1).to_envelope("h"))
+    assert learner.counters["episodes"] == 3 and learner.counters["env_steps"] == 90
+    assert learner.counters["updates"] == 90 - 20
+    rows = read_csv(tmp_path / "run" / "metrics.csv")
+    assert [r["episode"] for r in rows] == ["1", "2", "3"]
+    assert len(read_csv(tmp_path / "run" / "updates.csv")) == 70
+    with pytest.raises(FileExistsError, match="--resume"):
+        make_learner(tmp_path / "run")
+
+
+def test_resume_is_exact(tmp_path: Path) -> None:
+    straight = make_learner(tmp_path / "a")
+    drive(straight, range(6))
+
+    first = make_learner(tmp_path / "b")
+    drive(first, range(3))
+    first.checkpoint({"collector_episode": 3})
+    first.close()
+    resumed = make_learner(tmp_path / "b", resume=True)
+    assert resumed.resume_extra == {"collector_episode": 3}
+    assert resumed.counters == first.counters
+    drive(resumed, range(3, 6))
+
+    for key, value in straight.agent.state_dict()["actor"].items():
+        assert np.array_equal(value.numpy(), resumed.agent.state_dict()["actor"][key].numpy()), key
+    assert straight.agent.alpha == resumed.agent.alpha
+    assert straight.counters == resumed.counters
+
+
+def test_crash_after_receive_loses_nothing(tmp_path: Path) -> None:
+    learner = make_learner(tmp_path / "run")
+    drive(learner, range(2))
+    learner.checkpoint({})
+    learner.accept("emu", 2, synthetic_episode(2).to_envelope("h"))  # stored, then the process "dies"
+    del learner
+    back = make_learner(tmp_path / "run", resume=True)
+    assert back.counters["episodes"] == 3 and back.counters["env_steps"] == 90
+    assert len(back.replay) == 90
