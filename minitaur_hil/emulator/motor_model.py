@@ -1,0 +1,126 @@
+"""The Minitaur's DC-motor model, fed with MIT-mode impedance commands.
+
+The robot's motors are voltage-driven (PWM) brushless DC motors with a direct drive; Tan et al. (2018)
+identified a model in the PWM ("duty cycle") domain: ``pwm = -kp_pwm·(q - q_des) - kd_pwm·q̇``, clipped to
+[-1, 1], then a DC motor with back-EMF, a voltage clip and a measured current → torque table
+(``minitaur_sim.md`` §6). Our wire protocol is the MIT impedance law, which is torque-domain:
+``τ_cmd = kp·(p_des - θ) + kd·(v_des - ω) + t_ff`` with kp in N·m/rad, kd in N·m·s/rad and t_ff in N·m.
+
+Unit mapping (one constant, the no-load stall torque per unit duty cycle on the table's first segment)::
+
+    TORQUE_PER_PWM = TABLE_SLOPE · V_nominal / R = 0.1 N·m/A · 16 V / 0.186 Ω = 8.602 N·m   (per unit pwm)
+    pwm            = clip(τ_cmd / TORQUE_PER_PWM, -1, 1)
+    kp_pwm         = kp_mit / 8.602      (PWM per rad)       kp_mit = 8.602 · kp_pwm  (N·m/rad)
+    kd_pwm         = kd_mit / 8.602      (PWM per rad/s)     kd_mit = 8.602 · kd_pwm  (N·m·s/rad)
+    t_ff  (N·m)    adds t_ff / 8.602 to the duty cycle
+
+So the paper's gains (kp = 0.3, kd = 0.003 in PWM units) are kp = 2.58 N·m/rad, kd = 0.0258 N·m·s/rad in an
+MIT frame. After the duty cycle the model is the identified one, per sim step:
+
+    V_net   = clip(pwm · V_battery - (Kt + b_viscous) · q̇_true, ±50 V)     back-EMF from the TRUE velocity
+    I       = V_net / R
+    τ       = sign(I) · interp(|I|, [0..60 A], [0..3.5 N·m]) · strength          table saturates at 3.5 N·m
+    τ       = clip(τ, ±torque_limit)
+    τ_obs   = clip(Kt · pwm · V_battery / R, ±5.7 N·m)    what the drive reports (ignores back-EMF)
+
+Back-EMF alone gives ≈ 0.1·Kt/R = 0.051 N·m·s/rad of damping on the first table segment, which dominates the
+paper's small kd — the compliant behaviour the paper relied on. A disabled motor (rest mode, bridge off)
+produces no torque at all; an enabled motor with kp = kd = 0 still brakes through back-EMF (shorted windings).
+
+The PD inputs (θ, ω) may be delayed (``pd_latency``); the caller passes them in. All arrays are float64 of
+length 8, in the direction-corrected joint frame (see ``world.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+NOMINAL_VOLTAGE_V = 16.0
+RESISTANCE_OHM = 0.186
+TORQUE_CONSTANT_NM_PER_A = 0.0954
+VOLTAGE_CLIP_V = 50.0
+OBSERVED_TORQUE_LIMIT_NM = 5.7
+TABLE_CURRENT_A = np.array([0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0])
+TABLE_TORQUE_NM = np.array([0.0, 1.0, 1.9, 2.45, 3.0, 3.25, 3.5])
+TABLE_SLOPE_NM_PER_A = float(TABLE_TORQUE_NM[1] / TABLE_CURRENT_A[1])
+#: N·m of stall torque per unit duty cycle in the linear range: the MIT ↔ PWM gain factor (8.602).
+TORQUE_PER_PWM_NM = TABLE_SLOPE_NM_PER_A * NOMINAL_VOLTAGE_V / RESISTANCE_OHM
+MAX_TORQUE_NM = float(TABLE_TORQUE_NM[-1])
+
+
+def mit_gain_to_pwm(gain_mit: float) -> float:
+    """An MIT gain (N·m/rad or N·m·s/rad) expressed in the PWM domain (duty cycle per rad or per rad/s)."""
+    return gain_mit / TORQUE_PER_PWM_NM
+
+
+def pwm_gain_to_mit(gain_pwm: float) -> float:
+    """A PWM-domain gain (the Minitaur code's and the paper's units) expressed as an MIT gain."""
+    return gain_pwm * TORQUE_PER_PWM_NM
+
+
+@dataclass
+class MotorParameters:
+    """Per-robot motor parameters; the randomiser changes these between episodes."""
+
+    battery_voltage_v: float = NOMINAL_VOLTAGE_V
+    viscous_damping: float = 0.0
+    torque_limit_nm: float = MAX_TORQUE_NM
+    strength: FloatArray | None = None  # per-motor ratio; None = all 1
+
+
+class DcMotorModel:
+    """Vectorised torque computation for the 8 motors (one call per sim step)."""
+
+    def __init__(self, params: MotorParameters | None = None) -> None:
+        self.params = params or MotorParameters()
+        self._table_i = TABLE_CURRENT_A
+        self._table_t = TABLE_TORQUE_NM
+        self.last_current_a: FloatArray = np.zeros(8)
+
+    def set_parameters(self, params: MotorParameters) -> None:
+        self.params = params
+
+    def torques(
+        self,
+        q_pd: FloatArray,
+        qd_pd: FloatArray,
+        qd_true: FloatArray,
+        q_des: FloatArray,
+        qd_des: FloatArray,
+        kp: FloatArray,
+        kd: FloatArray,
+        tau_ff: FloatArray,
+        enabled: FloatArray,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Applied and observed torque (N·m) for MIT commands; ``enabled`` is 1.0 or 0.0 per motor."""
+        p = self.params
+        tau_cmd = kp * (q_des - q_pd) + kd * (qd_des - qd_pd) + tau_ff
+        # np.minimum/np.maximum instead of np.clip: np.clip's Python wrapper costs more than the math here.
+        pwm = np.minimum(np.maximum(tau_cmd * (enabled / TORQUE_PER_PWM_NM), -1.0), 1.0)
+        v_net = np.minimum(
+            np.maximum(
+                pwm * p.battery_voltage_v - (TORQUE_CONSTANT_NM_PER_A + p.viscous_damping) * qd_true,
+                -VOLTAGE_CLIP_V,
+            ),
+            VOLTAGE_CLIP_V,
+        )
+        current = v_net * (enabled / RESISTANCE_OHM)
+        self.last_current_a = current
+        tau = np.copysign(np.interp(np.abs(current), self._table_i, self._table_t), current)
+        if p.strength is not None:
+            tau = tau * p.strength
+        if p.torque_limit_nm < MAX_TORQUE_NM:
+            tau = np.minimum(np.maximum(tau, -p.torque_limit_nm), p.torque_limit_nm)
+        observed = np.minimum(
+            np.maximum(
+                pwm * (TORQUE_CONSTANT_NM_PER_A * p.battery_voltage_v / RESISTANCE_OHM),
+                -OBSERVED_TORQUE_LIMIT_NM,
+            ),
+            OBSERVED_TORQUE_LIMIT_NM,
+        )
+        return tau, observed

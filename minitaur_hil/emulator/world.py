@@ -1,0 +1,372 @@
+"""The pybullet Minitaur: world, closed-chain legs, DC-motor model, latency, pushes.
+
+Conventions (``minitaur_sim.md`` §3–5):
+
+* Motor order FL-L, FL-R, BL-L, BL-R, FR-L, FR-R, BR-L, BR-R (pybullet joints 14, 17, 20, 23, 4, 1, 10, 7);
+  the left motors are negated. Every angle, velocity and torque this class takes or returns is in the
+  direction-corrected **joint frame** (``q_joint = direction · q_pybullet``), the frame the policy sees.
+  The encoder frame of each emulated MIT controller (its own direction and zero offset) is the assembler's
+  business, not this module's.
+* Closed-chain five-bar legs: one point-to-point constraint per leg between the two lower legs at the toe;
+  pybullet's default velocity motors disabled on all 16 revolute joints; torques go in by TORQUE_CONTROL.
+* Reset: motors at ±π/2, knees at ±2.1834 rad, then a settle phase that holds π/2 for 100 sim steps and then
+  ``settle_angles`` for ``settle_s`` seconds with the reactive env's gains (kp 1.0, kd 0.015 in PWM units).
+
+The hot path is :meth:`MinitaurWorld.step`: per sim step one ``getJointStates`` call, a handful of numpy
+operations on length-8 arrays, one ``setJointMotorControlArray`` and ``stepSimulation``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Self
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+
+from minitaur_hil.emulator.motor_model import RESISTANCE_OHM, DcMotorModel, FloatArray, pwm_gain_to_mit
+from minitaur_hil.emulator.randomization import PhysicsVariation
+from minitaur_hil.emulator.terrain import TerrainSpec, build_terrain
+
+LEG_NAMES = ("front_left", "back_left", "front_right", "back_right")
+MOTOR_NAMES = ("FL-L", "FL-R", "BL-L", "BL-R", "FR-L", "FR-R", "BR-L", "BR-R")
+MOTOR_DIRECTION = np.array([-1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
+KNEE_ANGLE_RAD = -2.1834
+TOE_PIVOT_RIGHT = (0.0, 0.005, 0.2)
+TOE_PIVOT_LEFT = (0.0, 0.01, 0.2)
+SPAWN_HEIGHT_M = 0.2
+SETTLE_GAINS_PWM = (1.0, 0.015)
+_OVERHEAT_TORQUE_NM = 2.45
+_OVERHEAT_TIME_S = 1.0
+_HISTORY = 128
+# First-order winding temperature: I²R heating, 2 K/W to ambient, 60 J/K (≈ 2 min time constant).
+_THERMAL_RESISTANCE = 2.0
+_THERMAL_CAPACITY = 60.0
+
+
+@dataclass
+class WorldConfig:
+    """Physics settings; the defaults are the Learning-to-Walk set-up (1 kHz, 15 solver iterations)."""
+
+    sim_dt_s: float = 0.001
+    solver_iterations: int = 15
+    gravity: float = 9.81
+    self_collision: bool = True
+    terrain: TerrainSpec = field(default_factory=TerrainSpec)
+    settle_angles: tuple[float, ...] = (math.pi / 2.0,) * 8
+    settle_s: float = 0.5
+    overheat_protection: bool = False
+    ambient_temperature_c: float = 25.0
+    gui: bool = False
+
+
+class MinitaurWorld:
+    """One pybullet client holding the ground, the terrain and the Minitaur."""
+
+    def __init__(self, config: WorldConfig | None = None) -> None:
+        self.config = config or WorldConfig()
+        self._client = pb.connect(pb.GUI if self.config.gui else pb.DIRECT)
+        self.motor = DcMotorModel()
+        self.variation = PhysicsVariation()
+        self.sim_time = 0.0
+        self.steps = 0
+        self.robot = -1
+        self._motor_ids: list[int] = []
+        self._knee_ids: list[int] = []
+        # Commands (joint frame, MIT units), written by the owner between steps.
+        self.q_des = np.zeros(8)
+        self.qd_des = np.zeros(8)
+        self.kp = np.zeros(8)
+        self.kd = np.zeros(8)
+        self.tau_ff = np.zeros(8)
+        self.enabled = np.zeros(8)
+        # Latest true state and what the drive reports.
+        self.q = np.zeros(8)
+        self.qd = np.zeros(8)
+        self.tau_applied = np.zeros(8)
+        self.tau_observed = np.zeros(8)
+        self.temperature_c = np.full(8, self.config.ambient_temperature_c)
+        self._history = np.zeros((_HISTORY, 16))
+        self._hist_i = 0
+        self._obs_delay = (0, 0.0)
+        self._pd_delay = (0, 0.0)
+        self._push_force = (0.0, 0.0, 0.0)
+        self._push_left = 0
+        self._overheat_steps = np.zeros(8)
+        self._overheated = np.zeros(8, dtype=bool)
+        self._i2_sum = np.zeros(8)
+        self._i2_n = 0
+        self.ground_height = 0.0
+
+    # ---------------------------------------------------------------- building and resetting
+
+    def reset(
+        self, variation: PhysicsVariation | None = None, rng: np.random.Generator | None = None
+    ) -> None:
+        """Hard reset: rebuild the world (exactly repeatable), apply ``variation``, then settle."""
+        c = self._client
+        self.variation = variation or PhysicsVariation()
+        pb.resetSimulation(physicsClientId=c)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=self.config.sim_dt_s,
+            numSolverIterations=self.config.solver_iterations,
+            enableConeFriction=0,
+            deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+        pb.setGravity(0.0, 0.0, -self.config.gravity, physicsClientId=c)
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
+        if self.config.gui:
+            pb.configureDebugVisualizer(pb.COV_ENABLE_RENDERING, 0, physicsClientId=c)
+        plane = pb.loadURDF("plane.urdf", physicsClientId=c)
+        pb.changeDynamics(plane, -1, lateralFriction=1.0, physicsClientId=c)
+        self.ground_height = build_terrain(c, self.config.terrain, rng or np.random.default_rng(0))
+        flags = pb.URDF_USE_SELF_COLLISION if self.config.self_collision else 0
+        self.robot = pb.loadURDF(
+            "quadruped/minitaur.urdf",
+            [0.0, 0.0, self.ground_height + SPAWN_HEIGHT_M],
+            flags=flags,
+            physicsClientId=c,
+        )
+        names = {
+            pb.getJointInfo(self.robot, j, physicsClientId=c)[1].decode(): j
+            for j in range(pb.getNumJoints(self.robot, physicsClientId=c))
+        }
+        self._motor_ids = [names[f"motor_{leg}{side}_joint"] for leg in LEG_NAMES for side in "LR"]
+        self._knee_ids = [names[f"knee_{leg}{side}_link"] for leg in LEG_NAMES for side in "LR"]
+        self._apply_variation(self.variation)
+        for i, (m, k) in enumerate(zip(self._motor_ids, self._knee_ids, strict=True)):
+            d = MOTOR_DIRECTION[i]
+            pb.resetJointState(self.robot, m, d * math.pi / 2.0, 0.0, physicsClientId=c)
+            pb.resetJointState(self.robot, k, d * KNEE_ANGLE_RAD, 0.0, physicsClientId=c)
+        for leg in range(4):
+            pb.createConstraint(
+                self.robot,
+                self._knee_ids[2 * leg + 1],
+                self.robot,
+                self._knee_ids[2 * leg],
+                pb.JOINT_POINT2POINT,
+                [0, 0, 0],
+                TOE_PIVOT_RIGHT,
+                TOE_PIVOT_LEFT,
+                physicsClientId=c,
+            )
+        # Disable pybullet's default velocity motors: the knees are passive, the motors torque-driven.
+        all_joints = self._motor_ids + self._knee_ids
+        pb.setJointMotorControlArray(
+            self.robot,
+            all_joints,
+            pb.VELOCITY_CONTROL,
+            targetVelocities=[0.0] * 16,
+            forces=[0.0] * 16,
+            physicsClientId=c,
+        )
+        for link in [-1, *range(pb.getNumJoints(self.robot, physicsClientId=c))]:
+            pb.changeDynamics(self.robot, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        if self.config.gui:
+            pb.configureDebugVisualizer(pb.COV_ENABLE_RENDERING, 1, physicsClientId=c)
+        self.sim_time = 0.0
+        self.steps = 0
+        self._push_left = 0
+        self._overheat_steps[:] = 0.0
+        self._overheated[:] = False
+        self.temperature_c[:] = self.config.ambient_temperature_c
+        self._set_latencies(self.variation.observation_latency_s, self.variation.pd_latency_s)
+        self._read_state()
+        self._history[:] = np.concatenate([self.q, self.qd])
+        self._settle()
+
+    def _apply_variation(self, v: PhysicsVariation) -> None:
+        c = self._client
+        if v.base_mass_scale != 1.0:
+            m = pb.getDynamicsInfo(self.robot, -1, physicsClientId=c)[0]
+            pb.changeDynamics(self.robot, -1, mass=m * v.base_mass_scale, physicsClientId=c)
+        if v.leg_mass_scale != 1.0:
+            for link in range(pb.getNumJoints(self.robot, physicsClientId=c)):
+                m = pb.getDynamicsInfo(self.robot, link, physicsClientId=c)[0]
+                if m > 0.0 and link not in (0, 13):  # chassis halves are part of the base
+                    pb.changeDynamics(self.robot, link, mass=m * v.leg_mass_scale, physicsClientId=c)
+        for k in self._knee_ids:  # the lower legs carry the toes
+            pb.changeDynamics(self.robot, k, lateralFriction=v.foot_friction, physicsClientId=c)
+        self.motor.set_parameters(v.motor)
+
+    def _set_latencies(self, observation_s: float, pd_s: float) -> None:
+        dt = self.config.sim_dt_s
+        limit = (_HISTORY - 2) * dt
+        if not (0.0 <= observation_s <= limit and 0.0 <= pd_s <= limit):
+            raise ValueError(f"latencies must be within 0..{limit:.3f} s")
+        self._obs_delay = (int(observation_s // dt), (observation_s % dt) / dt)
+        self._pd_delay = (int(pd_s // dt), (pd_s % dt) / dt)
+
+    def _settle(self) -> None:
+        kp, kd = (pwm_gain_to_mit(g) for g in SETTLE_GAINS_PWM)
+        self.command(
+            np.full(8, math.pi / 2.0), np.zeros(8), np.full(8, kp), np.full(8, kd), np.zeros(8), np.ones(8)
+        )
+        self.step(100)
+        if self.config.settle_s > 0.0:
+            self.q_des[:] = self.config.settle_angles
+            self.step(round(self.config.settle_s / self.config.sim_dt_s))
+        self.command(self.q, np.zeros(8), np.zeros(8), np.zeros(8), np.zeros(8), np.zeros(8))
+        self.sim_time = 0.0
+        self.steps = 0
+
+    # ---------------------------------------------------------------- commands and stepping
+
+    def command(
+        self,
+        q_des: FloatArray,
+        qd_des: FloatArray,
+        kp: FloatArray,
+        kd: FloatArray,
+        tau_ff: FloatArray,
+        enabled: FloatArray,
+    ) -> None:
+        """Set the MIT impedance command of all 8 motors (joint frame; N·m/rad, N·m·s/rad, N·m)."""
+        self.q_des[:] = q_des
+        self.qd_des[:] = qd_des
+        self.kp[:] = kp
+        self.kd[:] = kd
+        self.tau_ff[:] = tau_ff
+        self.enabled[:] = enabled
+
+    def push(self, force_n: tuple[float, float, float], duration_s: float) -> None:
+        """Apply a world-frame force (N) at the base COM for ``duration_s`` from now."""
+        self._push_force = force_n
+        self._push_left = round(duration_s / self.config.sim_dt_s)
+
+    def step(self, n: int) -> None:
+        """Advance ``n`` sim steps under the current commands."""
+        if n <= 0:
+            return
+        c, robot, ids = self._client, self.robot, self._motor_ids
+        direction = MOTOR_DIRECTION
+        hist = self._history
+        pd_k, pd_f = self._pd_delay
+        dt = self.config.sim_dt_s
+        model = self.motor
+        get_states, set_array, step_sim = pb.getJointStates, pb.setJointMotorControlArray, pb.stepSimulation
+        torque_mode = pb.TORQUE_CONTROL
+        # history[_hist_i] is always the current state: read once after each stepSimulation, used by the
+        # next sim step's PD (delayed by pd_latency) and for back-EMF (undelayed).
+        q, qd = self.q, self.qd
+        for _ in range(n):
+            i = self._hist_i
+            if pd_k == 0 and pd_f == 0.0:
+                q_pd, qd_pd = q, qd
+            else:
+                a = hist[(i - pd_k) % _HISTORY]
+                b = hist[(i - pd_k - 1) % _HISTORY]
+                row = a + pd_f * (b - a)
+                q_pd, qd_pd = row[:8], row[8:]
+            tau, observed = model.torques(
+                q_pd, qd_pd, qd, self.q_des, self.qd_des, self.kp, self.kd, self.tau_ff, self.enabled
+            )
+            if self.config.overheat_protection:
+                tau = self._overheat(tau, dt)
+            self._i2_sum += model.last_current_a * model.last_current_a
+            self._i2_n += 1
+            set_array(robot, ids, torque_mode, forces=(tau * direction).tolist(), physicsClientId=c)
+            if self._push_left > 0:
+                self._push_left -= 1
+                pos = pb.getBasePositionAndOrientation(robot, physicsClientId=c)[0]
+                pb.applyExternalForce(robot, -1, self._push_force, pos, pb.WORLD_FRAME, physicsClientId=c)
+            step_sim(physicsClientId=c)
+            self.steps += 1
+            states = get_states(robot, ids, physicsClientId=c)
+            q = np.array([s[0] for s in states]) * direction
+            qd = np.array([s[1] for s in states]) * direction
+            i = (i + 1) % _HISTORY
+            self._hist_i = i
+            hist[i, :8] = q
+            hist[i, 8:] = qd
+        self.q, self.qd = q, qd
+        self.sim_time = self.steps * dt
+        self.tau_applied = tau
+        self.tau_observed = observed
+        self._update_temperature(n * dt)
+
+    def _overheat(self, tau: FloatArray, dt: float) -> FloatArray:
+        hot = np.abs(tau) > _OVERHEAT_TORQUE_NM
+        self._overheat_steps = np.where(hot, self._overheat_steps + 1.0, 0.0)
+        self._overheated |= self._overheat_steps * dt > _OVERHEAT_TIME_S
+        return np.where(self._overheated, 0.0, tau)
+
+    def _update_temperature(self, elapsed_s: float) -> None:
+        if self._i2_n == 0:
+            return
+        heat_w = self._i2_sum / self._i2_n * RESISTANCE_OHM
+        loss_w = (self.temperature_c - self.config.ambient_temperature_c) / _THERMAL_RESISTANCE
+        self.temperature_c = self.temperature_c + elapsed_s * (heat_w - loss_w) / _THERMAL_CAPACITY
+        self._i2_sum[:] = 0.0
+        self._i2_n = 0
+
+    def _read_state(self) -> None:
+        states = pb.getJointStates(self.robot, self._motor_ids, physicsClientId=self._client)
+        self.q = np.array([s[0] for s in states]) * MOTOR_DIRECTION
+        self.qd = np.array([s[1] for s in states]) * MOTOR_DIRECTION
+
+    # ---------------------------------------------------------------- sensing
+
+    def observed_motors(self) -> tuple[FloatArray, FloatArray]:
+        """Motor angles and velocities (joint frame) as the sensors see them, ``observation_latency`` ago."""
+        k, f = self._obs_delay
+        if k == 0 and f == 0.0:
+            return self.q.copy(), self.qd.copy()
+        i = self._hist_i
+        a = self._history[(i - k) % _HISTORY]
+        b = self._history[(i - k - 1) % _HISTORY]
+        row = a + f * (b - a)
+        return row[:8].copy(), row[8:].copy()
+
+    def base_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """Base position (m, world Z-up) and orientation quaternion (x, y, z, w)."""
+        pos, orn = pb.getBasePositionAndOrientation(self.robot, physicsClientId=self._client)
+        return pos, orn
+
+    def imu(self) -> tuple[float, float, float, float]:
+        """Roll, pitch (rad) and body-frame roll rate, pitch rate (rad/s) of the base, as a gyro measures."""
+        c = self._client
+        _, orn = pb.getBasePositionAndOrientation(self.robot, physicsClientId=c)
+        _, w = pb.getBaseVelocity(self.robot, physicsClientId=c)
+        roll, pitch, _ = pb.getEulerFromQuaternion(orn, physicsClientId=c)
+        r = pb.getMatrixFromQuaternion(orn, physicsClientId=c)  # row-major world-from-body
+        # body rates = Rᵀ·ω_world (pybullet reports the base angular velocity in the world frame)
+        wx = r[0] * w[0] + r[3] * w[1] + r[6] * w[2]
+        wy = r[1] * w[0] + r[4] * w[1] + r[7] * w[2]
+        return roll, pitch, wx, wy
+
+    def base_velocity(self) -> tuple[float, float, float]:
+        lin, _ = pb.getBaseVelocity(self.robot, physicsClientId=self._client)
+        return (float(lin[0]), float(lin[1]), float(lin[2]))
+
+    def toe_gap_m(self) -> float:
+        """Largest distance between the two pivots of a toe constraint (closed-chain check)."""
+        c, gaps = self._client, []
+        for leg in range(4):
+            ends = []
+            for link, pivot in (
+                (self._knee_ids[2 * leg + 1], TOE_PIVOT_RIGHT),
+                (self._knee_ids[2 * leg], TOE_PIVOT_LEFT),
+            ):
+                ls = pb.getLinkState(self.robot, link, computeForwardKinematics=1, physicsClientId=c)
+                p, _ = pb.multiplyTransforms(ls[0], ls[1], pivot, (0, 0, 0, 1), physicsClientId=c)
+                ends.append(np.array(p))
+            gaps.append(float(np.linalg.norm(ends[0] - ends[1])))
+        return max(gaps)
+
+    def close(self) -> None:
+        if self._client >= 0:
+            try:
+                pb.disconnect(physicsClientId=self._client)
+            except pb.error:
+                pass
+            self._client = -1
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
