@@ -1,0 +1,149 @@
+"""The MDP's reward and termination (DESIGN §5, the paper), as pure functions of poses, actions and motor angles.
+
+Reward of transition t (action a_t taken in s_t, leading to s_{t+1})::
+
+    r_t = w1 (x_{t+1} − x_t) − w2 |ä_t| − w3 |roll_{t+1}| − w4 Σ_{i∈front} max(q̄ − q_i, 0)
+
+* x: base position along the world x axis from mocap (m); the learner interpolates poses to step times.
+* ä_t = a_t − 2 a_{t−1} + a_{t−2} (finite differences of the last three raw actions; actions before the episode
+  are zeros = the nominal pose it starts from); |·| is ``RewardConfig.accel_norm`` (default the mean absolute
+  value, as the reference env).
+* roll and q_i are measured in s_{t+1}. q_i of the front legs FL, FR is −swing_i by default (in this leg model
+  positive swing moves the toe backward, under the body; the paper penalises the front legs folding under, see
+  minitaur_sim.md §12) or +swing_i with ``front_angle = "swing"``.
+
+Termination: an episode ends with ``terminated`` when a terminal ReasonCode tripped (a fall), with ``truncated``
+at the time limit or on any other trip (see safety.reasons).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from minitaur_hil.config import RewardConfig, SafetyConfig
+from minitaur_hil.robot.legs import FRONT_LEGS, LegModel
+from minitaur_hil.safety.reasons import ReasonCode
+
+__all__ = [
+    "RewardTerms",
+    "accel_penalty",
+    "episode_outcome",
+    "episode_rewards",
+    "fall_reason",
+    "front_leg_penalty",
+    "step_reward",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class RewardTerms:
+    """The weighted terms of one step's reward; ``total = forward − accel − roll − front``."""
+
+    forward: float
+    accel: float
+    roll: float
+    front: float
+
+    @property
+    def total(self) -> float:
+        return self.forward - self.accel - self.roll - self.front
+
+
+def _norm(values: FloatArray, norm: str) -> FloatArray:
+    """Row-wise norm of the last axis."""
+    if norm == "mean_abs":
+        return np.asarray(np.mean(np.abs(values), axis=-1))
+    if norm == "sum_abs":
+        return np.asarray(np.sum(np.abs(values), axis=-1))
+    if norm == "l2":
+        return np.asarray(np.linalg.norm(values, axis=-1))
+    raise ValueError(f"unknown accel norm {norm!r}")
+
+
+def accel_penalty(a_t: FloatArray, a_prev: FloatArray, a_prev2: FloatArray, norm: str = "mean_abs") -> float:
+    """|a_t − 2 a_{t−1} + a_{t−2}| in the given norm (unweighted)."""
+    second_difference = np.asarray(a_t) - 2.0 * np.asarray(a_prev) + np.asarray(a_prev2)
+    return float(_norm(second_difference, norm))
+
+
+def front_leg_penalty(
+    motor_angles: FloatArray, threshold_rad: float, front_angle: str = "neg_swing"
+) -> float:
+    """Σ over the front legs of max(q̄ − q_i, 0) (unweighted)."""
+    swing, _ = LegModel.motor_angles_to_leg_pose(motor_angles)
+    q = -swing if front_angle == "neg_swing" else swing
+    return float(sum(max(threshold_rad - q[i], 0.0) for i in FRONT_LEGS))
+
+
+def step_reward(
+    config: RewardConfig,
+    *,
+    x_next: float,
+    x_prev: float,
+    actions: tuple[FloatArray, FloatArray, FloatArray],
+    roll: float,
+    motor_angles: FloatArray,
+) -> RewardTerms:
+    """The reward terms of one transition. ``actions`` is (a_t, a_{t−1}, a_{t−2})."""
+    return RewardTerms(
+        forward=config.w_forward * (x_next - x_prev),
+        accel=config.w_accel * accel_penalty(*actions, norm=config.accel_norm),
+        roll=config.w_roll * abs(roll),
+        front=config.w_front
+        * front_leg_penalty(motor_angles, config.front_threshold_rad, config.front_angle),
+    )
+
+
+def episode_rewards(
+    config: RewardConfig, x: FloatArray, actions: FloatArray, roll: FloatArray, motor_angles: FloatArray
+) -> FloatArray:
+    """Vectorised rewards of a whole episode of T steps, for the learner.
+
+    :param x: (T+1,) base x at the step times 0..T (x[t+1] − x[t] is step t's progress).
+    :param actions: (T, 8) raw actions a_0..a_{T−1}.
+    :param roll: (T,) roll in s_1..s_T.
+    :param motor_angles: (T, 8) measured motor angles in s_1..s_T.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    acts = np.asarray(actions, dtype=np.float64)
+    steps = acts.shape[0]
+    if x.shape != (steps + 1,) or np.shape(roll) != (steps,) or np.shape(motor_angles) != (steps, 8):
+        raise ValueError(
+            f"episode_rewards: shapes x {x.shape}, actions {acts.shape}, roll {np.shape(roll)}, "
+            f"motor_angles {np.shape(motor_angles)} do not describe one episode of {steps} steps"
+        )
+    padded = np.vstack([np.zeros((2, acts.shape[1])), acts])
+    second_difference = padded[2:] - 2.0 * padded[1:-1] + padded[:-2]
+    m = np.asarray(motor_angles, dtype=np.float64)
+    swing = np.stack(
+        [(m[:, 2 * i + 1] - m[:, 2 * i]) / 2.0 * (1.0 if i < 2 else -1.0) for i in range(4)], axis=1
+    )
+    q = -swing if config.front_angle == "neg_swing" else swing
+    front = sum(np.maximum(config.front_threshold_rad - q[:, i], 0.0) for i in FRONT_LEGS)
+    return np.asarray(
+        config.w_forward * np.diff(x)
+        - config.w_accel * _norm(second_difference, config.accel_norm)
+        - config.w_roll * np.abs(np.asarray(roll, dtype=np.float64))
+        - config.w_front * front,
+        dtype=np.float64,
+    )
+
+
+def fall_reason(roll: float, pitch: float, base_z: float | None, config: SafetyConfig) -> ReasonCode | None:
+    """The fall criterion: tilt beyond the fall limits (IMU), or a mocap base height below the minimum."""
+    if abs(roll) > config.fall_roll_rad or abs(pitch) > config.fall_pitch_rad:
+        return ReasonCode.FALL_TILT
+    if base_z is not None and base_z < config.min_base_height_m:
+        return ReasonCode.FALL_HEIGHT
+    return None
+
+
+def episode_outcome(reason: ReasonCode) -> tuple[bool, bool]:
+    """(terminated, truncated) for the reason an episode ended; exactly one of them is True."""
+    terminated = reason.terminal
+    return terminated, not terminated

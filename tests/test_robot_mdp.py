@@ -1,0 +1,84 @@
+"""The paper's reward and the terminal/truncation split."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from minitaur_hil.config import RewardConfig, SafetyConfig
+from minitaur_hil.robot.legs import LegModel
+from minitaur_hil.robot.mdp import (
+    accel_penalty,
+    episode_outcome,
+    episode_rewards,
+    fall_reason,
+    front_leg_penalty,
+    step_reward,
+)
+from minitaur_hil.safety.reasons import ReasonCode
+
+NOMINAL = np.full(8, 2.0)
+
+
+def test_forward_progress_only_at_rest() -> None:
+    z = np.zeros(8)
+    terms = step_reward(
+        RewardConfig(), x_next=0.03, x_prev=0.01, actions=(z, z, z), roll=0.0, motor_angles=NOMINAL
+    )
+    assert np.isclose(terms.total, 0.02) and terms.accel == 0 and terms.front == 0
+
+
+def test_accel_is_second_difference() -> None:
+    a = np.full(8, 1.0)
+    assert accel_penalty(a, a, a) == 0.0  # constant action: no acceleration
+    assert np.isclose(accel_penalty(a, np.zeros(8), np.zeros(8)), 1.0)
+    assert np.isclose(accel_penalty(np.zeros(8), a, np.zeros(8), "sum_abs"), 16.0)
+
+
+def test_front_penalty_on_negative_q() -> None:
+    legs = LegModel()
+    swing = np.array([0.5, 0.0, 0.5, 0.0])  # front legs swung 0.5 rad backward: q = −swing = −0.5 < −0.3
+    m = legs.leg_pose_to_motor_angles(swing, np.full(4, 2.0))
+    assert np.isclose(front_leg_penalty(m, -0.3), 2 * 0.2)
+    swing_back_legs = np.array([0.0, 0.5, 0.0, 0.5])
+    assert front_leg_penalty(legs.leg_pose_to_motor_angles(swing_back_legs, np.full(4, 2.0)), -0.3) == 0.0
+
+
+def test_roll_weight() -> None:
+    z = np.zeros(8)
+    terms = step_reward(
+        RewardConfig(), x_next=0, x_prev=0, actions=(z, z, z), roll=-0.2, motor_angles=NOMINAL
+    )
+    assert np.isclose(terms.total, -0.5 * 0.2)
+
+
+def test_episode_rewards_match_step_rewards() -> None:
+    rng = np.random.default_rng(0)
+    steps = 20
+    x = np.cumsum(rng.normal(0.01, 0.005, steps + 1))
+    actions = rng.uniform(-1, 1, (steps, 8))
+    roll = rng.normal(0, 0.1, steps)
+    motors = 2.0 + rng.normal(0, 0.4, (steps, 8))
+    cfg = RewardConfig()
+    batch = episode_rewards(cfg, x, actions, roll, motors)
+    padded = np.vstack([np.zeros((2, 8)), actions])
+    for t in range(steps):
+        terms = step_reward(
+            cfg,
+            x_next=x[t + 1],
+            x_prev=x[t],
+            actions=(padded[t + 2], padded[t + 1], padded[t]),
+            roll=roll[t],
+            motor_angles=motors[t],
+        )
+        assert np.isclose(batch[t], terms.total)
+
+
+def test_fall_and_outcome() -> None:
+    cfg = SafetyConfig()
+    assert fall_reason(0.0, 0.0, 0.2, cfg) is None
+    assert fall_reason(0.6, 0.0, 0.2, cfg) is ReasonCode.FALL_TILT
+    assert fall_reason(0.0, -0.6, None, cfg) is ReasonCode.FALL_TILT
+    assert fall_reason(0.0, 0.0, 0.05, cfg) is ReasonCode.FALL_HEIGHT
+    assert episode_outcome(ReasonCode.FALL_TILT) == (True, False)
+    assert episode_outcome(ReasonCode.TIME_LIMIT) == (False, True)
+    assert episode_outcome(ReasonCode.MOCAP_STALE) == (False, True)
