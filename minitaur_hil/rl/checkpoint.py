@@ -58,7 +58,7 @@ def rng_state() -> dict[str, Any]:
         },
         "python": {"version": int(py_version), "internal": list(py_internal), "gauss": py_gauss},
     }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # type: ignore[no-untyped-call]
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
 
