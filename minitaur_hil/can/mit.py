@@ -1,0 +1,211 @@
+"""MIT-mode ("Mini Cheetah") motor protocol codec, bit-exact with the Ben Katz firmware.
+
+Pure functions and one small per-range codec class; no I/O. Used by ``MotorBus`` (host side) and by the
+emulated motor controller in ``devices`` (firmware side).
+
+Usage::
+
+    codec = MitCodec(MitRanges())
+    data = codec.pack_command(p=0.1, v=0.0, kp=5.0, kd=0.1, t=0.0)     # 8 bytes, clamped, truncated
+    p, v, kp, kd, t = codec.unpack_command(data)                         # firmware decode (float32)
+    reply = codec.unpack_reply(codec.pack_reply(8, p=0.1, v=0.0, t=0.0, temperature_raw=30, error=0))
+
+Conversions follow the firmware (``math_ops.c``): ``(int)((x - min) * (2^n - 1) / span)`` in float32 with
+truncation and no clamp, so out-of-range values wrap (only the low n bits are sent). ``pack_command``
+clamps in SI units first and keeps the raw position at or below 0xFFFE, so a command never equals one of
+the three special frames ``FF..FC/FD/FE``.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from enum import Enum
+
+from minitaur_hil.can.config import MitRanges
+
+ENTER_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFC,))
+EXIT_MOTOR_MODE = bytes((0xFF,) * 7 + (0xFD,))
+SET_ZERO = bytes((0xFF,) * 7 + (0xFE,))
+
+P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS = 16, 12, 12, 12, 12
+P_MAX_RAW = 0xFFFE  # raw p below all-ones: no command can look like a special frame
+
+
+class Special(Enum):
+    """The three special frames (host → motor, to the motor's command ID)."""
+
+    ENTER = 0xFC
+    EXIT = 0xFD
+    ZERO = 0xFE
+
+
+_SPECIALS = {ENTER_MOTOR_MODE: Special.ENTER, EXIT_MOTOR_MODE: Special.EXIT, SET_ZERO: Special.ZERO}
+
+
+def special_kind(data: bytes | bytearray) -> Special | None:
+    """Which special frame ``data`` is, or None for an ordinary command."""
+    return _SPECIALS.get(bytes(data))
+
+
+_F1 = struct.Struct("<f")
+_F5 = struct.Struct("<5f")
+_F3 = struct.Struct("<3f")
+_REPLY6 = struct.Struct(">BHBBB")
+_CMD = struct.Struct(">Q")
+
+
+def f32(x: float) -> float:
+    """Round a Python float to the nearest float32 (what a C ``float`` holds)."""
+    return float(_F1.unpack(_F1.pack(x))[0])
+
+
+def float_to_uint(x: float, x_min: float, x_max: float, bits: int) -> int:
+    """Firmware ``float_to_uint``: float32 arithmetic, truncation toward zero, low ``bits`` kept (wrap)."""
+    span = f32(f32(x_max) - f32(x_min))
+    scaled = f32(f32(f32(x) - f32(x_min)) * float((1 << bits) - 1))
+    return int(f32(scaled / span)) & ((1 << bits) - 1)
+
+
+def uint_to_float(x_int: int, x_min: float, x_max: float, bits: int) -> float:
+    """Firmware ``uint_to_float``: ``x * span / (2^n - 1) + min`` in float32."""
+    span = f32(f32(x_max) - f32(x_min))
+    return f32(f32(f32(float(x_int) * span) / float((1 << bits) - 1)) + f32(x_min))
+
+
+@dataclass(frozen=True, slots=True)
+class RawReply:
+    """A decoded reply frame, motor side, before unwrapping and direction/offset."""
+
+    motor_id: int
+    p_raw: int
+    v_raw: int
+    t_raw: int
+    temperature_raw: int | None
+    error: int | None
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else min(x, hi)
+
+
+class MitCodec:
+    """Encode and decode MIT frames for one set of ranges (create once per motor, reuse every cycle)."""
+
+    __slots__ = ("_fmax", "_fmin", "_fspan", "_scale_p", "_scale_t", "_scale_v", "ranges")
+
+    def __init__(self, ranges: MitRanges) -> None:
+        self.ranges = ranges
+        r = ranges
+        mins = (r.p_min, r.v_min, r.kp_min, r.kd_min, r.t_min)
+        maxs = (r.p_max, r.v_max, r.kp_max, r.kd_max, r.t_max)
+        self._fmin = tuple(f32(m) for m in mins)
+        self._fmax = maxs
+        self._fspan = tuple(f32(f32(hi) - f32(lo)) for lo, hi in zip(mins, maxs, strict=True))
+        # Host-side decode in double precision: one multiply-add per field.
+        self._scale_p = (r.p_max - r.p_min) / 0xFFFF
+        self._scale_v = (r.v_max - r.v_min) / 0xFFF
+        self._scale_t = (r.t_max - r.t_min) / 0xFFF
+
+    # -- host → motor --------------------------------------------------------------------------------------
+
+    def command_raw(self, p: float, v: float, kp: float, kd: float, t: float) -> tuple[int, int, int, int, int]:
+        """Clamp in SI units, then convert like the firmware (float32, truncation). Inputs must be finite."""
+        r = self.ranges
+        xs = (
+            _clamp(p, r.p_min, r.p_max),
+            _clamp(v, r.v_min, r.v_max),
+            _clamp(kp, r.kp_min, r.kp_max),
+            _clamp(kd, r.kd_min, r.kd_max),
+            _clamp(t, r.t_min, r.t_max),
+        )
+        # The five conversions are done side by side, one float32 rounding per C operation.
+        x32 = _F5.unpack(_F5.pack(*xs))
+        mins, spans = self._fmin, self._fspan
+        d = _F5.unpack(_F5.pack(*(x - m for x, m in zip(x32, mins, strict=True))))
+        s = _F5.unpack(
+            _F5.pack(d[0] * 65535.0, d[1] * 4095.0, d[2] * 4095.0, d[3] * 4095.0, d[4] * 4095.0)
+        )
+        q = _F5.unpack(_F5.pack(*(a / b for a, b in zip(s, spans, strict=True))))
+        p_raw = int(q[0]) & 0xFFFF
+        return (
+            min(p_raw, P_MAX_RAW),
+            int(q[1]) & 0xFFF,
+            int(q[2]) & 0xFFF,
+            int(q[3]) & 0xFFF,
+            int(q[4]) & 0xFFF,
+        )
+
+    def pack_command(self, p: float, v: float, kp: float, kd: float, t: float) -> bytes:
+        """The 8-byte command frame for motor-side set-points (clamped; never a special frame)."""
+        return pack_command_raw(*self.command_raw(p, v, kp, kd, t))
+
+    # -- firmware side --------------------------------------------------------------------------------------
+
+    def unpack_command(self, data: bytes | bytearray) -> tuple[float, float, float, float, float]:
+        """Firmware ``unpack_cmd``: raw fields → (p, v, kp, kd, t) in float32 arithmetic."""
+        raws = unpack_command_raw(data)
+        mins, spans = self._fmin, self._fspan
+        prod = _F5.unpack(_F5.pack(*(float(x) * s for x, s in zip(raws, spans, strict=True))))
+        div = _F5.unpack(
+            _F5.pack(prod[0] / 65535.0, prod[1] / 4095.0, prod[2] / 4095.0, prod[3] / 4095.0, prod[4] / 4095.0)
+        )
+        out = _F5.unpack(_F5.pack(*(a + m for a, m in zip(div, mins, strict=True))))
+        return (out[0], out[1], out[2], out[3], out[4])
+
+    def pack_reply(
+        self,
+        motor_id: int,
+        p: float,
+        v: float,
+        t: float,
+        temperature_raw: int | None = None,
+        error: int | None = None,
+    ) -> bytes:
+        """Firmware ``pack_reply``: truncation, no clamp (values wrap). 8 bytes when temperature is given."""
+        p_int = float_to_uint(p, self.ranges.p_min, self.ranges.p_max, P_BITS)
+        v_int = float_to_uint(v, self.ranges.v_min, self.ranges.v_max, V_BITS)
+        t_int = float_to_uint(t, self.ranges.t_min, self.ranges.t_max, T_BITS)
+        head = _REPLY6.pack(
+            motor_id & 0xFF, p_int, v_int >> 4, ((v_int & 0xF) << 4) | (t_int >> 8), t_int & 0xFF
+        )
+        if temperature_raw is None:
+            return head
+        return head + bytes((temperature_raw & 0xFF, (error or 0) & 0xFF))
+
+    # -- motor → host ---------------------------------------------------------------------------------------
+
+    @staticmethod
+    def unpack_reply(data: bytes | bytearray) -> RawReply:
+        """Split a 6-, 7- or 8-byte reply into raw fields (7 bytes: STM32 voltage byte, ignored)."""
+        motor_id, p_raw, b3, b4, b5 = _REPLY6.unpack_from(data)
+        temp = data[6] if len(data) == 8 else None
+        err = data[7] if len(data) == 8 else None
+        return RawReply(motor_id, p_raw, (b3 << 4) | (b4 >> 4), ((b4 & 0xF) << 8) | b5, temp, err)
+
+    def position(self, p_raw: int) -> float:
+        """Position (rad, motor side) of a raw count; counts past 0xFFFF (unwrapped) extend linearly."""
+        return p_raw * self._scale_p + self.ranges.p_min
+
+    def velocity(self, v_raw: int) -> float:
+        return v_raw * self._scale_v + self.ranges.v_min
+
+    def torque(self, t_raw: int) -> float:
+        return t_raw * self._scale_t + self.ranges.t_min
+
+
+def pack_command_raw(p: int, v: int, kp: int, kd: int, t: int) -> bytes:
+    """Pack raw fields MSB first: p 16 | v 12 | kp 12 | kd 12 | t 12 (``mit_motor_can.md`` §2)."""
+    return _CMD.pack(p << 48 | v << 36 | kp << 24 | kd << 12 | t)
+
+
+def unpack_command_raw(data: bytes | bytearray) -> tuple[int, int, int, int, int]:
+    """Firmware ``unpack_cmd`` byte arithmetic → raw (p, v, kp, kd, t)."""
+    b = data
+    return (
+        b[0] << 8 | b[1],
+        b[2] << 4 | b[3] >> 4,
+        (b[3] & 0xF) << 8 | b[4],
+        b[5] << 4 | b[6] >> 4,
+        (b[6] & 0xF) << 8 | b[7],
+    )

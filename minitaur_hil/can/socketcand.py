@@ -1,0 +1,273 @@
+"""A socketcand-protocol server (rawmode) that bridges TCP clients to a local python-can bus.
+
+python-can ships only the socketcand *client*; this server lets a second process reach an in-process bus
+(the emulator's virtual bus) with no kernel CAN support. Frames from a client go onto the local bus and to
+the other clients; frames on the local bus go to every client. Bound to 127.0.0.1 unless told otherwise.
+
+Usage::
+
+    with SocketcandServer("virtual:robot", port=0) as server:     # or SocketcandServer(bus)
+        print(server.port)       # then, in another process: open_bus(f"socketcand:127.0.0.1:{port}")
+
+Protocol subset (as the python-can 4.6 client speaks it, ``can_transports.md`` §4): ``< hi >`` alone in its
+own packet, ``< open CH >`` → ``< ok >``, ``< rawmode >`` → ``< ok >``, ``< send ID DLC b0 .. >`` from the
+client, ``< frame ID SEC.USEC HEX >`` to it. Malformed client input is counted and dropped, never raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Self
+
+import can
+
+log = logging.getLogger(__name__)
+
+_MAX_PENDING = 4096  # characters of an unterminated client command before it is discarded
+
+
+@dataclass
+class ServerCounters:
+    clients: int = 0
+    from_clients: int = 0
+    to_clients: int = 0
+    malformed: int = 0
+    unknown_commands: int = 0
+    send_errors: int = 0
+
+
+def format_frame(msg: can.Message) -> str:
+    """``< frame ID SEC.USEC HEX >`` (ID 3 hex digits for standard, 8 for extended identifiers)."""
+    ts = msg.timestamp or time.time()
+    sec = int(ts)
+    usec = int((ts - sec) * 1e6)
+    if msg.is_error_frame:
+        return f"< error {msg.arbitration_id & 0x1FFFFFFF:08X} {sec}.{usec:06d} >"
+    ident = f"{msg.arbitration_id & 0x1FFFFFFF:08X}" if msg.is_extended_id else f"{msg.arbitration_id & 0x7FF:03X}"
+    return f"< frame {ident} {sec}.{usec:06d} {bytes(msg.data).hex().upper()} >"
+
+
+def parse_send(body: str) -> can.Message | None:
+    """Parse the inside of ``< send ID DLC b0 b1 .. >``; None for anything malformed."""
+    parts = body.split()
+    if len(parts) < 3 or parts[0] != "send":
+        return None
+    try:
+        ident = int(parts[1], 16)
+        dlc = int(parts[2], 16)
+        data = bytes(int(b, 16) for b in parts[3:])
+    except ValueError:
+        return None
+    extended = len(parts[1]) > 3
+    if dlc != len(data) or dlc > 8 or ident > (0x1FFFFFFF if extended else 0x7FF):
+        return None
+    return can.Message(arbitration_id=ident, data=data, is_extended_id=extended)
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, peer: str) -> None:
+        self.sock = sock
+        self.peer = peer
+        self.lock = threading.Lock()
+        self.raw = False
+        self.alive = True
+
+    def send_text(self, text: str) -> bool:
+        try:
+            with self.lock:
+                self.sock.sendall(text.encode("ascii"))
+            return True
+        except OSError:
+            self.alive = False
+            return False
+
+
+class SocketcandServer:
+    """Serve one local bus to socketcand clients (see the module docstring)."""
+
+    def __init__(self, bus: can.BusABC | str, *, host: str = "127.0.0.1", port: int = 0) -> None:
+        """
+        :param bus: a python-can bus, or a bus spec the server opens (and then shuts down on close).
+        :param host: address to bind; 127.0.0.1 by default. Name another only on a trusted network: the
+            protocol has no authentication and anyone connected can command the motors.
+        :param port: TCP port; 0 picks a free one (read ``port`` after ``start()``).
+        """
+        if isinstance(bus, str):
+            from minitaur_hil.can.spec import open_bus
+
+            self.bus = open_bus(bus)
+            self._owns_bus = True
+        else:
+            self.bus = bus
+            self._owns_bus = False
+        self.host = host
+        self._requested_port = port
+        self.port = 0
+        self.counters = ServerCounters()
+        self._clients: list[_Client] = []
+        self._clients_lock = threading.Lock()
+        self._listener: socket.socket | None = None
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self._closed = False
+
+    @property
+    def spec(self) -> str:
+        """The bus spec a client passes to ``open_bus``."""
+        return f"socketcand:{self.host}:{self.port}"
+
+    def start(self) -> Self:
+        if self._listener is not None:
+            return self
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind((self.host, self._requested_port))
+        listener.listen(8)
+        listener.settimeout(0.2)
+        self._listener = listener
+        self.port = listener.getsockname()[1]
+        for target, name in ((self._accept_loop, "socketcand-accept"), (self._bus_loop, "socketcand-bus")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    # -- threads ------------------------------------------------------------------------------------------
+
+    def _accept_loop(self) -> None:
+        assert self._listener is not None
+        while not self._stop.is_set():
+            try:
+                sock, addr = self._listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            client = _Client(sock, f"{addr[0]}:{addr[1]}")
+            self.counters.clients += 1
+            t = threading.Thread(target=self._client_loop, args=(client,), name="socketcand-client", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def _client_loop(self, client: _Client) -> None:
+        if not client.send_text("< hi >"):
+            return
+        with self._clients_lock:
+            self._clients.append(client)
+        buf = ""
+        try:
+            while not self._stop.is_set() and client.alive:
+                try:
+                    chunk = client.sock.recv(4096)
+                except OSError:
+                    break
+                if not chunk:
+                    break
+                buf += chunk.decode("ascii", errors="replace")
+                buf = self._consume(client, buf)
+        finally:
+            client.alive = False
+            with self._clients_lock:
+                if client in self._clients:
+                    self._clients.remove(client)
+            client.sock.close()
+
+    def _consume(self, client: _Client, buf: str) -> str:
+        while True:
+            start = buf.find("<")
+            if start < 0:
+                if buf.strip():
+                    self.counters.malformed += 1
+                return ""
+            end = buf.find(">", start)
+            if end < 0:
+                if len(buf) - start > _MAX_PENDING:
+                    self.counters.malformed += 1
+                    return ""
+                return buf[start:]
+            if buf[:start].strip():
+                self.counters.malformed += 1
+            self._command(client, buf[start + 1 : end].strip())
+            buf = buf[end + 1 :]
+
+    def _command(self, client: _Client, body: str) -> None:
+        if body.startswith("send "):
+            msg = parse_send(body)
+            if msg is None or not client.raw:
+                self.counters.malformed += 1
+                return
+            self.counters.from_clients += 1
+            try:
+                self.bus.send(msg)
+            except (can.CanError, OSError) as exc:
+                self.counters.send_errors += 1
+                log.warning("socketcand server: bus send failed: %s", exc)
+            msg.timestamp = time.time()
+            self._fan_out(format_frame(msg), exclude=client)
+        elif body.startswith("open "):
+            client.send_text("< ok >")
+        elif body == "rawmode":
+            client.raw = True
+            client.send_text("< ok >")
+        else:
+            self.counters.unknown_commands += 1
+            log.debug("socketcand server: unsupported command %r from %s", body, client.peer)
+
+    def _bus_loop(self) -> None:
+        recv = self.bus.recv
+        while not self._stop.is_set():
+            try:
+                msg = recv(timeout=0.1)
+                if msg is None:
+                    continue
+                texts = [format_frame(msg)]
+                while len(texts) < 64 and (more := recv(timeout=0.0)) is not None:
+                    texts.append(format_frame(more))
+            except (can.CanError, OSError, ValueError) as exc:
+                if self._stop.is_set():
+                    return
+                log.warning("socketcand server: bus receive failed: %s", exc)
+                time.sleep(0.01)
+                continue
+            self._fan_out("".join(texts), exclude=None, frames=len(texts))
+
+    def _fan_out(self, text: str, exclude: _Client | None, frames: int = 1) -> None:
+        with self._clients_lock:
+            targets = [c for c in self._clients if c is not exclude and c.raw and c.alive]
+        for c in targets:
+            if c.send_text(text):
+                self.counters.to_clients += frames
+
+    # -- lifecycle ----------------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Disconnect clients, stop the threads, shut the bus down if the server opened it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._listener is not None:
+            self._listener.close()
+        with self._clients_lock:
+            clients = list(self._clients)
+        for c in clients:
+            try:
+                c.sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            c.sock.close()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        if self._owns_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
