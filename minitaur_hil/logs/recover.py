@@ -25,6 +25,7 @@ from minitaur_hil.logs.mcap_file import LIBRARY, PART_SUFFIX, free_log_path, fsy
 log = logging.getLogger(__name__)
 
 DAMAGED_DIR = "damaged"
+RECOVERING_SUFFIX = ".recovering"
 
 
 @dataclass
@@ -100,7 +101,7 @@ def default_output(source: Path) -> Path:
 def recover_file(source: Path | str, output: Path | str | None = None) -> RecoveryReport:
     """Copy every readable record of ``source`` into ``output`` (default :func:`default_output`).
 
-    The output is written as ``.part`` and renamed when finished; an existing output is never replaced.
+    The output is written as ``X.mcap.recovering`` and renamed when finished; an existing output is never replaced.
     Returns a report; ``report.output`` is None when not even the header could be read (nothing written).
     """
     source = Path(source)
@@ -109,7 +110,7 @@ def recover_file(source: Path | str, output: Path | str | None = None) -> Recove
         raise FileExistsError(f"{target} exists; recovery never overwrites a log")
     report = RecoveryReport(source=source, output=None)
     scan = ScanResult()
-    part = target.with_name(target.name + PART_SUFFIX)
+    part = target.with_name(target.name + RECOVERING_SUFFIX)  # not ".part": that may be the source itself
     schema_ids: dict[int, int] = {0: 0}
     channel_ids: dict[int, int] = {}
     with part.open("xb") as stream:
