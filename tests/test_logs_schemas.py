@@ -1,0 +1,173 @@
+"""Every channel declares a JSON schema Foxglove can use, and every message written decodes with it."""
+
+import json
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from minitaur_hil.logs import channels
+from minitaur_hil.logs.recorder import EpisodeRecorder
+
+# One message per channel as the control loop, the supervisor and the drivers produce them: numpy arrays and
+# scalars, booleans, NaN (a mocap dropout), optional fields present.
+SAMPLES: dict[str, dict[str, Any]] = {
+    channels.MOTORS: {
+        "episode": 3,
+        "step": 4,
+        "names": ["FL_L", "FL_R", "BL_L", "BL_R", "FR_L", "FR_R", "BR_L", "BR_R"],
+        "q": np.linspace(-1.0, 1.0, 8),
+        "qd": np.zeros(8, dtype=np.float32),
+        "tau": np.full(8, 0.25),
+        "temperature": [31.5] * 8,
+        "fault": np.zeros(8, dtype=np.int64),
+        "fresh": [True] * 7 + [False],
+        "age_s": [0.001] * 8,
+        "q_des": np.ones(8),
+        "qd_des": np.zeros(8),
+        "kp": np.full(8, 3.0),
+        "kd": np.full(8, 0.1),
+        "tau_ff": np.zeros(8),
+    },
+    channels.IMU: {
+        "roll": np.float32(0.01),
+        "pitch": -0.02,
+        "roll_rate": 0.3,
+        "pitch_rate": float("nan"),
+        "t_sample": 12.5,
+        "age_s": 0.002,
+        "fresh": True,
+        "step": 4,
+    },
+    channels.MOCAP: {
+        "frame": 1234,
+        "body_id": 1,
+        "name": "minitaur",
+        "pos": np.array([np.nan, np.nan, np.nan]),
+        "quat": [0.0, 0.0, 0.0, 1.0],
+        "tracked": False,
+        "mean_error": 0.0004,
+        "t_mocap": 100.0,
+        "t_local": 1.7e9,
+        "t_receive": 1.7e9,
+        "latency": 0.004,
+    },
+    channels.OBSERVATION: {
+        "episode": 3,
+        "step": 4,
+        "obs": np.arange(12, dtype=np.float32),
+        "policy_input": np.zeros(112, dtype=np.float32),
+    },
+    channels.ACTION: {
+        "episode": 3,
+        "step": 4,
+        "action": np.clip(np.linspace(-1.2, 1.2, 8), -1, 1),
+        "q_des": np.zeros(8),
+        "deterministic": False,
+        "policy_version": 17,
+    },
+    channels.REWARD: {
+        "episode": 3,
+        "step": 4,
+        "reward": 0.012,
+        "terms": {"forward": 0.02, "acceleration": -0.001, "roll": -0.005, "front_legs": 0.0},
+        "terminated": False,
+        "truncated": False,
+    },
+    channels.SAFETY: {
+        "episode": 3,
+        "step": 4,
+        "level": "trip",
+        "reason": "roll_limit",
+        "message": "roll 0.71 rad beyond 0.6 rad",
+        "value": 0.71,
+        "threshold": 0.6,
+        "source": "supervisor",
+    },
+    channels.TIMING: {
+        "episode": 3,
+        "step": 4,
+        "period_s": 0.02,
+        "jitter_s": 0.0003,
+        "can_rtt_s": 0.0011,
+        "compute_s": 0.0004,
+        "overrun": False,
+        "missed_replies": 0,
+        "policy_s": 0.0002,
+    },
+}
+
+
+def _record(tmp_path: Path) -> Path:
+    rec = EpisodeRecorder(tmp_path, {"mit_motor.dbc": b'VERSION ""'}, {"config_hash": "x"}, fsync=False)
+    rec.start_episode(3, t_ns=1_700_000_000_000_000_000)
+    t = 1_700_000_000_000_000_001
+    for topic, message in SAMPLES.items():
+        rec.log(topic, t, message)
+        t += 1
+    rec.log_can(t, 0x1F3A5B7C, b"\x00\xff\x10", is_extended=True, is_rx=False)
+    rec.log_can(t + 1, 0x008, bytes(range(8)))
+    rec.end_episode({"return": 1.5, "steps": 5, "terminated": True, "end_reason": "roll_limit"}, t_ns=t + 2)
+    rec.close()
+    return tmp_path / "000003.mcap"
+
+
+@pytest.mark.parametrize("spec", list(channels.CHANNELS.values()), ids=list(channels.CHANNELS))
+def test_every_schema_is_a_valid_foxglove_json_schema(spec: channels.ChannelSpec) -> None:
+    jsonschema.Draft202012Validator.check_schema(spec.schema)
+    assert spec.schema["type"] == "object"  # Foxglove requires an object at the top
+    assert spec.schema["properties"]["timestamp"]["required"] == ["sec", "nsec"]
+    assert "timestamp" in spec.schema["required"]
+
+
+def test_every_message_decodes_with_the_schema_its_channel_declares(tmp_path: Path) -> None:
+    path = _record(tmp_path)
+    seen: dict[str, int] = {}
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None
+        for schema, channel, message in reader.iter_messages():
+            # The schema as stored in the file, not as the module holds it.
+            assert schema is not None and schema.encoding == "jsonschema"
+            assert channel.message_encoding == "json"
+            decoded = json.loads(message.data)
+            jsonschema.Draft202012Validator(json.loads(schema.data)).validate(decoded)
+            assert channels.timestamp_ns(decoded["timestamp"]) == message.log_time
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    assert set(seen) == set(channels.CHANNELS)  # every channel was exercised
+    assert seen[channels.CAN] == 2 and seen[channels.EPISODE] == 2
+
+
+def test_the_check_rejects_what_breaks_a_schema(tmp_path: Path) -> None:
+    validator = jsonschema.Draft202012Validator(channels.CHANNELS[channels.SAFETY].schema)
+    good = {"timestamp": channels.timestamp(5), "level": "trip", "reason": "imu_timeout"}
+    validator.validate(good)
+    assert not validator.is_valid({**good, "level": "catastrophe"})
+    assert not validator.is_valid({"timestamp": channels.timestamp(5), "reason": "x"})
+    assert not validator.is_valid({**good, "typo_field": 1})
+    mocap = jsonschema.Draft202012Validator(channels.CHANNELS[channels.MOCAP].schema)
+    assert not mocap.is_valid(
+        {"timestamp": channels.timestamp(5), "pos": [1, 2], "quat": [0, 0, 0, 1], "tracked": True}
+    )
+
+
+def test_values_round_trip_nan_as_null(tmp_path: Path) -> None:
+    path = _record(tmp_path)
+    from minitaur_hil.logs.reader import read_episode
+
+    log = read_episode(path)
+    (imu,) = log.topic(channels.IMU)
+    assert imu["pitch_rate"] is None and imu["roll"] == pytest.approx(0.01)
+    (obs,) = log.topic(channels.OBSERVATION)
+    assert obs["obs"] == list(range(12)) and len(obs["policy_input"]) == 112
+    (mocap,) = log.topic(channels.MOCAP)
+    assert mocap["pos"] == [None, None, None] and mocap["tracked"] is False
+    frames = log.topic(channels.CAN)
+    assert [(f["id"], f["extended"], f["rx"], f["dlc"], f["hex"]) for f in frames] == [
+        (0x1F3A5B7C, True, False, 3, "00ff10"),
+        (0x008, False, True, 8, "0001020304050607"),
+    ]
