@@ -68,7 +68,7 @@ def drive(learner: Learner, seqs: range) -> None:
     for seq in seqs:
         learner.accept("emu", seq, synthetic_episode(seq).to_envelope("h"))
         learner.update()
-        learner.finish_episode_row(wall_s=0.0, update_s=0.0)
+        learner.finish_episode_rows()
 
 
 def test_duplicates_ignored_and_metrics_written(tmp_path: Path) -> None:

@@ -1,9 +1,224 @@
-"""CLI commands: train (not yet implemented)."""
+"""`minitaur-hil train | learn | collect`: the training system, in one process or as separate jobs."""
 
-from __future__ import annotations
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated, Any
 
 import typer
+from rich.console import Console
+
+console = Console()
+
+RobotOpt = Annotated[
+    Path | None,
+    typer.Option("--robot", help="Robot TOML file. Without it: the built-in emulator (lockstep, in-process).",
+                 exists=True, dir_okay=False),
+]  # fmt: skip
+RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Run directory [default: runs/<timestamp>].")]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="Training TOML (seed, total_steps, reward_scale, [sac] overrides).",
+                 exists=True, dir_okay=False),
+]  # fmt: skip
+StepsOpt = Annotated[int | None, typer.Option("--steps", help="Control steps to collect [default: 160000].")]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Seed of agent, replay and emulator [default: 0].")]
+ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --run-dir where it stopped.")]
+BaseOpt = Annotated[
+    str, typer.Option("--learner", help="Learner host (bind address for `learn`, connect address for `collect`).")
+]
+PortOpt = Annotated[int, typer.Option("--port", help="First of three TCP ports: episodes, weights, poses.")]
+KeyOpt = Annotated[
+    Path | None, typer.Option("--key", help="This host's CURVE secret key (NAME.key_secret); required off loopback.")
+]
+ServerKeyOpt = Annotated[
+    Path | None, typer.Option("--server-key", help="The learner's CURVE public key (learner.key), for clients.")
+]
+AllowOpt = Annotated[
+    Path | None, typer.Option("--allow-dir", help="Learner: directory of the client public keys it accepts.")
+]
+
+
+def _default_run_dir(run_dir: Path | None) -> Path:
+    if run_dir is not None:
+        return run_dir
+    import time
+
+    return Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+
+
+def _load(robot: Path | None, config: Path | None, **overrides: Any) -> tuple[Any, Any]:
+    from minitaur_hil.config import RobotConfigError, load_robot_config
+    from minitaur_hil.system.config import TrainConfigError, load_train_config
+
+    try:
+        return load_robot_config(robot), load_train_config(config, **overrides)
+    except (RobotConfigError, TrainConfigError) as exc:
+        console.print(f"[red]configuration error:[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
+def _client_keys(key: Path | None, server_key: Path | None) -> Any:
+    from minitaur_hil.system.keys import CurveKeys, load_keypair, load_public_key
+
+    if key is None:
+        return None
+    if server_key is None:
+        console.print("[red]--key needs --server-key (the learner's public key)[/red]")
+        raise typer.Exit(2)
+    public, secret = load_keypair(key)
+    return CurveKeys(public=public, secret=secret, server_public=load_public_key(server_key))
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def train(
+    robot: RobotOpt = None,
+    run_dir: RunDirOpt = None,
+    config: ConfigOpt = None,
+    steps: StepsOpt = None,
+    seed: SeedOpt = None,
+    resume: ResumeOpt = False,
+    env: Annotated[
+        str | None,
+        typer.Option("--env", help="Train a gymnasium task instead of the robot, e.g. gymnasium:Pendulum-v1."),
+    ] = None,
+    auto_reset: Annotated[
+        bool, typer.Option("--auto-reset/--prompt-reset", help="Reset without asking (emulator only).")
+    ] = True,
+) -> None:
+    """Train the robot with SAC (the paper's Algorithm 1): collect an episode, park the robot safely, run
+    as many gradient steps as steps were collected, repeat. Without --robot it trains the built-in emulator
+    (pybullet, lockstep) through the same CAN and NatNet path as the real robot.
+
+    Exit codes: 0 done, 1 failure, 2 configuration error, 3 stopped by a safety trip or the operator.
+    """
+    if env is not None:
+        _train_gymnasium(env, run_dir, config, steps, seed)
+        return
+    from minitaur_hil.system.trainer import TrainerError, train_in_process
+
+    robot_cfg, train_cfg = _load(robot, config, total_steps=steps, seed=seed)
+    if not robot_cfg.is_emulated and auto_reset:
+        auto_reset = False  # --auto-reset is for the emulator only; on hardware the operator resets
+    run = _default_run_dir(run_dir)
+    try:
+        summary = train_in_process(robot_cfg, train_cfg, run, resume=resume, auto_reset=auto_reset, console=console)
+    except TrainerError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(exc.exit_code) from exc
+    console.print(summary.text())
+    if summary.stopped_by_operator:
+        raise typer.Exit(3)
+
+
+def _train_gymnasium(env: str, run_dir: Path | None, config: Path | None, steps: int | None, seed: int | None) -> None:
+    from minitaur_hil.rl.gym_trainer import train_gymnasium
+    from minitaur_hil.system.config import TrainConfigError, load_train_config
+
+    if not env.startswith("gymnasium:"):
+        console.print(f"[red]--env must look like gymnasium:ID, got {env!r}[/red]")
+        raise typer.Exit(2)
+    try:
+        cfg = load_train_config(config, total_steps=steps or 20_000, seed=seed)
+    except TrainConfigError as exc:
+        console.print(f"[red]configuration error:[/red] {exc}")
+        raise typer.Exit(2) from exc
+    result = train_gymnasium(
+        env.removeprefix("gymnasium:"), total_steps=cfg.total_steps, seed=cfg.seed, cfg=cfg.sac_config(),
+        run_dir=run_dir, progress=True,
+    )  # fmt: skip
+    console.print(f"final mean return over 5 deterministic episodes: {result.final_mean_return:.1f}")
+
+
+def learn(
+    robot: RobotOpt = None,
+    run_dir: RunDirOpt = None,
+    config: ConfigOpt = None,
+    seed: SeedOpt = None,
+    resume: ResumeOpt = False,
+    learner: BaseOpt = "127.0.0.1",
+    port: PortOpt = 5555,
+    key: KeyOpt = None,
+    allow_dir: AllowOpt = None,
+) -> None:
+    """Run the learner job: bind the episode, weights and pose links, train on what collectors send.
+    Binding to anything but loopback requires --key and --allow-dir (CURVE). Stop with Ctrl-C; restart with
+    --resume: no acknowledged episode is ever lost, collectors re-send what was not acknowledged."""
+    from minitaur_hil.config import config_hash
+    from minitaur_hil.system.keys import CurveKeyError, CurveKeys, load_keypair
+    from minitaur_hil.system.learner_job import serve_learner
+    from minitaur_hil.system.rundir import RunDir
+    from minitaur_hil.system.zmq_link import LearnerEndpoints
+
+    robot_cfg, train_cfg = _load(robot, config, seed=seed)
+    keys = None
+    try:
+        if key is not None:
+            public, secret = load_keypair(key)
+            keys = CurveKeys(public=public, secret=secret, allow_dir=allow_dir or key.parent / "allowed")
+        stop = _stop_on_signals()
+        endpoints = LearnerEndpoints.on_host(learner, port)
+        console.print(f"learner on {', '.join(endpoints.all())}; config hash {config_hash(robot_cfg)}")
+        serve_learner(
+            RunDir(_default_run_dir(run_dir)), robot_cfg, train_cfg, config_hash(robot_cfg), endpoints,
+            keys=keys, resume=resume, stop=stop,
+        )  # fmt: skip
+    except (CurveKeyError, FileExistsError, FileNotFoundError) as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
+
+
+def collect(
+    robot: RobotOpt = None,
+    run_dir: RunDirOpt = None,
+    collector_id: Annotated[str, typer.Option("--id", help="This collector's id (one per robot).")] = "robot-1",
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Stop after N episodes [default: run on].")] = None,
+    seed: SeedOpt = None,
+    learner: BaseOpt = "127.0.0.1",
+    port: PortOpt = 5555,
+    key: KeyOpt = None,
+    server_key: ServerKeyOpt = None,
+    auto_reset: Annotated[
+        bool, typer.Option("--auto-reset/--prompt-reset", help="Reset without asking (emulator only).")
+    ] = True,
+) -> None:
+    """Run the data-collection job on the robot's computer: episodes with the latest weights, spooled to
+    disk and sent to the learner; never waits on the link. Without --robot: the built-in emulator."""
+    from minitaur_hil.system.collector_job import run_collector
+    from minitaur_hil.system.keys import CurveKeyError
+    from minitaur_hil.system.trainer import TrainerError
+    from minitaur_hil.system.zmq_link import LearnerEndpoints, LinkRefused
+
+    robot_cfg, _ = _load(robot, None)
+    try:
+        keys = _client_keys(key, server_key)
+        run_collector(
+            robot_cfg, _default_run_dir(run_dir), collector_id, LearnerEndpoints.on_host(learner, port),
+            keys=keys, max_episodes=episodes, seed=seed or 0, auto_reset=auto_reset and robot_cfg.is_emulated,
+            stop=_stop_on_signals(), console=console,
+        )  # fmt: skip
+    except LinkRefused as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
+    except CurveKeyError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
+    except TrainerError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(exc.exit_code) from exc
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    app.command("train")(train)
+    app.command("learn")(learn)
+    app.command("collect")(collect)

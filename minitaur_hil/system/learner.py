@@ -119,7 +119,7 @@ class Learner:
             "episodes": 0, "env_steps": 0, "updates": 0, "policy_version": 0, "inbox_applied": 0,
         }  # fmt: skip
         self.last_update: dict[str, float] = {}
-        self._pending_row: dict[str, Any] = {}
+        self._pending_rows: list[dict[str, Any]] = []
         self.episodes_log = CsvLog(run.metrics, EPISODE_COLUMNS)
         self.updates_log = CsvLog(run.updates, UPDATE_COLUMNS)
         self.resume_extra: dict[str, Any] = {}
@@ -168,7 +168,7 @@ class Learner:
         if tr.stale_steps:
             log.warning("episode %d of %s: %d steps without a fresh tracked pose got no reward",
                         ep.index, ep.collector_id, tr.stale_steps)  # fmt: skip
-        self._pending_row = {
+        self._pending_rows.append({
             "episode": self.counters["episodes"],
             "collector": ep.collector_id,
             "seq": ep.seq,
@@ -183,7 +183,7 @@ class Learner:
             "policy_version": ep.policy_version,
             "policy_age_s": ep.policy_age_s,
             "collect_s": ep.stats.get("wall_s", 0.0),
-        }
+        })
 
     # -- learning ------------------------------------------------------------------------------------------
     def updates_owed(self) -> int:
@@ -205,9 +205,14 @@ class Learner:
             self.updates_log.write({"update": self.counters["updates"], **metrics})
         return n
 
-    def finish_episode_row(self, wall_s: float, update_s: float) -> dict[str, Any]:
-        """Write the metrics row of the last ingested episode, with the learner's current state."""
-        row = dict(self._pending_row)
+    def finish_episode_rows(self, wall_s: float = 0.0, update_s: float = 0.0) -> list[dict[str, Any]]:
+        """Write the metrics rows of the episodes ingested since the last call, with the learner's state."""
+        rows, self._pending_rows = self._pending_rows, []
+        for row in rows:
+            self._finish_row(row, wall_s, update_s)
+        return rows
+
+    def _finish_row(self, row: dict[str, Any], wall_s: float, update_s: float) -> None:
         u = self.last_update
         row.update(
             updates=self.counters["updates"], alpha=self.agent.alpha, entropy=u.get("entropy", float("nan")),
@@ -216,7 +221,6 @@ class Learner:
             update_s=update_s,
         )  # fmt: skip
         self.episodes_log.write(row)
-        return row
 
     # -- weights and checkpoints -----------------------------------------------------------------------------
     def export_weights(self, cfg_hash: str) -> tuple[int, bytes]:
@@ -250,6 +254,10 @@ class Learner:
     def _resume(self) -> None:
         from minitaur_hil.system.checkpointing import load_run_checkpoint
 
+        if not self.run.checkpoint_latest.exists():
+            # Killed before its first checkpoint: every stored episode is replayed into a fresh agent.
+            log.warning("%s has no checkpoint yet; resuming from its %d stored episodes", self.run.root, len(self.inbox))
+            return
         self.resume_extra = load_run_checkpoint(self)
 
     def close(self) -> None:

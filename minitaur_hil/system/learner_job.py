@@ -1,0 +1,107 @@
+"""`minitaur-hil learn`: the learner as its own process, serving collectors and mocap jobs over ZeroMQ.
+
+The loop alternates short link polls with bounded chunks of gradient steps, so handshakes and acks are
+answered within tens of milliseconds even while the learner owes thousands of updates. When it has caught
+up with the data it publishes new weights and writes a checkpoint; weights are also re-published every few
+seconds for collectors that subscribed late (PUB/SUB drops messages sent before a subscription).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from minitaur_hil.config import RobotConfig
+from minitaur_hil.system.config import TrainConfig
+from minitaur_hil.system.keys import CurveKeys
+from minitaur_hil.system.learner import Learner
+from minitaur_hil.system.pose_store import PoseStore
+from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.zmq_link import LearnerEndpoints, LearnerServer
+
+log = logging.getLogger(__name__)
+
+UPDATE_CHUNK = 50
+REPUBLISH_S = 3.0
+
+
+@dataclass
+class LearnerJobStatus:
+    episodes: int
+    env_steps: int
+    updates: int
+    policy_version: int
+    owed: int
+    link: dict[str, Any]
+
+
+def fill_mocap_from_stream(envelope: dict[str, Any], poses: PoseStore, margin_s: float = 0.2) -> None:
+    """Give an episode recorded without mocap the streamed poses of its time span."""
+    if len(envelope.get("mocap_t", ())) or not len(envelope.get("t", ())):
+        return
+    t = np.asarray(envelope["t"], dtype=np.float64)
+    track = poses.track(float(t[0]) - margin_s, float(t[-1]) + margin_s)
+    envelope["mocap_t"], envelope["mocap_pos"], envelope["mocap_tracked"] = track.t, track.pos, track.tracked
+
+
+def serve_learner(
+    run: RunDir,
+    robot: RobotConfig,
+    train: TrainConfig,
+    cfg_hash: str,
+    endpoints: LearnerEndpoints,
+    keys: CurveKeys | None = None,
+    resume: bool = False,
+    stop: threading.Event | None = None,
+    on_status: Callable[[LearnerJobStatus], None] | None = None,
+) -> Learner:
+    """Serve until ``stop`` is set (or forever). Returns the learner (closed) for inspection."""
+    stop = stop or threading.Event()
+    run.create()
+    learner = Learner(run, robot, train, resume=resume)
+    poses = PoseStore(run.root / "mocap_poses.bin")
+
+    def on_episode(collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
+        fill_mocap_from_stream(envelope, poses)
+        stored = learner.accept(collector_id, seq, envelope)
+        learner.finish_episode_rows()
+        return stored
+
+    server = LearnerServer(endpoints, cfg_hash, on_episode, on_pose=poses.add, keys=keys)
+    published_at = -1e9
+    last_weights: dict[str, Any] | None = None
+    # Collectors act uniformly at random until they get weights; the first weights go out once the learner
+    # has trained (past learning_starts), or at once when resuming a run that already has.
+    dirty = learner.counters["updates"] > 0
+    try:
+        while not stop.is_set():
+            server.poll(0.01)
+            if learner.update(max_updates=UPDATE_CHUNK):
+                dirty = True
+            now = time.monotonic()
+            if dirty and learner.updates_owed() == 0:
+                learner.checkpoint({})
+                last_weights = learner.weights_envelope(cfg_hash)
+                server.publish_weights(last_weights)
+                published_at, dirty = now, False
+            elif last_weights is not None and now - published_at > REPUBLISH_S:
+                server.publish_weights(last_weights)
+                published_at = now
+            if on_status is not None:
+                on_status(
+                    LearnerJobStatus(
+                        learner.counters["episodes"], learner.counters["env_steps"], learner.counters["updates"],
+                        learner.counters["policy_version"], learner.updates_owed(), vars(server.stats),
+                    )  # fmt: skip
+                )
+    finally:
+        server.close()
+        poses.close()
+        learner.close()
+    return learner

@@ -1,0 +1,91 @@
+"""`minitaur-hil learn` as a real process: kill -9 mid-run and a restart lose no episode; training goes on."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from minitaur_hil.config import config_hash, load_robot_config
+from minitaur_hil.system.metrics import read_csv
+from minitaur_hil.system.spool import Inbox, Spool
+from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
+from tests.test_system_learner import synthetic_episode
+from tests.test_system_links import free_port_base
+
+TRAIN_TOML = """
+seed = 1
+torch_threads = 1
+[sac]
+hidden_sizes = [32, 32]
+batch_size = 16
+learning_starts = 20
+replay_capacity = 10000
+"""
+
+
+def start_learner(run: Path, cfg: Path, port: int, resume: bool) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", "minitaur_hil", "learn", "--run-dir", str(run), "--config", str(cfg),
+           "--port", str(port)]  # fmt: skip
+    if resume:
+        cmd.append("--resume")
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def wait_acked(client: CollectorClient, timeout_s: float) -> None:
+    if not client.flush(timeout_s):
+        raise AssertionError(f"{len(client.spool)} episodes still unacknowledged after {timeout_s} s")
+
+
+@pytest.mark.slow
+def test_learner_kill9_and_restart_lose_nothing(tmp_path: Path) -> None:
+    cfg = tmp_path / "train.toml"
+    cfg.write_text(TRAIN_TOML)
+    run = tmp_path / "run"
+    port = free_port_base()
+    endpoints = LearnerEndpoints.on_host("127.0.0.1", port)
+    cfg_hash = config_hash(load_robot_config(None))
+    proc = start_learner(run, cfg, port, resume=False)
+    client = CollectorClient(endpoints, "emu-1", cfg_hash, Spool(tmp_path / "spool"), resend_s=0.5)
+    try:
+        for seq in range(3):
+            client.send_episode(seq, synthetic_episode(seq).to_envelope(cfg_hash))
+        wait_acked(client, 60)
+        # let it train and checkpoint on those, then kill it without any chance to clean up
+        deadline = time.monotonic() + 60
+        while not (run / "checkpoints" / "latest.pt").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert (run / "checkpoints" / "latest.pt").exists()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        # the collector keeps going while the learner is away: episodes are spooled, never waited on
+        for seq in range(3, 6):
+            t0 = time.monotonic()
+            client.send_episode(seq, synthetic_episode(seq).to_envelope(cfg_hash))
+            assert time.monotonic() - t0 < 1.0
+        assert len(client.spool) == 3
+        proc = start_learner(run, cfg, port, resume=True)
+        wait_acked(client, 60)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # training goes on from the checkpoint until it has caught up
+            updates = read_csv(run / "updates.csv")
+            if updates and int(updates[-1]["update"]) >= 160:
+                break
+            time.sleep(0.2)
+    finally:
+        client.close()
+        proc.send_signal(signal.SIGTERM)
+        out = proc.communicate(timeout=30)[0].decode()
+    assert proc.returncode == 0, out
+    inbox = Inbox(run / "replay")
+    assert sorted(seq for _, seq in inbox._seen) == list(range(6))
+    rows = read_csv(run / "metrics.csv")
+    assert [int(r["episode"]) for r in rows][-3:] == [4, 5, 6]
+    assert int(rows[-1]["total_steps"]) == 180
+    updates = read_csv(run / "updates.csv")
+    assert int(updates[-1]["update"]) == 180 - 20  # caught up with every collected step after the restart
