@@ -43,10 +43,13 @@ class DemoRobot:
         step_s: float | None = 0.002,
         zero_silence_s: float = 0.2,
         threaded: bool = True,
+        physics: bool = True,
         inertia: float = 0.005,
         friction: float = 0.02,
     ) -> None:
         """
+        :param physics: False leaves the devices' measured values to the caller (no dynamics, no IMU
+            frames unless ``host.send_imu()`` is called).
         :param step_s: physics time per full command set (s); None follows the wall clock.
         :param zero_silence_s: how long an STM32-profile motor stays silent after a set-zero (s).
         :param inertia: rotor inertia, output side (kg·m²); :param friction: viscous friction (N·m·s/rad).
@@ -70,7 +73,8 @@ class DemoRobot:
         self._t_wall = time.monotonic()
         self.bus: can.BusABC = can.Bus(interface="virtual", channel=self.channel, ignore_config=True)
         self.host = DeviceHost(self.bus, self.motors, self.imu)
-        self.host.on_after_frame(self._after_frame)
+        if physics:
+            self.host.on_after_frame(self._after_frame)
         self._publish()
         self._closed = False
 

@@ -429,9 +429,12 @@ class MotorBus:
                 s.raw_last, s.turns, s.t_rx = None, 0, -math.inf  # a new frame: restart unwrapping
             verified: dict[int, float] = {}
             deadline = self.clock() + timeout_s
+            every = self._indices(None)
             while len(verified) < len(idx) and self.clock() < deadline:
-                todo = [i for i in idx if i not in verified]
-                for i in self._transact(self._limp_frames(todo, at_measured=False), poll_s):
+                # Poll every motor (limp, they are all disabled): a lockstep emulator advances its clock
+                # only on a full command set, and the silence is measured on that clock.
+                replied = self._transact(self._limp_frames(every, at_measured=False), poll_s)
+                for i in (i for i in idx if i in replied and i not in verified):
                     if abs(self._slots[i].p_motor) <= tolerance_rad:
                         verified[i] = self._slots[i].p_motor
                     else:
