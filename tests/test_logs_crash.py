@@ -95,7 +95,7 @@ def test_sigkill_loses_at_most_the_last_second_and_log_recover_restores_it(tmp_p
     assert summary is not None and summary.statistics is not None
     assert summary.chunk_indexes, "the recovered file has chunk indexes"
     restored = read_episode(recovered)
-    assert restored.complete
+    assert restored.complete and restored.finished
     assert restored.counts == salvaged.counts
     assert restored.topic(channels.OBSERVATION) == salvaged.topic(channels.OBSERVATION)
     assert restored.attachments == {"mit_motor.dbc": b'VERSION "crash"', "config.toml": b"rate_hz = 50\n"}

@@ -37,6 +37,23 @@ def _files(path: Path, include_partial: bool) -> list[Path]:
         raise typer.Exit(EXIT_USAGE) from None
 
 
+def _status(log: Any) -> str:
+    if log.finished:
+        return "complete"
+    if log.complete:
+        return "cut short (summary lost, data intact)"
+    return f"cut short ({log.error})"
+
+
+def _is_finished(path: Path) -> bool:
+    from minitaur_hil.logs.recover import ScanResult, scan_records
+
+    scan = ScanResult()
+    for _ in scan_records(path, scan):
+        pass
+    return scan.finished
+
+
 def _file_facts(path: Path) -> dict[str, Any]:
     from minitaur_hil.logs import channels
     from minitaur_hil.logs.reader import read_episode
@@ -46,7 +63,7 @@ def _file_facts(path: Path) -> dict[str, Any]:
     return {
         "log": log,
         "file": path.name,
-        "status": "complete" if log.complete else f"cut short ({log.error})",
+        "status": _status(log),
         "episodes": [span.index for span in log.episodes],
         "duration_s": log.duration_s,
         "messages": log.message_count,
@@ -149,7 +166,7 @@ def info(
         console.print(f"{len(files)} file(s), {episodes} episode(s), {drops} recorder drop(s)")
     if not files:
         err.print("[yellow]no log files found[/yellow]")
-    raise typer.Exit(EXIT_FAILURE if any(not f["log"].complete for f in facts) else EXIT_OK)
+    raise typer.Exit(EXIT_FAILURE if any(not f["log"].finished for f in facts) else EXIT_OK)
 
 
 @log_app.command("recover")
@@ -189,6 +206,9 @@ def recover(
         sources = [p for p in sources if p.name.endswith(".part")]
     else:
         sources = [path]
+        if not path.name.endswith(".part") and output is None and _is_finished(path):
+            console.print(f"{path} is a finished, indexed log: nothing to recover")
+            raise typer.Exit(EXIT_OK)
     if not sources:
         console.print("nothing to recover: no .mcap.part files")
         raise typer.Exit(EXIT_OK)

@@ -60,8 +60,9 @@ class EpisodeSpan:
 class LogFile:
     """The content of one log file.
 
-    :ivar complete: the file was finished (summary and footer present); False for a salvaged tail.
-    :ivar error: why a scan of an incomplete file stopped (the truncated tail).
+    :ivar complete: every record of the data section was read (nothing lost); False for a cut-off tail.
+    :ivar finished: the summary and footer are there too (a properly finished, indexed file).
+    :ivar error: why the scan stopped early (the truncated tail).
     """
 
     path: Path
@@ -70,6 +71,7 @@ class LogFile:
     attachments: dict[str, bytes] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     complete: bool = False
+    finished: bool = False
     error: str | None = None
     undecodable: int = 0
     counts: dict[str, int] = field(default_factory=dict)  # every message, decoded or not
@@ -181,6 +183,7 @@ def read_episode(path: Path | str, topics: Iterable[str] | None = None) -> LogFi
     for messages in result.messages.values():
         messages.sort(key=lambda m: (m.log_time_ns, m.sequence))
     result.complete = scan.complete
+    result.finished = scan.finished
     result.error = scan.error
     return result
 

@@ -32,7 +32,8 @@ RECOVERING_SUFFIX = ".recovering"
 class ScanResult:
     """What a linear scan of a (possibly truncated) file reached."""
 
-    complete: bool = False  # the scan reached DataEnd / Footer: nothing was cut off
+    complete: bool = False  # the scan reached DataEnd: no message, attachment or metadata was cut off
+    finished: bool = False  # the summary and footer are there too: a properly finished, indexed file
     error: str | None = None  # why the scan stopped early
     records: int = 0
     header: bool = False
@@ -57,10 +58,13 @@ def scan_records(path: Path, result: ScanResult) -> Iterator[McapRecord]:
             result.records += 1
             if isinstance(record, Header):
                 result.header = True
-            if isinstance(record, DataEnd | Footer):
+            if isinstance(record, Footer):
+                result.complete = result.finished = True
+                return
+            if isinstance(record, DataEnd):
                 result.complete = True
-                return  # the summary section repeats schemas and channels; the data section has it all
-            yield record
+            if not result.complete:  # the summary section repeats schemas and channels: skip it
+                yield record
 
 
 @dataclass

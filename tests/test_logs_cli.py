@@ -1,0 +1,110 @@
+"""`minitaur-hil log info | recover | export` through the real app."""
+
+import json
+from pathlib import Path
+
+import can
+from typer.testing import CliRunner
+
+from minitaur_hil.cli.main import app
+from minitaur_hil.logs import channels
+from minitaur_hil.logs.reader import read_episode
+from minitaur_hil.logs.recorder import EpisodeRecorder
+
+runner = CliRunner()
+
+
+def _run(tmp_path: Path, episodes: int = 2) -> Path:
+    run = tmp_path / "run"
+    with EpisodeRecorder(
+        run / "episodes", {"config.toml": b"[run]\n"}, {"config_hash": "h"}, fsync=False
+    ) as rec:
+        for index in range(episodes):
+            t0 = 1_700_000_000_000_000_000 + index * 10**9
+            rec.start_episode(index, t_ns=t0)
+            for k in range(10):
+                t = t0 + (k + 1) * 20_000_000
+                rec.log(channels.OBSERVATION, t, {"episode": index, "step": k, "obs": [0.0] * 12})
+                rec.log_can(t, 0x008, bytes([k, 1, 2, 3, 4, 5, 6, 7]), is_rx=False)
+            if index == 1:
+                rec.log(
+                    channels.SAFETY, t0 + 210_000_000, {"level": "trip", "reason": "roll_limit", "value": 0.7}
+                )
+            rec.end_episode(
+                {"end_reason": "roll_limit" if index == 1 else "time_limit"}, t_ns=t0 + 220_000_000
+            )
+    return run
+
+
+def test_info_on_a_run_lists_files_episodes_drops_and_trips(tmp_path: Path) -> None:
+    run = _run(tmp_path)
+    result = runner.invoke(app, ["log", "info", str(run), "--json"])
+    assert result.exit_code == 0, result.output
+    facts = json.loads(result.output)
+    assert [f["file"] for f in facts] == ["000000.mcap", "000001.mcap"]
+    assert [f["episodes"] for f in facts] == [[0], [1]]
+    assert [f["trips"] for f in facts] == [[], ["roll_limit"]]
+    assert [f["drops"] for f in facts] == [0, 0]
+    assert facts[0]["messages"] == 10 + 10 + 2
+    assert abs(facts[0]["duration_s"] - 0.22) < 1e-9
+
+
+def test_info_on_a_file_shows_channels_counts_and_safety_events(tmp_path: Path) -> None:
+    run = _run(tmp_path)
+    result = runner.invoke(
+        app, ["log", "info", str(run / "episodes" / "000001.mcap")], env={"COLUMNS": "200"}
+    )
+    assert result.exit_code == 0, result.output
+    for text in ("/observation", "minitaur_hil.Observation", "/can", "roll_limit", "config.toml", "50.0"):
+        assert text in result.output
+
+
+def test_info_exits_1_on_a_cut_short_log_and_recover_fixes_it(tmp_path: Path) -> None:
+    run = _run(tmp_path, episodes=1)
+    finished = run / "episodes" / "000000.mcap"
+    data = finished.read_bytes()
+    finished.unlink()
+    part = run / "episodes" / "000000.mcap.part"
+    part.write_bytes(data[: len(data) - 200])  # the summary section is gone
+    result = runner.invoke(app, ["log", "info", str(run), "--json"])
+    assert result.exit_code == 1
+    assert json.loads(result.output)[0]["status"].startswith("cut short")
+
+    result = runner.invoke(app, ["log", "recover", str(run)])
+    assert result.exit_code == 0, result.output
+    assert finished.is_file() and not part.exists()
+    assert (run / "episodes" / "damaged" / "000000.mcap.part").is_file()
+    assert read_episode(finished).counts[channels.OBSERVATION] == 10
+    assert runner.invoke(app, ["log", "info", str(run)]).exit_code == 0
+
+
+def test_recover_of_a_file_that_is_not_mcap_exits_1(tmp_path: Path) -> None:
+    bogus = tmp_path / "x.mcap.part"
+    bogus.write_bytes(b"not an mcap file at all")
+    result = runner.invoke(app, ["log", "recover", str(bogus)])
+    assert result.exit_code == 1
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_export_writes_csv_and_a_candump_log_per_file(tmp_path: Path) -> None:
+    run = _run(tmp_path)
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["log", "export", str(run), "--out", str(out), "--interface", "vcan0"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (out / "000001").iterdir()) == [
+        "can.csv",
+        "can.log",
+        "episode.csv",
+        "observation.csv",
+        "safety.csv",
+    ]
+    frames = list(can.LogReader(out / "000000" / "can.log"))
+    assert [bytes(f.data)[0] for f in frames] == list(range(10))
+    assert all(f.channel == "vcan0" and not f.is_rx for f in frames)
+
+
+def test_bad_paths_exit_2_and_help_states_units(tmp_path: Path) -> None:
+    assert runner.invoke(app, ["log", "info", str(tmp_path / "missing")]).exit_code == 2
+    assert runner.invoke(app, ["log", "recover", str(tmp_path / "missing")]).exit_code == 2
+    help_text = runner.invoke(app, ["log", "recover", "--help"], env={"COLUMNS": "200"}).output
+    assert "second" in help_text and ".mcap.part" in help_text
