@@ -89,6 +89,7 @@ class MinitaurWorld:
         self.tau_observed = np.zeros(8)
         self.temperature_c = np.full(8, self.config.ambient_temperature_c)
         self._history = np.zeros((_HISTORY, 16))
+        self._imu_history = np.zeros((_HISTORY, 4))
         self._hist_i = 0
         self._obs_delay = (0, 0.0)
         self._pd_delay = (0, 0.0)
@@ -176,6 +177,7 @@ class MinitaurWorld:
         self._set_latencies(self.variation.observation_latency_s, self.variation.pd_latency_s)
         self._read_state()
         self._history[:] = np.concatenate([self.q, self.qd])
+        self._imu_history[:] = self.imu()
         self._settle()
 
     def _apply_variation(self, v: PhysicsVariation) -> None:
@@ -252,6 +254,7 @@ class MinitaurWorld:
         # history[_hist_i] is always the current state: read once after each stepSimulation, used by the
         # next sim step's PD (delayed by pd_latency) and for back-EMF (undelayed).
         q, qd = self.q, self.qd
+        record_imu = self._obs_delay != (0, 0.0)
         for _ in range(n):
             i = self._hist_i
             if pd_k == 0 and pd_f == 0.0:
@@ -282,6 +285,8 @@ class MinitaurWorld:
             self._hist_i = i
             hist[i, :8] = q
             hist[i, 8:] = qd
+            if record_imu:
+                self._imu_history[i] = self.imu()
         self.q, self.qd = q, qd
         self.sim_time = self.steps * dt
         self.tau_applied = tau
@@ -320,6 +325,17 @@ class MinitaurWorld:
         b = self._history[(i - k - 1) % _HISTORY]
         row = a + f * (b - a)
         return row[:8].copy(), row[8:].copy()
+
+    def observed_imu(self) -> tuple[float, float, float, float]:
+        """:meth:`imu` as the sensor reports it, ``observation_latency`` ago."""
+        k, f = self._obs_delay
+        if k == 0 and f == 0.0:
+            return self.imu()
+        i = self._hist_i
+        a = self._imu_history[(i - k) % _HISTORY]
+        b = self._imu_history[(i - k - 1) % _HISTORY]
+        row = a + f * (b - a)
+        return float(row[0]), float(row[1]), float(row[2]), float(row[3])
 
     def base_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """Base position (m, world Z-up) and orientation quaternion (x, y, z, w)."""

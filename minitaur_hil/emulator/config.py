@@ -1,0 +1,100 @@
+"""``EmulatorConfig``: everything that defines one emulated robot and how it is served.
+
+Transports (``can``):
+
+* ``virtual:NAME`` — python-can's in-process bus (tests, the built-in emulator of ``train``); clients in the
+  same process open the same spec.
+* ``socketcan:vcan0`` — a kernel CAN interface, for the emulator as a separate process on Linux with vcan.
+* ``socketcand:127.0.0.1:PORT`` — the emulator serves an internal virtual bus over the socketcand protocol
+  on that address (PORT 0 = pick a free one; read ``Emulator.can_spec`` for the one to connect to). The
+  cross-process transport for kernels without CAN support.
+
+Clocks (``clock``):
+
+* ``lockstep`` — physics advances ``control_period_s`` right after the reply to the command that completes a
+  set of 8 (every motor commanded since the last step), in the CAN host thread. Nothing moves between sets,
+  so the control side may take as long as it likes. Its reply timeout must cover one physics step
+  (tens of milliseconds on a loaded CPU), since the next cycle's replies wait for it.
+* ``realtime`` — physics is paced to the wall clock at ``1 / sim_dt_s`` (1 kHz) in its own thread, whatever
+  the bus does; the motor watchdogs run on the wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from minitaur_hil.can.config import ImuConfig, MotorConfig, default_motor_configs
+from minitaur_hil.emulator.randomization import RandomizationRanges
+
+ClockMode = Literal["lockstep", "realtime"]
+
+
+@dataclass
+class EmulatorConfig:
+    """One emulated robot. Times in seconds, rates in Hz."""
+
+    #: Bus spec (see the module docstring).
+    can: str = "virtual:minitaur-emulator"
+    clock: ClockMode = "lockstep"
+    #: Seeds the terrain layout, the randomiser and the fault-injection generators.
+    seed: int = 0
+    #: ``flat``, ``slope:DEG``, ``blocks:N``, ``steps:H`` (see ``terrain.py``).
+    terrain: str = "flat"
+    gui: bool = False
+    #: Serve the base pose over NatNet (unicast to clients that connect, Y-up on the wire).
+    natnet: bool = True
+    natnet_host: str = "127.0.0.1"
+    natnet_port: int = 0
+    natnet_profile: Literal["4.1", "3.1"] = "4.1"
+    natnet_rate_hz: float = 120.0
+    natnet_body_id: int = 1
+    natnet_body_name: str = "minitaur"
+    #: Lockstep: sim time advanced per full set of motor commands (the bus cycle period).
+    control_period_s: float = 0.02
+    sim_dt_s: float = 0.001
+    solver_iterations: int = 15
+    self_collision: bool = True
+    #: Realtime: IMU frames per second (lockstep sends one sample per control period).
+    imu_rate_hz: float = 200.0
+    #: Firmware profile of the emulated MIT controllers and their command watchdog (0 = off).
+    firmware: Literal["stm32", "mbed"] = "stm32"
+    watchdog_s: float = 0.025
+    motors: list[MotorConfig] = field(default_factory=default_motor_configs)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    randomization: RandomizationRanges = field(default_factory=RandomizationRanges)
+    #: The settle pose (joint frame, rad) held after each reset, and for how long.
+    settle_angles: tuple[float, ...] = (math.pi / 2.0,) * 8
+    settle_s: float = 0.5
+    overheat_protection: bool = False
+    #: Serve CAN from a thread of the emulator's own (default). False: the caller pumps ``Emulator.poll``,
+    #: e.g. ``MotorBus(..., after_send=emu.poll)`` for a single-thread lockstep (no thread hand-offs).
+    serve_in_thread: bool = True
+    #: Emulator-only control channel (JSON lines over TCP on loopback): None = off, 0 = a free port.
+    control_port: int | None = None
+    control_host: str = "127.0.0.1"
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {self.clock!r}")
+        if len(self.motors) != 8:
+            raise ValueError(f"the Minitaur has 8 motors; got {len(self.motors)} motor configs")
+        if len(self.settle_angles) != 8:
+            raise ValueError("settle_angles needs 8 values")
+        if not 0.0001 <= self.sim_dt_s <= 0.01:
+            raise ValueError(f"sim_dt_s must be within 0.0001..0.01 s, got {self.sim_dt_s}")
+        steps = self.control_period_s / self.sim_dt_s
+        if self.control_period_s <= 0 or abs(steps - round(steps)) > 1e-6:
+            raise ValueError(
+                f"control_period_s ({self.control_period_s}) must be a positive multiple of sim_dt_s "
+                f"({self.sim_dt_s})"
+            )
+        if not 1.0 <= self.natnet_rate_hz <= 1000.0:
+            raise ValueError(f"natnet_rate_hz must be within 1..1000, got {self.natnet_rate_hz}")
+        if not 1 <= self.solver_iterations <= 1000:
+            raise ValueError(f"solver_iterations must be within 1..1000, got {self.solver_iterations}")
+
+    @property
+    def steps_per_period(self) -> int:
+        return round(self.control_period_s / self.sim_dt_s)
