@@ -62,8 +62,8 @@ class PoseReading:
 class MotorIO(Protocol):
     """The 8 motors of one robot. ``cycle`` sends one MIT command per motor and returns the replies."""
 
-    def enable(self) -> tuple[bool, ...]:
-        """Enter motor mode holding the measured pose with zero gains; per motor: confirmed by its reply."""
+    def enable(self) -> None:
+        """Enter motor mode with zero gains, confirmed by every motor's reply; raises (any Exception) if not."""
         ...
 
     def disable(self) -> tuple[bool, ...]:

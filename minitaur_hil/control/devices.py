@@ -1,0 +1,128 @@
+"""Adapters from the drivers (``MotorBus``, ``Imu``) and a ``MocapSource`` to the control side's array protocols
+(``robot.io``), and :class:`RobotIO`, the bundle the control loop runs on.
+
+The adapters are the only place that knows the drivers' types: a driver API change is absorbed here. They add no
+threads and no blocking beyond the drivers' own ``cycle`` deadline.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from minitaur_hil.calibration.model import ImuCalibration
+from minitaur_hil.can.imu import Imu
+from minitaur_hil.can.motor_bus import MotorBus, MotorCommand, MotorState
+from minitaur_hil.mocap.source import MocapSource
+from minitaur_hil.robot.io import ImuIO, ImuReading, MocapIO, MotorIO, MotorReadings, PoseReading
+
+__all__ = ["ImuAdapter", "MocapAdapter", "MotorBusAdapter", "RobotIO", "readings_from_states"]
+
+
+def readings_from_states(states: list[MotorState]) -> MotorReadings:
+    """Arrays from the drivers' per-motor states; a motor that never replied reads NaN."""
+    never = [not math.isfinite(s.t_rx) for s in states]
+    return MotorReadings(
+        q=np.array([math.nan if n else s.q for s, n in zip(states, never, strict=True)]),
+        qd=np.array([math.nan if n else s.qd for s, n in zip(states, never, strict=True)]),
+        tau=np.array([math.nan if n else s.tau for s, n in zip(states, never, strict=True)]),
+        temperature=np.array([math.nan if s.temperature is None else s.temperature for s in states]),
+        fault=tuple(s.fault for s in states),
+        fresh=tuple(s.fresh for s in states),
+    )
+
+
+class MotorBusAdapter:
+    """``MotorIO`` over the drivers' ``MotorBus`` (8 motors in leg-model order)."""
+
+    def __init__(self, bus: MotorBus) -> None:
+        self.bus = bus
+        self.count = len(bus.configs)
+
+    def enable(self) -> None:
+        self.bus.enable()
+
+    def disable(self) -> tuple[bool, ...]:
+        # SafeStop has already damped; the bus adds its own physical-zero command before the exit frames.
+        unconfirmed = set(self.bus.disable(damp_s=0.0))
+        return tuple(name not in unconfirmed for name in self.bus.names)
+
+    def cycle(self, q_des: np.ndarray, kp: float, kd: float) -> MotorReadings:
+        commands = [MotorCommand(q=float(q), kp=kp, kd=kd) for q in q_des]
+        return readings_from_states(self.bus.cycle(commands))
+
+    @property
+    def last_round_trip_s(self) -> float:
+        return self.bus.stats.last_round_trip_s
+
+
+class ImuAdapter:
+    """``ImuIO`` over the drivers' ``Imu`` (fed by the motor bus's cycle), with the calibration's axis mapping,
+    mounting offsets and gyro bias applied when ``calibration`` is given."""
+
+    def __init__(self, imu: Imu, calibration: ImuCalibration | None = None) -> None:
+        self.imu = imu
+        self.calibration = calibration
+
+    def latest(self) -> ImuReading:
+        s = self.imu.latest()
+        received = math.isfinite(s.t_rx)
+        roll, pitch, roll_rate, pitch_rate = s.roll, s.pitch, s.roll_rate, s.pitch_rate
+        if self.calibration is not None:
+            roll, pitch, roll_rate, pitch_rate = self.calibration.correct(roll, pitch, roll_rate, pitch_rate)
+        return ImuReading(
+            roll=roll,
+            pitch=pitch,
+            roll_rate=roll_rate,
+            pitch_rate=pitch_rate,
+            t_sample=math.nan if s.t_sample is None else s.t_sample,
+            age_s=s.age_s if received else None,
+            fresh=s.fresh,
+        )
+
+
+class MocapAdapter:
+    """``MocapIO`` over a started ``MocapSource`` for one rigid body (by name, or id if numeric)."""
+
+    def __init__(self, source: MocapSource, body: str) -> None:
+        self.source = source
+        self.body: str | int = int(body) if body.isdigit() else body
+
+    def latest(self) -> PoseReading | None:
+        s = self.source.latest(self.body)
+        if s is None:
+            return None
+        return PoseReading(
+            pos=s.pos,
+            quat=s.quat,
+            tracked=s.tracked and s.valid,
+            t_mocap=s.t_mocap,
+            t_receive=s.t_receive,
+            frame=s.frame,
+        )
+
+
+@dataclass
+class RobotIO:
+    """Everything the control loop reads and commands. ``link_silent_s`` reports how long the learner/mocap link
+    has been silent (None = no link, e.g. single process); ``close`` releases what was opened for it."""
+
+    motors: MotorIO
+    imu: ImuIO
+    mocap: MocapIO | None = None
+    link_silent_s: Callable[[], float | None] | None = None
+    closers: list[Callable[[], object]] = field(default_factory=list)
+
+    def close(self) -> None:
+        """Run the closers in reverse order; every one runs even if an earlier one fails."""
+        errors: list[BaseException] = []
+        while self.closers:
+            try:
+                self.closers.pop()()
+            except Exception as exc:  # noqa: BLE001 - close everything, report the first failure
+                errors.append(exc)
+        if errors:
+            raise errors[0]

@@ -1,0 +1,483 @@
+"""The fixed-rate control loop: the core of data collection (DESIGN §3).
+
+Usage (the training system's collector)::
+
+    loop = ControlLoop(config, robot_io, clock, sink=recorder_sink)
+    result = loop.run_episode(policy, episode_index=k)     # EpisodeResult, ready for ReplayBuffer.add_episode
+    result.observations, result.policy_inputs, result.actions, result.terminated, result.truncated
+
+One *bus cycle* every ``1 / rates.bus_hz`` (``bus_multiple`` per policy step): send the current set-points to the
+8 motors and read their replies (``MotorIO.cycle``), read the IMU and the latest mocap pose, run the supervisor.
+Every ``bus_multiple``-th cycle is a *policy tick* k: build o_k and the 112-d input, run the policy (a numpy
+forward pass), shape the action into motor targets (robot.legs: smoothing, rate and joint limits), check them
+(``Supervisor.check_commands``); they go out from the next bus cycle on. Commands computed at tick k therefore
+reach the motors one bus period later (the reference env models the same 20 ms control latency at 50 Hz).
+
+An episode: ``enable`` (confirmed by every motor) → stand-up ramp from the measured pose to the nominal pose
+over ``gains.stand_ramp_s`` → policy steps until ``max_steps`` (time limit, truncated) or a trip (terminal for a
+fall, truncated otherwise) → :class:`SafeStop` (damping, then disable, confirmed). The whole episode runs inside
+``SafeStop.armed()``, so an exception anywhere (including in the policy) still stops the motors before it
+propagates. Records go to ``sink`` (a ``Callable[[StepRecord], None]`` that must not block; use
+:class:`~minitaur_hil.control.records.BoundedSink`); the loop owns no sockets and never waits on logging,
+the network or learning.
+
+Clocks (control.clock): ``RealTimeClock`` paces the robot and the real-time emulator; ``SimClock`` runs lockstep
+or free-running emulation as fast as the emulator answers, with step times in sim time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from minitaur_hil.config import RobotConfig
+from minitaur_hil.control.clock import LoopClock
+from minitaur_hil.control.devices import RobotIO
+from minitaur_hil.control.records import EpisodeResult, StepRecord
+from minitaur_hil.control.timing import CycleTiming, TimingStats, TimingSummary
+from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
+from minitaur_hil.robot.legs import CommandShaper, LegModel
+from minitaur_hil.robot.mdp import RewardTerms, episode_outcome, step_reward
+from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM, ObservationHistory, make_observation
+from minitaur_hil.safety.operator import OperatorStop
+from minitaur_hil.safety.reasons import ReasonCode
+from minitaur_hil.safety.safestop import SafeStop, SafeStopReport
+from minitaur_hil.safety.supervisor import SafetyEvent, SafetySnapshot, Supervisor
+
+__all__ = ["ControlLoop", "LoopStatus", "Policy", "StandResult"]
+
+FloatArray = NDArray[np.float64]
+#: A policy maps the 112-d input to an action in [−1, 1]^8 (``NumpyPolicy.__call__``).
+Policy = Callable[[FloatArray], FloatArray]
+
+
+@dataclass(frozen=True, slots=True)
+class LoopStatus:
+    """The latest state for a live view (replaced, never mutated, once per policy tick)."""
+
+    mode: str  # "stand" | "walk"
+    episode: int
+    step: int
+    t: float
+    motors: MotorReadings
+    imu: ImuReading
+    pose: PoseReading | None
+    q_des: FloatArray
+    event: SafetyEvent | None
+
+
+@dataclass(frozen=True, slots=True)
+class StandResult:
+    reason: ReasonCode
+    event: SafetyEvent | None
+    cycles: int
+    safe_stop: SafeStopReport | None
+    timing: TimingSummary
+
+
+@dataclass(slots=True)
+class _Cycle:
+    motors: MotorReadings
+    imu: ImuReading
+    pose: PoseReading | None
+    event: SafetyEvent | None
+    t: float
+    start: float  # clock time the cycle started (jitter/period base)
+    scheduled: float
+    bus_s: float
+    after_bus: float  # perf_counter after the bus call
+
+
+class ControlLoop:
+    """Runs episodes (and stand) on one robot. Not thread-safe: one loop per robot, one caller thread."""
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        io: RobotIO,
+        clock: LoopClock,
+        *,
+        sink: Callable[[StepRecord], None] | None = None,
+        operator: OperatorStop | None = None,
+        disabled_watchdogs: frozenset[ReasonCode] = frozenset(),
+    ) -> None:
+        self.config = config
+        self.io = io
+        self.clock = clock
+        self.sink = sink
+        self.operator = operator or OperatorStop()
+        self.legs = LegModel(config.legs)
+        self.policy_period_s = 1.0 / config.rates.policy_hz
+        self.bus_period_s = 1.0 / config.rates.bus_hz
+        self.bus_multiple = config.rates.bus_multiple
+        self.supervisor = Supervisor(
+            config.safety,
+            config.legs,
+            mocap_required=config.mocap.required and io.mocap is not None,
+            disabled=disabled_watchdogs,
+        )
+        self.safestop = SafeStop(io.motors, config.safestop, clock, self.bus_period_s)
+        self.shaper = CommandShaper(self.legs, self.policy_period_s)
+        self.history = ObservationHistory()
+        self.timing = TimingStats(self.bus_period_s, config.rates.overrun_fraction)
+        self.status: LoopStatus | None = None
+        self.nominal = self.legs.nominal_motor_angles()
+        self._prev_start: float | None = None
+        self._last_overrun = False
+
+    # -- public API -----------------------------------------------------------------------------------------
+
+    def run_episode(
+        self, policy: Policy, *, max_steps: int | None = None, episode_index: int = 0
+    ) -> EpisodeResult:
+        """Enable, stand up, run ``policy`` for at most ``max_steps`` (default ``episode.max_steps``) policy
+        steps, then SafeStop. Raises what the motors' enable or the policy raised, after the SafeStop ran."""
+        steps_limit = self.config.episode.max_steps if max_steps is None else max_steps
+        if steps_limit < 1:
+            raise ValueError(f"max_steps must be >= 1, got {steps_limit}")
+        self._begin()
+        with self.safestop.armed():
+            self.io.motors.enable()
+            self.clock.start(self.bus_period_s)
+            event = self._stand_up("walk", episode_index)
+            arrays = _EpisodeArrays()
+            if event is None:
+                event = self._steps(policy, steps_limit, episode_index, arrays)
+            reason = event.reason if event is not None else ReasonCode.TIME_LIMIT
+            report = self.safestop.run(reason, event.message if event is not None else "time limit")
+        terminated, truncated = episode_outcome(reason)
+        return arrays.result(
+            episode_index,
+            reason,
+            terminated,
+            truncated,
+            event,
+            report,
+            self.timing.summary(),
+            self.shaper,
+            self._sink_drops(),
+            list(self.supervisor.events),
+        )
+
+    def stand(self, *, duration_s: float | None = None) -> StandResult:
+        """Enable, ramp to the nominal pose and hold it with the walking gains until ``duration_s`` (None: until
+        the operator stops or a watchdog trips), then SafeStop."""
+        self._begin()
+        cycles = 0
+        limit = math.inf if duration_s is None else max(0, round(duration_s * self.config.rates.bus_hz))
+        with self.safestop.armed():
+            self.io.motors.enable()
+            self.clock.start(self.bus_period_s)
+            event = self._stand_up("stand", 0)
+            gains = self.config.gains
+            while event is None and cycles < limit:
+                cycle = self._bus_cycle(self.nominal, gains.kp, gains.kd)
+                event = cycle.event
+                self._finish(cycle)
+                if cycles % self.bus_multiple == 0:
+                    self._publish("stand", 0, cycles // self.bus_multiple, cycle, self.nominal, event)
+                cycles += 1
+            reason = event.reason if event is not None else ReasonCode.TIME_LIMIT
+            report = self.safestop.run(reason, event.message if event is not None else "stand finished")
+        return StandResult(reason, event, cycles, report, self.timing.summary())
+
+    # -- the cycle ------------------------------------------------------------------------------------------
+
+    def _begin(self) -> None:
+        self.supervisor.reset()
+        self.timing.reset()
+        self._prev_start = None
+        self._last_overrun = False
+
+    def _bus_cycle(self, q_des: FloatArray, kp: float, kd: float) -> _Cycle:
+        scheduled, start = self.clock.wait_next()
+        before = time.perf_counter()
+        motors = self.io.motors.cycle(q_des, kp, kd)
+        after = time.perf_counter()
+        imu = self.io.imu.latest()
+        pose = self.io.mocap.latest() if self.io.mocap is not None else None
+        t = self.clock.now() if not self.clock.realtime else start
+        self.safestop.last_q = np.where(np.isfinite(motors.q), motors.q, self.safestop.last_q)
+        snap = SafetySnapshot(
+            t=t,
+            motor_q=motors.q,
+            motor_fresh=motors.fresh,
+            motor_fault=motors.fault,
+            motor_temperature=motors.temperature,
+            roll=imu.roll,
+            pitch=imu.pitch,
+            roll_rate=imu.roll_rate,
+            pitch_rate=imu.pitch_rate,
+            imu_age_s=imu.age_s,
+            mocap_pos=pose.pos if pose is not None else None,
+            mocap_tracked=pose.tracked if pose is not None else False,
+            mocap_age_s=self._mocap_age(pose, t),
+            overrun=self._last_overrun,
+            link_silent_s=self.io.link_silent_s() if self.io.link_silent_s is not None else None,
+            operator_stop=self.operator.reason if self.operator.requested else None,
+        )
+        event = self.supervisor.check(snap)
+        return _Cycle(motors, imu, pose, event, t, start, scheduled, after - before, after)
+
+    def _finish(self, cycle: _Cycle) -> CycleTiming:
+        """Close a cycle's timing: compute time runs from the end of the bus call to now."""
+        compute = time.perf_counter() - cycle.after_bus
+        period = 0.0 if self._prev_start is None else cycle.start - self._prev_start
+        jitter = max(cycle.start - cycle.scheduled, 0.0) if self.clock.realtime else 0.0
+        self._prev_start = cycle.start
+        timing = self.timing.record(period, jitter, cycle.bus_s, compute)
+        self._last_overrun = timing.overrun
+        return timing
+
+    def _mocap_age(self, pose: PoseReading | None, t: float) -> float | None:
+        if pose is None:
+            return None
+        if not self.clock.realtime and pose.t_mocap is not None:
+            return max(t - pose.t_mocap, 0.0)  # lockstep: mocap timestamps are sim time
+        return max(self.clock.monotonic() - pose.t_receive, 0.0)
+
+    def _stand_up(self, mode: str, episode: int) -> SafetyEvent | None:
+        """One limp cycle to read the pose, then a linear ramp to the nominal pose with the walking gains."""
+        limp = self._bus_cycle(self.nominal, 0.0, 0.0)
+        self._finish(limp)
+        if limp.event is not None:
+            return limp.event
+        start = self.legs.clip_to_joint_limits(
+            np.where(np.isfinite(limp.motors.q), limp.motors.q, self.nominal)
+        )
+        n = max(1, math.ceil(self.config.gains.stand_ramp_s / self.bus_period_s))
+        gains = self.config.gains
+        for i in range(1, n + 1):
+            q = start + (self.nominal - start) * (i / n)
+            cycle = self._bus_cycle(q, gains.kp, gains.kd)
+            self._finish(cycle)
+            if i % self.bus_multiple == 0:
+                self._publish(mode, episode, -1, cycle, q, cycle.event)
+            if cycle.event is not None:
+                return cycle.event
+        self.supervisor.note_command(self.nominal, self.clock.now())
+        return None
+
+    def _steps(
+        self, policy: Policy, max_steps: int, episode: int, arrays: _EpisodeArrays
+    ) -> SafetyEvent | None:
+        gains = self.config.gains
+        self.shaper.reset(episode, self.nominal)
+        q_cmd = self.nominal.copy()
+        last_actions = [np.zeros(ACT_DIM), np.zeros(ACT_DIM)]  # a_{k−1}, a_{k−2}
+        x_prev: float | None = None
+        step = 0
+        cycle_index = 0
+        while True:
+            cycle = self._bus_cycle(q_cmd, gains.kp, gains.kd)
+            event = cycle.event
+            cycle_index += 1
+            policy_tick = (cycle_index - 1) % self.bus_multiple == 0
+            if not policy_tick and event is None:
+                self._finish(cycle)
+                continue
+            # s_k: at a policy tick, or the state at the trip (the episode's last observation).
+            obs = make_observation(
+                cycle.imu.roll, cycle.imu.pitch, cycle.imu.roll_rate, cycle.imu.pitch_rate, cycle.motors.q
+            )
+            if not np.all(np.isfinite(obs)):
+                if step == 0 or arrays.steps == 0:
+                    self._finish(cycle)
+                    return event or self._trip(ReasonCode.NON_FINITE, "observation not finite", cycle.t)
+                obs = np.where(np.isfinite(obs), obs, arrays.observations[-1])
+                event = event or self._trip(ReasonCode.NON_FINITE, "observation not finite", cycle.t)
+            x = self._pose_x(cycle.pose)
+            if step == 0:
+                policy_input = self.history.reset(obs)
+                reward = None
+            else:
+                policy_input = self.history.push(arrays.actions[-1], obs)
+                reward = self._reward(x, x_prev, arrays.actions[-1], last_actions, cycle, obs)
+                last_actions = [arrays.actions[-1], last_actions[0]]
+            arrays.add_state(cycle.t, time.monotonic(), obs, policy_input, x, reward)
+            action: FloatArray | None = None
+            q_next: FloatArray | None = None
+            if event is None and step < max_steps:
+                action, q_next, event = self._act(policy, policy_input, cycle.t)
+            if action is not None and q_next is not None:
+                arrays.actions.append(action)
+            timing = self._finish(cycle)
+            self._emit(episode, step, cycle, obs, policy_input, q_cmd, action, q_next, reward, timing, event)
+            if event is not None or step >= max_steps or q_next is None:
+                return event
+            if x is not None:
+                x_prev = x
+            q_cmd = q_next
+            step += 1
+
+    def _act(
+        self, policy: Policy, policy_input: FloatArray, t: float
+    ) -> tuple[FloatArray | None, FloatArray | None, SafetyEvent | None]:
+        action = np.asarray(policy(policy_input), dtype=np.float64).reshape(-1)
+        if action.shape != (ACT_DIM,) or not np.all(np.isfinite(action)):
+            return None, None, self._trip(ReasonCode.NON_FINITE, f"policy output invalid: {action}", t)
+        action = np.clip(action, -1.0, 1.0)
+        q_next = self.shaper.shape(action)
+        event = self.supervisor.check_commands(q_next, t)
+        if event is not None:
+            return None, None, event
+        return action, q_next, None
+
+    def _pose_x(self, pose: PoseReading | None) -> float | None:
+        if pose is None or not pose.tracked:
+            return None
+        return float(pose.pos[0])
+
+    def _reward(
+        self,
+        x: float | None,
+        x_prev: float | None,
+        action: FloatArray,
+        last_actions: list[FloatArray],
+        cycle: _Cycle,
+        obs: FloatArray,
+    ) -> RewardTerms:
+        terms = step_reward(
+            self.config.reward,
+            x_next=x if x is not None else 0.0,
+            x_prev=x_prev if x_prev is not None else 0.0,
+            actions=(action, last_actions[0], last_actions[1]),
+            roll=cycle.imu.roll,
+            motor_angles=obs[4:],
+        )
+        if x is None or x_prev is None:
+            # No fresh progress measurement: the forward term is unknown (the learner recomputes it).
+            terms = RewardTerms(math.nan, terms.accel, terms.roll, terms.front)
+        return terms
+
+    def _trip(self, reason: ReasonCode, message: str, t: float) -> SafetyEvent:
+        event = SafetyEvent(reason, message, t)
+        self.supervisor.events.append(event)
+        return event
+
+    def _emit(
+        self,
+        episode: int,
+        step: int,
+        cycle: _Cycle,
+        obs: FloatArray,
+        policy_input: FloatArray,
+        q_cmd: FloatArray,
+        action: FloatArray | None,
+        q_next: FloatArray | None,
+        reward: RewardTerms | None,
+        timing: CycleTiming,
+        event: SafetyEvent | None,
+    ) -> None:
+        self._publish("walk", episode, step, cycle, q_cmd, event)
+        if self.sink is None:
+            return
+        gains = self.config.gains
+        self.sink(
+            StepRecord(
+                episode,
+                step,
+                cycle.t,
+                time.monotonic(),
+                obs,
+                policy_input,
+                cycle.motors,
+                cycle.imu,
+                cycle.pose,
+                q_cmd,
+                gains.kp,
+                gains.kd,
+                action,
+                q_next,
+                reward,
+                timing,
+                event,
+            )
+        )
+
+    def _publish(
+        self, mode: str, episode: int, step: int, cycle: _Cycle, q_des: FloatArray, event: SafetyEvent | None
+    ) -> None:
+        self.status = LoopStatus(
+            mode, episode, step, cycle.t, cycle.motors, cycle.imu, cycle.pose, q_des, event
+        )
+
+    def _sink_drops(self) -> int:
+        return int(getattr(self.sink, "drops", 0))
+
+
+class _EpisodeArrays:
+    """Growing per-step lists, turned into the EpisodeResult arrays at the end."""
+
+    def __init__(self) -> None:
+        self.t: list[float] = []
+        self.t_mono: list[float] = []
+        self.observations: list[FloatArray] = []
+        self.inputs: list[FloatArray] = []
+        self.actions: list[FloatArray] = []
+        self.rewards: list[float] = []
+        self.x: list[float] = []
+
+    @property
+    def steps(self) -> int:
+        return len(self.observations)
+
+    def add_state(
+        self,
+        t: float,
+        t_mono: float,
+        obs: FloatArray,
+        policy_input: FloatArray,
+        x: float | None,
+        reward: RewardTerms | None,
+    ) -> None:
+        self.t.append(t)
+        self.t_mono.append(t_mono)
+        self.observations.append(obs)
+        self.inputs.append(policy_input)
+        self.x.append(math.nan if x is None else x)
+        if reward is not None:
+            self.rewards.append(reward.total)
+
+    def result(
+        self,
+        index: int,
+        reason: ReasonCode,
+        terminated: bool,
+        truncated: bool,
+        event: SafetyEvent | None,
+        report: SafeStopReport | None,
+        timing: TimingSummary,
+        shaper: CommandShaper,
+        sink_drops: int,
+        events: list[SafetyEvent],
+    ) -> EpisodeResult:
+        # T actions for T+1 states: an action computed at the last state was never applied.
+        n_states = len(self.observations)
+        actions = self.actions[: max(n_states - 1, 0)]
+        return EpisodeResult(
+            index=index,
+            reason=reason,
+            terminated=terminated,
+            truncated=truncated,
+            t=np.array(self.t),
+            t_monotonic=np.array(self.t_mono),
+            observations=np.array(self.observations).reshape(n_states, OBS_DIM),
+            policy_inputs=np.array(self.inputs).reshape(n_states, INPUT_DIM),
+            actions=np.array(actions).reshape(len(actions), ACT_DIM),
+            rewards=np.array(self.rewards[: len(actions)]),
+            x=np.array(self.x),
+            event=event,
+            safe_stop=report,
+            timing=timing,
+            smoothing_weight=shaper.weight,
+            rate_limited_steps=shaper.rate_limited_steps,
+            joint_limited_steps=shaper.joint_limited_steps,
+            sink_drops=sink_drops,
+            events=events,
+        )

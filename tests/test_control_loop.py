@@ -1,0 +1,245 @@
+"""The control loop against the drivers' device models on a virtual bus, in single-thread lockstep.
+
+The rig: 8 ``EmulatedMotor`` + ``EmulatedImu`` served by a ``DeviceHost`` that the ``MotorBus`` polls right after
+sending (``after_send``), and each motor driving one joint on a stand (inertia, viscous friction, no gravity),
+integrated in sim time after every full set of commands. Deterministic and fast; the pybullet emulator is
+exercised in test_control_exit_paths.py.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import can
+import jsonschema
+import numpy as np
+import pytest
+
+from minitaur_hil.can.config import ImuConfig, default_motor_configs
+from minitaur_hil.can.devices import DeviceHost, EmulatedImu, EmulatedMotor, FrameEvent
+from minitaur_hil.can.imu import Imu
+from minitaur_hil.can.motor_bus import MotorBus
+from minitaur_hil.can.spec import open_bus
+from minitaur_hil.config import RobotConfig, parse_robot_config
+from minitaur_hil.control.clock import SimClock
+from minitaur_hil.control.devices import ImuAdapter, MotorBusAdapter, RobotIO
+from minitaur_hil.control.loop import ControlLoop
+from minitaur_hil.control.records import BoundedSink, StepRecord
+from minitaur_hil.logs.channels import CHANNELS, timestamp
+from minitaur_hil.safety.reasons import ReasonCode
+
+SUBSTEP_S = 0.001
+
+
+class StandRig:
+    """Device models + joints on a stand, advanced in sim time when a full command set arrives."""
+
+    def __init__(self, period_s: float, pose: float = 2.0) -> None:
+        self.period_s = period_s
+        self.t = 0.0
+        self.channel = f"control-test-{uuid.uuid4().hex}"
+        self.configs = default_motor_configs()
+        self.motors = [EmulatedMotor(c, clock=lambda: self.t) for c in self.configs]
+        self.imu = EmulatedImu(ImuConfig())
+        self.bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        self.host = DeviceHost(self.bus, self.motors, self.imu)
+        self.host.on_after_frame(self._after_frame)
+        self.direction = np.array([c.direction for c in self.configs], dtype=float)
+        self.q = np.full(8, pose)  # joint side
+        self.qd = np.zeros(8)
+        #: Roll as a function of sim time (a test tilts the robot with it).
+        self.roll_at: Callable[[float], float] = lambda t: 0.0
+        self._publish()
+        self.host.send_imu()
+
+    def _after_frame(self, event: FrameEvent) -> None:
+        if not event.full_set:
+            return
+        for _ in range(round(self.period_s / SUBSTEP_S)):
+            for i, motor in enumerate(self.motors):
+                d = self.direction[i]
+                tau = d * motor.torque(d * self.q[i], d * self.qd[i], SUBSTEP_S)
+                self.qd[i] += (tau - 0.08 * self.qd[i]) / 0.004 * SUBSTEP_S
+                self.q[i] += self.qd[i] * SUBSTEP_S
+            self.t += SUBSTEP_S
+        self._publish()
+        self.host.send_imu()
+
+    def _publish(self) -> None:
+        for i, motor in enumerate(self.motors):
+            d = self.direction[i]
+            motor.set_measured(d * self.q[i], d * self.qd[i], 0.0)
+        self.imu.set_measured(self.roll_at(self.t), 0.0, 0.0, 0.0, self.t)
+
+    def robot_io(self, reply_timeout_s: float = 0.005) -> RobotIO:
+        bus = open_bus(f"virtual:{self.channel}")
+        imu = Imu(ImuConfig())
+        motor_bus = MotorBus(
+            bus,
+            self.configs,
+            reply_timeout_s=reply_timeout_s,
+            imu=imu,
+            after_send=lambda: self.host.poll(0.0),
+        )
+        return RobotIO(MotorBusAdapter(motor_bus), ImuAdapter(imu), None, closers=[bus.shutdown])
+
+    def any_enabled(self) -> bool:
+        return any(m.enabled for m in self.motors)
+
+    def close(self) -> None:
+        self.host.close()
+        self.bus.shutdown()
+
+
+def fast_config(**sections: Any) -> RobotConfig:
+    base: dict[str, Any] = {
+        "mocap": {"required": False},
+        "gains": {"stand_ramp_s": 0.1},
+        "safestop": {"damping_s": 0.1},
+        "rates": {"policy_hz": 50.0, "bus_multiple": 1},
+    }
+    for key, value in sections.items():
+        base[key] = {**base.get(key, {}), **value}
+    return parse_robot_config(base)
+
+
+@pytest.fixture
+def rig_loop() -> Iterator[Callable[..., tuple[StandRig, ControlLoop]]]:
+    made: list[tuple[StandRig, RobotIO]] = []
+
+    def make(config: RobotConfig | None = None, **kwargs: Any) -> tuple[StandRig, ControlLoop]:
+        cfg = config or fast_config()
+        rig = StandRig(1.0 / cfg.rates.bus_hz)
+        io = rig.robot_io()
+        made.append((rig, io))
+        clock = SimClock(lambda: rig.t)
+        return rig, ControlLoop(cfg, io, clock, **kwargs)
+
+    yield make
+    for rig, io in made:
+        io.close()
+        rig.close()
+
+
+def zero_policy(x: np.ndarray) -> np.ndarray:
+    assert x.shape == (112,)
+    return np.zeros(8)
+
+
+def test_time_limit_episode_shapes_and_disable(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    rig, loop = rig_loop()
+    result = loop.run_episode(zero_policy, max_steps=20, episode_index=3)
+    assert result.reason is ReasonCode.TIME_LIMIT and result.truncated and not result.terminated
+    assert result.observations.shape == (21, 12) and result.policy_inputs.shape == (21, 112)
+    assert result.actions.shape == (20, 8) and result.rewards.shape == (20,)
+    assert np.allclose(np.diff(result.t), 0.02)  # sim-time step stamps at the policy rate
+    assert result.safe_stop is not None and result.safe_stop.confirmed
+    assert not rig.any_enabled()
+    # The stand-up ramp brought the joints to the nominal pose, and the zero action held it.
+    assert np.allclose(result.observations[-1, 4:], 2.0, atol=0.05)
+
+
+def test_bus_multiple_runs_hold_cycles(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    rig, loop = rig_loop(fast_config(rates={"bus_multiple": 4}))
+    result = loop.run_episode(zero_policy, max_steps=10)
+    assert result.steps == 10 and np.allclose(np.diff(result.t), 0.02)
+    # 10 policy steps × 4 bus cycles + the final tick, on top of the stand-up cycles.
+    assert loop.timing.total_cycles >= 41
+    assert not rig.any_enabled()
+
+
+def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    _rig, loop = rig_loop(fast_config(legs={"smoothing_episodes": 0}))
+
+    def extend(_: np.ndarray) -> np.ndarray:
+        return np.array([0, 0, 0, 0, 0.5, 0.5, 0.5, 0.5], dtype=float)
+
+    result = loop.run_episode(extend, max_steps=40, episode_index=0)
+    assert result.smoothing_weight == 0.0
+    assert np.allclose(result.observations[-1, 4:], 2.25, atol=0.05)  # extension 2.0 + 0.5 × 0.5 rad
+
+
+def test_fall_is_terminal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    rig, loop = rig_loop()
+    rig.roll_at = lambda t: 0.0 if t < 0.3 else 0.7
+    result = loop.run_episode(zero_policy, max_steps=100)
+    assert result.reason is ReasonCode.FALL_TILT and result.terminated and not result.truncated
+    assert 0 < result.steps < 100 and result.observations.shape[0] == result.steps + 1
+    assert abs(result.observations[-1, 0]) > 0.5  # the final state is the fallen one
+    assert not rig.any_enabled()
+
+
+def test_nan_policy_trips_non_finite(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    rig, loop = rig_loop()
+    result = loop.run_episode(lambda x: np.full(8, np.nan), max_steps=10)
+    assert result.reason is ReasonCode.NON_FINITE and result.truncated and result.steps == 0
+    assert not rig.any_enabled()
+
+
+def test_operator_stop_mid_episode(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    rig, loop = rig_loop()
+    calls = [0]
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        calls[0] += 1
+        if calls[0] == 5:
+            loop.operator.request("key")
+        return np.zeros(8)
+
+    result = loop.run_episode(policy, max_steps=50)
+    assert result.reason is ReasonCode.OPERATOR_STOP and result.steps == 5 and result.truncated
+    assert result.event is not None and "key" in result.event.message
+    assert not rig.any_enabled()
+
+
+def test_silent_motor_trips_can_timeout_and_still_ends_disabled(
+    rig_loop: Callable[..., tuple[StandRig, ControlLoop]],
+) -> None:
+    rig, loop = rig_loop()
+    calls = [0]
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        calls[0] += 1
+        if calls[0] == 3:
+            rig.motors[6].faults.silent = True
+        return np.zeros(8)
+
+    result = loop.run_episode(policy, max_steps=50)
+    assert result.reason is ReasonCode.CAN_TIMEOUT and result.event is not None and result.event.motor == 6
+    assert result.safe_stop is not None and not result.safe_stop.confirmed
+    assert result.safe_stop.disabled[6] is False and all(result.safe_stop.disabled[:6])
+    assert not rig.any_enabled()  # the silent motor still received its exit frame
+
+
+def test_joint_limit_command_trip(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    # Joint limits narrower than the leg model's reach: the shaper clips, the supervisor never sees a bad command.
+    _rig, loop = rig_loop(
+        fast_config(legs={"joint_min_rad": 1.9, "joint_max_rad": 2.1, "smoothing_episodes": 0})
+    )
+    result = loop.run_episode(lambda x: np.ones(8), max_steps=20)
+    assert result.reason is ReasonCode.TIME_LIMIT and result.joint_limited_steps > 0
+    assert np.all(result.observations[:, 4:] <= 2.1 + 0.05)
+
+
+def test_records_match_the_log_schemas(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    records: list[StepRecord] = []
+    sink = BoundedSink(records.append)
+    _rig, loop = rig_loop(sink=sink)
+    result = loop.run_episode(zero_policy, max_steps=15)
+    sink.close()
+    assert [r.step for r in records] == list(range(16)) and sink.drops == 0
+    assert records[-1].action is None and all(r.action is not None for r in records[:-1])
+    for record in records:
+        for topic, message in record.to_messages().items():
+            jsonschema.validate({**message, "timestamp": timestamp(0)}, CHANNELS[topic].schema)
+    assert np.allclose(np.array([r.obs for r in records]), result.observations)
+
+
+def test_stand_holds_nominal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    rig, loop = rig_loop()
+    result = loop.stand(duration_s=0.5)
+    assert result.reason is ReasonCode.TIME_LIMIT and result.cycles == 25
+    assert loop.status is not None and np.allclose(loop.status.motors.q, 2.0, atol=0.05)
+    assert not rig.any_enabled()
