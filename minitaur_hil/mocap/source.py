@@ -107,16 +107,18 @@ class MocapSource(ABC):
         return out
 
     def wait_for_sample(self, timeout: float) -> bool:
-        """Block until a sample arrives that was not there when called; False on timeout or close."""
+        """Block until :meth:`drain` has something to return; False on timeout or close.
+
+        Returns at once when samples are already waiting, so "send, then wait" cannot miss a fast reply.
+        """
         deadline = time.monotonic() + timeout
         with self._new_sample:
-            seen = self._published
-            while self._published == seen and not self._closed:
+            while not self._queue and not self._closed:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
                 self._new_sample.wait(remaining)
-            return self._published != seen
+            return bool(self._queue)
 
     @property
     def drops(self) -> dict[str, int]:
