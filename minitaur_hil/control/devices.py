@@ -61,11 +61,22 @@ class MotorBusAdapter:
 
 class ImuAdapter:
     """``ImuIO`` over the drivers' ``Imu`` (fed by the motor bus's cycle), with the calibration's axis mapping,
-    mounting offsets and gyro bias applied when ``calibration`` is given."""
+    mounting offsets and gyro bias applied when ``calibration`` is given.
 
-    def __init__(self, imu: Imu, calibration: ImuCalibration | None = None) -> None:
+    ``sim_time`` (lockstep emulation): ages are measured in sim time, ``sim_time() − t_sample``, since wall-clock
+    ages only measure how long physics took; ``fresh`` then means younger than ``stale_after_s`` of sim time.
+    """
+
+    def __init__(
+        self,
+        imu: Imu,
+        calibration: ImuCalibration | None = None,
+        *,
+        sim_time: Callable[[], float] | None = None,
+    ) -> None:
         self.imu = imu
         self.calibration = calibration
+        self.sim_time = sim_time
 
     def latest(self) -> ImuReading:
         s = self.imu.latest()
@@ -73,14 +84,20 @@ class ImuAdapter:
         roll, pitch, roll_rate, pitch_rate = s.roll, s.pitch, s.roll_rate, s.pitch_rate
         if self.calibration is not None:
             roll, pitch, roll_rate, pitch_rate = self.calibration.correct(roll, pitch, roll_rate, pitch_rate)
+        t_sample = math.nan if s.t_sample is None else s.t_sample
+        age: float | None = s.age_s if received else None
+        fresh = s.fresh
+        if self.sim_time is not None:
+            age = max(self.sim_time() - t_sample, 0.0) if received and math.isfinite(t_sample) else None
+            fresh = age is not None and age <= self.imu.config.stale_after_s
         return ImuReading(
             roll=roll,
             pitch=pitch,
             roll_rate=roll_rate,
             pitch_rate=pitch_rate,
-            t_sample=math.nan if s.t_sample is None else s.t_sample,
-            age_s=s.age_s if received else None,
-            fresh=s.fresh,
+            t_sample=t_sample,
+            age_s=age,
+            fresh=fresh,
         )
 
 

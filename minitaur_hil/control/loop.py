@@ -230,7 +230,7 @@ class ControlLoop:
         period = 0.0 if self._prev_start is None else cycle.start - self._prev_start
         jitter = max(cycle.start - cycle.scheduled, 0.0) if self.clock.realtime else 0.0
         self._prev_start = cycle.start
-        timing = self.timing.record(period, jitter, cycle.bus_s, compute)
+        timing = self.timing.record(period, jitter, cycle.bus_s, compute, can_overrun=self.clock.realtime)
         self._last_overrun = timing.overrun
         return timing
 

@@ -9,7 +9,8 @@ channel and ``scripts/bench_loop.py``.
 * bus — duration of ``MotorBus.cycle`` (send all commands, collect all replies) (s);
 * compute — the loop's own work in the cycle: safety checks, observation, policy, leg model, record (s);
 * software — bus + compute, i.e. everything but the wait;
-* overrun — software time above ``overrun_fraction`` × the nominal period.
+* overrun — software time above ``overrun_fraction`` × the nominal period (real time only: in lockstep the
+  emulator's physics runs inside the bus call and there is no deadline).
 """
 
 from __future__ import annotations
@@ -71,12 +72,18 @@ class TimingStats:
         self._count = 0
         self.total_cycles = 0
         self.total_overruns = 0
+        self._overruns_at_reset = 0
 
     def reset(self) -> None:
+        """Start a new window (an episode); the run totals keep counting."""
         self._count = 0
+        self._overruns_at_reset = self.total_overruns
 
-    def record(self, period_s: float, jitter_s: float, bus_s: float, compute_s: float) -> CycleTiming:
-        overrun = bus_s + compute_s > self.overrun_limit_s
+    def record(
+        self, period_s: float, jitter_s: float, bus_s: float, compute_s: float, *, can_overrun: bool = True
+    ) -> CycleTiming:
+        """Add one cycle. ``can_overrun`` False (lockstep: no deadline) never counts an overrun."""
+        overrun = can_overrun and bus_s + compute_s > self.overrun_limit_s
         slot = self._count % self._data.shape[1]
         self._data[:, slot] = (period_s, jitter_s, bus_s, compute_s)
         self._count += 1
@@ -102,7 +109,7 @@ class TimingStats:
     def summary(self) -> TimingSummary:
         arrays = self.arrays()
         n = self.cycles
-        overruns = int(np.count_nonzero(arrays["software"] > self.overrun_limit_s))
+        overruns = self.total_overruns - self._overruns_at_reset
 
         def pct(name: str, q: float) -> float:
             # The first period of a schedule is undefined (recorded as 0): leave it out.

@@ -1,0 +1,231 @@
+"""Open the robot a :class:`~minitaur_hil.config.RobotConfig` describes: the in-process emulator or the hardware.
+
+Usage::
+
+    with open_robot(load_robot_config(path_or_none)) as robot:
+        loop = ControlLoop(robot.config, robot.io, robot.clock, sink=...)
+        result = loop.run_episode(policy)
+        robot.reset_robot()          # emulator: puts the robot back; hardware: not available (operator's job)
+
+Emulator (``mode = "emulator"``): an :class:`~minitaur_hil.emulator.Emulator` on a private virtual bus with
+the robot's calibrated motor configs and a NatNet server on loopback. Lockstep runs in one thread (the bus
+pumps the emulator right after sending, ``MotorBus(after_send=emulator.poll)``; physics advances one bus period
+per full set of commands) with a :class:`SimClock` stamped by the IMU's sample time (sim time). Real time runs
+the emulator's own threads with a :class:`RealTimeClock`, like the robot.
+
+Hardware (``mode = "hardware"``): the configured bus, the calibration file applied to the motors and the IMU, the
+mocap URL, and a :class:`RealTimeClock`. Nothing is enabled here; the loop enables motors per episode.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, Self
+
+from minitaur_hil.calibration.apply import apply_to_motor_configs
+from minitaur_hil.calibration.model import Calibration, default_calibration, load_calibration
+from minitaur_hil.can.imu import Imu
+from minitaur_hil.can.motor_bus import MotorBus
+from minitaur_hil.can.spec import open_bus
+from minitaur_hil.config import RobotConfig
+from minitaur_hil.control.clock import LoopClock, RealTimeClock, SimClock
+from minitaur_hil.control.devices import ImuAdapter, MocapAdapter, MotorBusAdapter, RobotIO
+
+if TYPE_CHECKING:
+    from minitaur_hil.emulator.emulator import Emulator
+    from minitaur_hil.mocap.source import MocapSource
+
+__all__ = ["RobotSession", "open_robot"]
+
+#: How long opening waits for the first mocap pose before reporting it missing (pre-flight shows it).
+MOCAP_WAIT_S = 2.0
+
+
+@dataclass
+class RobotSession:
+    """An opened robot: what the loop needs plus the underlying drivers (for pre-flight and the live view)."""
+
+    config: RobotConfig
+    io: RobotIO
+    clock: LoopClock
+    motor_bus: MotorBus
+    imu: Imu
+    calibration: Calibration
+    calibration_source: str
+    mocap: MocapSource | None = None
+    emulator: Emulator | None = None
+    _closers: list[Any] = field(default_factory=list)
+
+    @property
+    def is_emulated(self) -> bool:
+        return self.emulator is not None
+
+    def reset_robot(self) -> None:
+        """Emulator only: put the robot back in its start pose (on hardware the operator does this)."""
+        if self.emulator is None:
+            raise RuntimeError("reset_robot needs the emulator: on hardware the operator resets the robot")
+        self.emulator.reset()
+
+    def close(self) -> None:
+        """Disable (the bus's own close does it if still enabled), then close everything. Idempotent."""
+        while self._closers:
+            closer = self._closers.pop()
+            try:
+                closer()
+            except Exception as exc:  # noqa: BLE001 - keep closing the rest
+                import logging
+
+                logging.getLogger(__name__).warning("closing %s failed: %s", closer, exc)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def _calibration(config: RobotConfig) -> tuple[Calibration, str]:
+    if config.calibration is None:
+        return default_calibration(), "shipped calibration/emulated.toml"
+    return load_calibration(config.calibration), str(config.calibration)
+
+
+def open_robot(config: RobotConfig, *, emulator_options: dict[str, Any] | None = None) -> RobotSession:
+    """Open the emulator or the hardware of ``config``. ``emulator_options`` override EmulatorConfig fields
+    (e.g. ``terrain``, ``randomization``) in emulator mode."""
+    calibration, source = _calibration(config)
+    motors = apply_to_motor_configs(calibration, config.motors)
+    closers: list[Any] = []
+    try:
+        if config.is_emulated:
+            return _open_emulated(config, calibration, source, motors, emulator_options or {}, closers)
+        return _open_hardware(config, calibration, source, motors, closers)
+    except BaseException:
+        for closer in reversed(closers):
+            closer()
+        raise
+
+
+def _open_emulated(
+    config: RobotConfig,
+    calibration: Calibration,
+    source: str,
+    motors: list[Any],
+    options: dict[str, Any],
+    closers: list[Any],
+) -> RobotSession:
+    from minitaur_hil.emulator.config import EmulatorConfig
+    from minitaur_hil.emulator.emulator import Emulator
+    from minitaur_hil.mocap.urls import open_source
+
+    lockstep = config.emulator.clock == "lockstep"
+    emulator = Emulator(
+        EmulatorConfig(
+            can=f"virtual:minitaur-{uuid.uuid4().hex}",
+            clock=config.emulator.clock,
+            seed=config.emulator.seed,
+            gui=config.emulator.gui,
+            control_period_s=round(1.0 / config.rates.bus_hz, 6),
+            motors=motors,
+            imu=config.imu,
+            natnet=True,
+            natnet_body_name=config.mocap.body if not config.mocap.body.isdigit() else "minitaur",
+            serve_in_thread=not lockstep,
+            **options,
+        )
+    ).start()
+    closers.append(emulator.close)
+    bus = open_bus(emulator.can_spec)
+    closers.append(bus.shutdown)
+    imu = Imu(config.imu)
+    motor_bus = MotorBus(
+        bus,
+        motors,
+        reply_timeout_s=config.bus.reply_timeout_s,
+        imu=imu,
+        after_send=(lambda: emulator.poll(0.0)) if lockstep else None,
+    )
+    closers.append(motor_bus.close)
+    mocap = None
+    if emulator.natnet_url is not None:
+        mocap = open_source(emulator.natnet_url)
+        mocap.start()
+        closers.append(mocap.close)
+        _prime(motor_bus, mocap, lockstep)
+    clock: LoopClock
+    if lockstep:
+
+        def sim_time() -> float:
+            t = imu.latest().t_sample
+            return emulator.sim_time if t is None or not math.isfinite(t) else t
+
+        clock = SimClock(sim_time)
+    else:
+        clock = RealTimeClock()
+    io = RobotIO(
+        MotorBusAdapter(motor_bus),
+        ImuAdapter(imu, calibration.imu, sim_time=(lambda: emulator.sim_time) if lockstep else None),
+        MocapAdapter(mocap, config.mocap.body) if mocap is not None else None,
+    )
+    return RobotSession(config, io, clock, motor_bus, imu, calibration, source, mocap, emulator, closers)
+
+
+def _prime(motor_bus: MotorBus, mocap: MocapSource, lockstep: bool) -> None:
+    """Wait for the first mocap pose. In lockstep nothing moves (and no pose is sent) until commands arrive,
+    so cycle limp commands (kp = kd = 0 while disabled: harmless, and the stored command stays limp)."""
+    from minitaur_hil.can.motor_bus import MotorCommand
+
+    deadline = time.monotonic() + MOCAP_WAIT_S
+    while time.monotonic() < deadline:
+        if lockstep:
+            motor_bus.cycle([MotorCommand.limp()] * len(motor_bus.configs))
+        if mocap.wait_for_sample(0.01):
+            return
+
+
+def _open_hardware(
+    config: RobotConfig, calibration: Calibration, source: str, motors: list[Any], closers: list[Any]
+) -> RobotSession:
+    from minitaur_hil.mocap.urls import open_source
+
+    bus = open_bus(config.bus.spec)
+    closers.append(bus.shutdown)
+    imu = Imu(config.imu)
+    motor_bus = MotorBus(bus, motors, reply_timeout_s=config.bus.reply_timeout_s, imu=imu)
+    closers.append(motor_bus.close)
+    mocap = None
+    if config.mocap.url is not None:
+        mocap = open_source(config.mocap.url)
+        mocap.start()
+        closers.append(mocap.close)
+        mocap.wait_for_sample(MOCAP_WAIT_S)
+    io = RobotIO(
+        MotorBusAdapter(motor_bus),
+        ImuAdapter(imu, calibration.imu),
+        MocapAdapter(mocap, config.mocap.body) if mocap is not None else None,
+    )
+    return RobotSession(
+        config, io, RealTimeClock(), motor_bus, imu, calibration, source, mocap, None, closers
+    )
+
+
+def describe(session: RobotSession) -> dict[str, str]:
+    """One-line facts for the CLI header."""
+    cfg = session.config
+    return {
+        "robot": cfg.name,
+        "mode": f"{cfg.mode} ({cfg.emulator.clock})" if session.is_emulated else cfg.mode,
+        "bus": session.emulator.can_spec if session.emulator is not None else cfg.bus.spec,
+        "mocap": (session.emulator.natnet_url or "-")
+        if session.emulator is not None
+        else (cfg.mocap.url or "-"),
+        "calibration": Path(session.calibration_source).name,
+        "rates": f"policy {cfg.rates.policy_hz:g} Hz, bus {cfg.rates.bus_hz:g} Hz",
+    }
