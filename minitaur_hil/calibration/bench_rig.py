@@ -48,6 +48,10 @@ class JointTruth:
     #: Joint angle (rad, robot convention) and rate; moved by the motor or by ``pose()``.
     angle: float = math.pi / 2
     rate: float = 0.0
+    #: A hand moving the leg at this rate (rad/s), whatever the motor does.
+    hand_rate: float = 0.0
+    #: The leg is jammed: it does not move at all.
+    blocked: bool = False
 
 
 @dataclass
@@ -66,6 +70,10 @@ class ImuTruth:
     #: Robot rocking about its roll axis: amplitude (rad) at wobble_hz.
     wobble_rad: float = 0.0
     wobble_hz: float = 1.0
+    #: A slow steady tilt about the roll axis (rad/s): a stand settling, a surface being levelled.
+    tilt_rad_s: float = 0.0
+    #: The device's orientation filter reports valid (False right after power-up).
+    filter_valid: bool = True
 
 
 @dataclass
@@ -135,6 +143,7 @@ class BenchRig:
             for config in self.settings.motors
         }
         self.imu_truth = ImuTruth()
+        self._imu_t0 = 0.0
         self._bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         self.host = DeviceHost(self._bus, self.motors, self.imu_device)
         self.host.on_after_frame(self._after_frame)
@@ -154,10 +163,16 @@ class BenchRig:
         direction: int | None = None,
         encoder_offset: float | None = None,
         noise_std: float | None = None,
+        hand_rate: float | None = None,
+        blocked: bool | None = None,
     ) -> None:
-        """Hide a mounting direction, encoder offset or encoder noise in motor ``name``."""
+        """Hide a mounting direction, encoder offset or encoder noise in motor ``name``; move or jam its leg."""
         with self._lock:
             truth = self.joints[name].truth
+            if hand_rate is not None:
+                truth.hand_rate = hand_rate
+            if blocked is not None:
+                truth.blocked = blocked
             if direction is not None:
                 if direction not in (1, -1):
                     raise ValueError("direction must be +1 or -1")
@@ -184,6 +199,7 @@ class BenchRig:
     def set_imu(self, truth: ImuTruth) -> None:
         with self._lock:
             self.imu_truth = truth
+            self._imu_t0 = self.now()
             self._publish_locked()
 
     def joint_angle(self, name: str) -> float:
@@ -223,8 +239,12 @@ class BenchRig:
                 q_motor = truth.direction * truth.angle
                 qd_motor = truth.direction * truth.rate
                 tau = truth.direction * motor.torque(q_motor, qd_motor, _SUBSTEP_S)
-                accel = (tau - joint.friction * truth.rate) / joint.inertia
-                truth.rate += accel * _SUBSTEP_S
+                if truth.blocked:
+                    truth.rate = 0.0
+                elif truth.hand_rate:
+                    truth.rate = truth.hand_rate
+                else:
+                    truth.rate += (tau - joint.friction * truth.rate) / joint.inertia * _SUBSTEP_S
                 truth.angle += truth.rate * _SUBSTEP_S
         self._t_physics = start + steps * _SUBSTEP_S
 
@@ -239,8 +259,9 @@ class BenchRig:
             motor.set_measured(truth.direction * truth.angle + noise, truth.direction * truth.rate, 0.0)
         t = self.now()
         imu = self.imu_truth
-        wobble = imu.wobble_rad * math.sin(2 * math.pi * imu.wobble_hz * t)
-        wobble_rate = imu.wobble_rad * 2 * math.pi * imu.wobble_hz * math.cos(2 * math.pi * imu.wobble_hz * t)
+        omega = 2 * math.pi * imu.wobble_hz
+        wobble = imu.wobble_rad * math.sin(omega * t) + imu.tilt_rad_s * (t - self._imu_t0)
+        wobble_rate = imu.wobble_rad * omega * math.cos(omega * t) + imu.tilt_rad_s
 
         def noisy(std: float) -> float:
             return self._rng.gauss(0.0, std) if std > 0 else 0.0
@@ -251,6 +272,7 @@ class BenchRig:
             imu.roll_rate_bias + wobble_rate + noisy(imu.rate_noise_std),
             imu.pitch_rate_bias + noisy(imu.rate_noise_std),
             t,
+            filter_valid=imu.filter_valid,
         )
 
     # -- lifecycle ----------------------------------------------------------------------------------------
