@@ -126,3 +126,28 @@ def test_host_decode_matches_firmware_decode() -> None:
         assert CODEC.position(raw) == pytest.approx(uint_to_float(raw, -12.5, 12.5, 16), abs=1e-5)
     assert CODEC.position(0x10000) == pytest.approx(12.5 + 25 / 65535)  # unwrapped counts extend linearly
     assert math.isclose(CODEC.torque(0xFFF), 18.0) and math.isclose(CODEC.velocity(0), -50.0)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.floats(-40, 40), st.floats(-120, 120), st.floats(-50, 50))
+def test_batched_reply_packing_equals_scalar_firmware_conversion(p: float, v: float, t: float) -> None:
+    r = CODEC.unpack_reply(CODEC.pack_reply(9, p, v, t, 0, 0))
+    assert r.p_raw == float_to_uint(p, -12.5, 12.5, 16)
+    assert r.v_raw == float_to_uint(v, -50.0, 50.0, 12)
+    assert r.t_raw == float_to_uint(t, -18.0, 18.0, 12)
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.floats(-12.5, 12.5), st.floats(-50, 50), st.floats(0, 500), st.floats(0, 5), st.floats(-18, 18))
+def test_batched_command_packing_equals_scalar_firmware_conversion(
+    p: float, v: float, kp: float, kd: float, t: float
+) -> None:
+    raw = unpack_command_raw(CODEC.pack_command(p, v, kp, kd, t))
+    expected = (
+        min(float_to_uint(p, -12.5, 12.5, 16), 0xFFFE),
+        float_to_uint(v, -50.0, 50.0, 12),
+        float_to_uint(kp, 0.0, 500.0, 12),
+        float_to_uint(kd, 0.0, 5.0, 12),
+        float_to_uint(t, -18.0, 18.0, 12),
+    )
+    assert raw == expected

@@ -19,6 +19,7 @@ Usage::
 from __future__ import annotations
 
 import math
+import threading
 import time
 import uuid
 from collections.abc import Sequence
@@ -70,13 +71,15 @@ class DemoRobot:
         # Start away from zero so zeroing and holding visibly do something.
         self._q = [0.05 * (i + 1) * (-1) ** i for i in range(len(self.motors))]
         self._qd = [0.0] * len(self.motors)
-        self._t_wall = time.monotonic()
+        self._t_wall = self._t_start = time.monotonic()
         self.bus: can.BusABC = can.Bus(interface="virtual", channel=self.channel, ignore_config=True)
         self.host = DeviceHost(self.bus, self.motors, self.imu)
         if physics:
             self.host.on_after_frame(self._after_frame)
         self._publish()
         self._closed = False
+        self._stream_stop = threading.Event()
+        self._stream: threading.Thread | None = None
 
     def _clock(self) -> float:
         return self.sim_time
@@ -112,12 +115,28 @@ class DemoRobot:
         self._publish()
 
     def _publish(self) -> None:
-        t = self.sim_time if self.step_s is not None else time.monotonic() - self._t_wall
-        w = 2 * math.pi * 0.5
         for i, m in enumerate(self.motors):
             m.set_measured(self._q[i], self._qd[i], 0.0 if not m.enabled else m.torque(self._q[i], self._qd[i]))
+        self._publish_imu()
+
+    def _publish_imu(self) -> None:
+        t = self.sim_time if self.step_s is not None else time.monotonic() - self._t_start
+        w = 2 * math.pi * 0.5
         self.imu.set_measured(0.03 * math.sin(w * t), 0.02 * math.cos(w * t), 0.03 * w * math.cos(w * t),
-                              -0.02 * w * math.sin(w * t), self.sim_time)
+                              -0.02 * w * math.sin(w * t), t)
+
+    def start_imu_stream(self, rate_hz: float) -> None:
+        """Publish IMU samples at ``rate_hz`` from a thread (wall-clock mode), as a free-running device does."""
+        if self._stream is not None or rate_hz <= 0:
+            return
+
+        def run() -> None:
+            while not self._stream_stop.wait(1.0 / rate_hz):
+                self._publish_imu()
+                self.host.send_imu()
+
+        self._stream = threading.Thread(target=run, name="demo-imu", daemon=True)
+        self._stream.start()
 
     @property
     def positions(self) -> list[float]:
@@ -128,6 +147,9 @@ class DemoRobot:
         if self._closed:
             return
         self._closed = True
+        self._stream_stop.set()
+        if self._stream is not None:
+            self._stream.join(timeout=2.0)
         self.host.close()
         self.bus.shutdown()
 

@@ -163,9 +163,13 @@ class MitCodec:
         error: int | None = None,
     ) -> bytes:
         """Firmware ``pack_reply``: truncation, no clamp (values wrap). 8 bytes when temperature is given."""
-        p_int = float_to_uint(p, self.ranges.p_min, self.ranges.p_max, P_BITS)
-        v_int = float_to_uint(v, self.ranges.v_min, self.ranges.v_max, V_BITS)
-        t_int = float_to_uint(t, self.ranges.t_min, self.ranges.t_max, T_BITS)
+        # float_to_uint for the three fields side by side (same float32 steps, no clamp: values wrap).
+        mins, spans = self._fmin, self._fspan
+        x = _F3.unpack(_F3.pack(p, v, t))
+        d = _F3.unpack(_F3.pack(x[0] - mins[0], x[1] - mins[1], x[2] - mins[4]))
+        s = _F3.unpack(_F3.pack(d[0] * 65535.0, d[1] * 4095.0, d[2] * 4095.0))
+        q = _F3.unpack(_F3.pack(s[0] / spans[0], s[1] / spans[1], s[2] / spans[4]))
+        p_int, v_int, t_int = int(q[0]) & 0xFFFF, int(q[1]) & 0xFFF, int(q[2]) & 0xFFF
         head = _REPLY6.pack(
             motor_id & 0xFF, p_int, v_int >> 4, ((v_int & 0xF) << 4) | (t_int >> 8), t_int & 0xFF
         )
