@@ -6,6 +6,7 @@ Each test runs seconds of simulated time at 1 kHz; the module stays well under a
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -30,9 +31,9 @@ ZEROS = np.zeros(8)
 
 
 @pytest.fixture(scope="module")
-def world() -> MinitaurWorld:
+def world() -> Iterator[MinitaurWorld]:
     w = MinitaurWorld(WorldConfig())
-    yield w  # type: ignore[misc]
+    yield w
     w.close()
 
 

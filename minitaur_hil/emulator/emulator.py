@@ -103,7 +103,9 @@ class Emulator:
                 seed=cfg.seed,
             )
         self.faults = EmulatorFaults(self.motors, self.imu, self.natnet, cfg.natnet_body_id)
-        self._bus_spec = parse_bus_spec(cfg.can)
+        self._serve_socketcand = _socketcand_address(cfg.can)
+        if self._serve_socketcand is None:
+            parse_bus_spec(cfg.can)  # fail early, with the drivers' message naming the accepted forms
         self._socketcand: SocketcandServer | None = None
         self._host: DeviceHost | None = None
         self._bus: Any = None
@@ -126,11 +128,11 @@ class Emulator:
             return self
         self._started = True
         cfg = self.config
-        spec = self._bus_spec
-        if spec.kind == "socketcand":
+        if self._serve_socketcand is not None:
+            host, port = self._serve_socketcand
             internal = f"virtual:emulator-{uuid.uuid4().hex}"
             self._bus = open_bus(internal)
-            self._socketcand = SocketcandServer(internal, host=spec.host, port=spec.port).start()
+            self._socketcand = SocketcandServer(internal, host=host, port=port).start()
         else:
             self._bus = open_bus(cfg.can)
         if self.natnet is not None:
@@ -370,3 +372,21 @@ class Emulator:
                         self._next_imu_t = self.sim_time + self._imu_period
                 self._publish(send_imu=send_imu)
             done += due
+
+
+def _socketcand_address(spec: str) -> tuple[str, int] | None:
+    """(host, port) to serve for ``socketcand:HOST:PORT`` (PORT 0 = a free one); None for other kinds."""
+    kind, _, rest = spec.strip().partition(":")
+    if kind != "socketcand":
+        return None
+    host, _, port_text = rest.partition(":")
+    port_text = port_text.split(":", 1)[0]
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(
+            f"bad emulator CAN spec {spec!r}; expected socketcand:HOST:PORT (PORT 0 = free)"
+        ) from None
+    if not host or not 0 <= port < 65536:
+        raise ValueError(f"bad emulator CAN spec {spec!r}; expected socketcand:HOST:PORT (PORT 0 = free)")
+    return host, port

@@ -1,0 +1,408 @@
+"""The emulator on the wire: the drivers' MotorBus and Imu and a NatNet tap see a robot that stands, in
+lockstep with sim time, and every fault knob shows up in the frames."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import socket
+import time
+import uuid
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from minitaur_hil.can.config import default_motor_configs
+from minitaur_hil.can.imu import Imu
+from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
+from minitaur_hil.can.spec import open_bus
+from minitaur_hil.emulator import Emulator, EmulatorConfig
+from minitaur_hil.emulator.control_channel import ControlClient, ControlError
+from minitaur_hil.mocap.natnet_frame import FrameLayout, FrameOfData, decode_frame
+from minitaur_hil.mocap.natnet_messages import MessageId, packet, split_packet
+from minitaur_hil.mocap.urls import open_source
+
+HOLD = [MotorCommand.hold(math.pi / 2, 8.6, 0.13)] * 8
+PERIOD = 0.02
+
+
+def make(**kw: object) -> Emulator:
+    kw.setdefault("can", f"virtual:{uuid.uuid4().hex}")  # unique per test: parallel runs never collide
+    return Emulator(EmulatorConfig(**kw))  # type: ignore[arg-type]
+
+
+class Rig:
+    """An emulator with the robot side attached: MotorBus + Imu on the same virtual bus, and a raw tap."""
+
+    def __init__(self, emu: Emulator, threaded: bool, reply_timeout_s: float = 0.5) -> None:
+        self.emu = emu
+        self.bus = open_bus(emu.can_spec)
+        self.tap = open_bus(emu.can_spec)  # sees every frame on the channel, like candump
+        self.imu = Imu(emu.config.imu)
+        self.motors = MotorBus(
+            self.bus,
+            default_motor_configs(),
+            reply_timeout_s=reply_timeout_s,
+            imu=self.imu,
+            after_send=None if threaded else emu.poll,
+        )
+
+    def tapped(self) -> list[can.Message]:
+        out = []
+        while (msg := self.tap.recv(timeout=0.0)) is not None:
+            out.append(msg)
+        return out
+
+    def close(self) -> None:
+        self.motors.close()
+        self.tap.shutdown()
+        self.bus.shutdown()
+
+
+@pytest.fixture(scope="module")
+def rig() -> Iterator[Rig]:
+    emu = make(serve_in_thread=False).start()
+    r = Rig(emu, threaded=False)
+    r.motors.enable()
+    yield r
+    r.close()
+    emu.close()
+
+
+@pytest.fixture(autouse=True)
+def _clean_faults(request: pytest.FixtureRequest) -> Iterator[None]:
+    yield
+    if "rig" in request.fixturenames:
+        request.getfixturevalue("rig").emu.clear_faults()
+
+
+class NatNetTap:
+    """A bare unicast NatNet client: NAT_CONNECT, then every NAT_FRAMEOFDATA decoded as it is on the wire."""
+
+    def __init__(self, command_port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.5)
+        self.sock.sendto(packet(MessageId.CONNECT), ("127.0.0.1", command_port))
+        message_id, _ = split_packet(self.sock.recv(65536))
+        assert message_id == MessageId.SERVER_INFO
+
+    def frames(self) -> list[FrameOfData]:
+        self.sock.settimeout(0.05)
+        out: list[FrameOfData] = []
+        while True:
+            try:
+                message_id, payload = split_packet(self.sock.recv(65536))
+            except TimeoutError:
+                return out
+            if message_id == MessageId.FRAMEOFDATA:
+                out.append(decode_frame(payload, FrameLayout.V41))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+# ------------------------------------------------------------------------------------------- lockstep
+
+
+def test_motor_bus_stands_the_robot_and_reads_the_physics_angles(rig: Rig) -> None:
+    t0 = rig.emu.sim_time
+    for _ in range(50):
+        states = rig.motors.cycle(HOLD)
+    assert rig.emu.sim_time == pytest.approx(t0 + 50 * PERIOD)
+    assert all(s.fresh for s in states)
+    # Joint side on the bus == the physics' direction-corrected joint frame (16-bit position resolution),
+    # as of the reply: the state before the step that this cycle's last reply started.
+    measured = [s.q for s in states]
+    assert measured == pytest.approx(list(rig.emu.world.q), abs=0.02)
+    assert measured == pytest.approx([math.pi / 2] * 8, abs=0.1)
+    assert 0.14 < rig.emu.world.base_pose()[0][2] < 0.18
+
+
+def test_imu_sample_time_is_sim_time(rig: Rig) -> None:
+    for _ in range(3):
+        rig.motors.cycle(HOLD)
+    sample = rig.imu.latest()
+    assert sample.fresh
+    assert sample.t_sample is not None
+    # The IMU frames of the previous step precede this cycle's replies: their sample time is the sim time at
+    # which this cycle's replies were packed.
+    assert sample.t_sample == pytest.approx(rig.emu.sim_time - PERIOD, abs=2e-4)
+    roll, pitch, _, _ = rig.emu.world.imu()
+    assert sample.roll == pytest.approx(roll, abs=0.01) and sample.pitch == pytest.approx(pitch, abs=0.01)
+
+
+def test_physics_waits_for_a_full_set_of_commands(rig: Rig) -> None:
+    rig.motors.cycle(HOLD)
+    t0 = rig.emu.sim_time
+    raw = rig.motors._encode(0, HOLD[0])  # the bus's own frame builder
+    for cfg in default_motor_configs()[:7]:
+        rig.bus.send(can.Message(arbitration_id=cfg.can_id, data=raw, is_extended_id=False))
+    rig.emu.poll()
+    assert rig.emu.sim_time == t0  # seven motors commanded: nothing moves
+    rig.bus.send(
+        can.Message(arbitration_id=default_motor_configs()[7].can_id, data=raw, is_extended_id=False)
+    )
+    rig.emu.poll()
+    assert rig.emu.sim_time == pytest.approx(t0 + PERIOD)
+    rig.tapped()
+    rig.motors.cycle(HOLD)  # resynchronise the bus's reply bookkeeping
+
+
+def test_natnet_streams_y_up_at_120_hz_of_sim_time(rig: Rig) -> None:
+    assert rig.emu.natnet is not None
+    tap = NatNetTap(rig.emu.natnet.command_port)
+    try:
+        t0 = rig.emu.sim_time
+        for _ in range(30):
+            rig.motors.cycle(HOLD)
+        frames = tap.frames()
+    finally:
+        tap.close()
+    stamps = [f.timestamp for f in frames]
+    assert len(frames) == pytest.approx(30 * PERIOD * 120, abs=2)
+    assert all(t0 <= t <= rig.emu.sim_time + 1e-9 for t in stamps)
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    assert all(0.007 < g < 0.0095 for g in gaps)  # 1/120 s, on the 1 ms sim grid
+    (x, y, z), _ = rig.emu.world.base_pose()
+    body = frames[-1].rigid_bodies[0]
+    assert body.tracked
+    assert body.y == pytest.approx(z, abs=2e-3)  # height is +Y on the wire, as Motive sends it
+    assert body.z == pytest.approx(-y, abs=2e-3)
+    assert body.x == pytest.approx(x, abs=2e-3)
+
+
+def test_natnet_client_reads_the_base_pose_in_z_up(rig: Rig) -> None:
+    url = rig.emu.natnet_url
+    assert url is not None and url.startswith("natnet://127.0.0.1:")
+    with open_source(url) as source:
+        deadline = time.monotonic() + 5.0
+        while source.latest("minitaur") is None and time.monotonic() < deadline:
+            rig.motors.cycle(HOLD)
+        for _ in range(5):
+            rig.motors.cycle(HOLD)
+        time.sleep(0.05)
+        sample = source.latest("minitaur")
+    assert sample is not None and sample.tracked
+    pos, _ = rig.emu.world.base_pose()
+    assert sample.pos == pytest.approx(pos, abs=0.01)
+    assert sample.t_mocap == pytest.approx(rig.emu.sim_time, abs=0.01)
+
+
+# ------------------------------------------------------------------------------------------- faults
+
+
+def test_fault_drop_replies_and_silent_motor(rig: Rig) -> None:
+    missing = dict(rig.motors.stats.missing_by_motor)
+    rig.emu.set_fault("drop_replies", 3, motor="FL-L")
+    rig.emu.set_fault("silent", True, motor=7)
+    t0 = rig.emu.sim_time
+    for _ in range(5):
+        states = rig.motors.cycle(HOLD)
+    after = rig.motors.stats.missing_by_motor
+    assert after["FL-L"] - missing["FL-L"] == 3
+    assert after["BR-R"] - missing["BR-R"] == 5
+    assert after["FR-L"] == missing["FR-L"]
+    assert not states[7].fresh and states[0].fresh
+    assert rig.emu.sim_time == pytest.approx(t0 + 5 * PERIOD)  # a silent motor still takes its command
+
+
+def test_fault_corrupt_replies(rig: Rig) -> None:
+    rig.tapped()
+    rig.emu.set_fault("corrupt", "dlc", motor="BL-L")
+    before = rig.motors.stats.bad_dlc
+    rig.motors.cycle(HOLD)
+    replies = [m for m in rig.tapped() if m.arbitration_id == 0]
+    assert sorted(m.dlc for m in replies) == [4] + [8] * 7
+    assert rig.motors.stats.bad_dlc == before + 1
+    rig.emu.set_fault("corrupt", "motor_id", motor="BL-L")
+    stats = rig.motors.stats
+    before = stats.wrong_motor_id + stats.duplicate
+    states = rig.motors.cycle(HOLD)
+    ids = sorted(m.data[0] for m in rig.tapped() if m.arbitration_id == 0)
+    # BL-L (0x0A) answers as 0x0B, so BL-R's ID appears twice and BL-L's not at all
+    assert ids == [0x08, 0x09, 0x0B, 0x0B, 0x0C, 0x0D, 0x0E, 0x0F]
+    assert not states[2].fresh
+    assert stats.wrong_motor_id + stats.duplicate > before
+
+
+def test_fault_code_reaches_the_motor_state(rig: Rig) -> None:
+    rig.emu.set_fault("fault_code", 1, motor="FR-R")
+    states = rig.motors.cycle(HOLD)
+    assert states[5].fault == 1 and states[5].fault_name == "over-temperature"
+    assert all(s.fault == 0 for i, s in enumerate(states) if i != 5)
+
+
+def test_fault_imu_dropout(rig: Rig) -> None:
+    rig.motors.cycle(HOLD)
+    before = rig.motors.stats.imu_frames
+    rig.emu.set_fault("imu_dropout", True)
+    rig.motors.cycle(HOLD)  # reads the frames sent before the fault
+    mid = rig.motors.stats.imu_frames
+    for _ in range(3):
+        rig.motors.cycle(HOLD)
+    assert mid > before
+    assert rig.motors.stats.imu_frames == mid
+    time.sleep(rig.emu.config.imu.stale_after_s + 0.01)
+    assert not rig.imu.latest().fresh
+
+
+def test_fault_mocap_loss_occlusion_and_nan(rig: Rig) -> None:
+    assert rig.emu.natnet is not None
+    tap = NatNetTap(rig.emu.natnet.command_port)
+    try:
+        rig.emu.set_fault("mocap_loss", True)
+        for _ in range(5):
+            rig.motors.cycle(HOLD)
+        assert tap.frames() == []
+        rig.emu.set_fault("mocap_loss", False)
+        rig.emu.set_fault("mocap_occluded", True)
+        for _ in range(3):
+            rig.motors.cycle(HOLD)
+        occluded = tap.frames()
+        assert occluded and not any(f.rigid_bodies[0].tracked for f in occluded)
+        rig.emu.set_fault("mocap_occluded", False)
+        rig.emu.set_fault("mocap_nan", True)
+        for _ in range(3):
+            rig.motors.cycle(HOLD)
+        nan_frames = tap.frames()
+        assert nan_frames and all(math.isnan(f.rigid_bodies[0].x) for f in nan_frames)
+    finally:
+        tap.close()
+
+
+def _wait_for_step(emu: Emulator, steps: int) -> None:
+    """Threaded lockstep: wait until physics has finished the step a cycle started."""
+    deadline = time.monotonic() + 10.0
+    while emu.control_steps < steps and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert emu.control_steps >= steps
+
+
+def _quiet(emu: Emulator) -> None:
+    """Threaded lockstep: wait until no physics step is running (no step for 0.1 s)."""
+    last = -1
+    while emu.control_steps != last:
+        last = emu.control_steps
+        time.sleep(0.1)
+
+
+def test_fault_reply_latency_makes_replies_late() -> None:
+    with make() as emu:
+        r = Rig(emu, threaded=True, reply_timeout_s=0.02)
+        try:
+            r.motors.enable(timeout_s=0.5)
+            steps = emu.control_steps
+            r.motors.cycle(HOLD)
+            _wait_for_step(emu, steps + 1)
+            emu.set_fault("reply_latency_s", 0.06, motor="FL-R")
+            before = r.motors.stats.missing_by_motor["FL-R"]
+            steps = emu.control_steps
+            states = r.motors.cycle(HOLD)
+            assert not states[1].fresh and states[0].fresh
+            assert r.motors.stats.missing_by_motor["FL-R"] == before + 1
+            _wait_for_step(emu, steps + 1)
+            time.sleep(0.1)  # the host thread sends the held-back reply 60 ms after its command
+            emu.clear_faults()
+            late = r.motors.stats.late
+            r.motors.cycle(HOLD)
+            assert r.motors.stats.late == late + 1  # it did arrive, after its deadline
+        finally:
+            r.close()
+
+
+def test_unknown_fault_names_the_knobs(rig: Rig) -> None:
+    with pytest.raises(ValueError, match="knobs: drop_replies"):
+        rig.emu.set_fault("gremlins", 1)
+    with pytest.raises(ValueError, match="motors: FL-L"):
+        rig.emu.set_fault("silent", True, motor="XX")
+
+
+# ------------------------------------------------------------------------------------------- scenarios
+
+
+def test_control_channel_over_loopback() -> None:
+    with make(control_port=0, serve_in_thread=False) as emu:
+        assert emu.control_address is not None
+        host, port = emu.control_address
+        assert host == "127.0.0.1" and port > 0
+        r = Rig(emu, threaded=False)
+        try:
+            r.motors.enable()
+            with ControlClient(host, port) as ctl:
+                ctl.set_fault("fault_code", 2, motor="FL-L")
+                assert r.motors.cycle(HOLD)[0].fault == 2
+                ctl.clear_faults()
+                ctl.push(220.0, 0.5, "left")
+                for _ in range(75):
+                    r.motors.cycle(HOLD)
+                status = ctl.status()
+                assert abs(status["roll"]) > 1.0  # the paper's push topples the standing robot
+                ctl.reset()
+                status = ctl.status()
+                assert abs(status["roll"]) < 0.05 and 0.14 < status["base_pos"][2] < 0.18
+                with pytest.raises(ControlError, match="unknown op"):
+                    ctl.request(op="levitate")
+                with pytest.raises(ControlError, match="force"):
+                    ctl.push(-5.0, 0.5)
+        finally:
+            r.close()
+
+
+def _trace(seed: int) -> list[tuple[float, ...]]:
+    with make(seed=seed, terrain="blocks:10", serve_in_thread=False) as emu:
+        r = Rig(emu, threaded=False)
+        try:
+            r.motors.enable()
+            out = []
+            for k in range(40):
+                q = 1.6 + 0.4 * math.sin(0.4 * k)
+                states = r.motors.cycle([MotorCommand.hold(q, 8.6, 0.13)] * 8)
+                out.append(tuple(s.q for s in states) + emu.world.base_pose()[0])
+            return out
+        finally:
+            r.close()
+
+
+def test_lockstep_through_can_repeats_exactly_for_a_seed() -> None:
+    assert _trace(5) == _trace(5)
+
+
+def test_realtime_clock_runs_physics_without_commands() -> None:
+    with make(clock="realtime", natnet=False) as emu:
+        tap = open_bus(emu.can_spec)
+        try:
+            deadline = time.monotonic() + 10.0
+            while emu.sim_time < 0.2 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert emu.sim_time >= 0.2
+            sample_times: list[float] = []
+            end = time.monotonic() + 2.0
+            while len(sample_times) < 5 and time.monotonic() < end:
+                msg = tap.recv(timeout=0.1)
+                if msg is not None and msg.arbitration_id == emu.config.imu.sample_time_id:
+                    sample_times.append(int.from_bytes(msg.data, "big") * 1e-4)
+            assert len(sample_times) == 5
+            assert sample_times == sorted(sample_times) and sample_times[-1] > sample_times[0]
+        finally:
+            tap.shutdown()
+
+
+def test_socketcand_transport_serves_the_motor_bus() -> None:
+    with make(can="socketcand:127.0.0.1:0", natnet=False) as emu:
+        assert emu.can_spec.startswith("socketcand:127.0.0.1:")
+        bus = open_bus(emu.can_spec)
+        try:
+            motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.5)
+            motors.enable(timeout_s=0.5)
+            _quiet(emu)
+            t0 = emu.sim_time
+            for _ in range(5):
+                states = motors.cycle(HOLD)
+            assert all(s.fresh for s in states)
+            _quiet(emu)
+            assert emu.sim_time == pytest.approx(t0 + 5 * PERIOD)
+            motors.disable()
+        finally:
+            bus.shutdown()
