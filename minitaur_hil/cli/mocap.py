@@ -112,6 +112,8 @@ def status(
     mocap = _open(source)
     monitor = SourceMonitor()
     console = Console()
+    if not console.is_terminal:  # a log or a pipe: print the whole table once, unwrapped
+        console = Console(width=max(console.width, 160))
     start = time.monotonic()
     try:
         with mocap, Live(console=console, auto_refresh=False, transient=not console.is_terminal) as live:
