@@ -79,6 +79,9 @@ class BusConfig(_Section):
     reply_timeout_s: float = Field(
         default=0.004, gt=0, le=0.1, description="deadline for all replies of one cycle, s"
     )
+    imu_rate_hz: float = Field(
+        default=200.0, ge=0.0, le=2000.0, description="IMU samples per second on this bus (bus-load check)"
+    )
     max_load: float = Field(
         default=0.8, gt=0, le=1.0, description="pre-flight refuses a bus load above this fraction"
     )

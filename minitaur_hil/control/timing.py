@@ -95,9 +95,15 @@ class TimingStats:
     def cycles(self) -> int:
         return min(self._count, self._data.shape[1])
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Copies of the recorded window: period, jitter, bus, compute, software (s)."""
-        data = self._data[:, : self.cycles].copy()
+    def arrays(self, last: int | None = None) -> dict[str, np.ndarray]:
+        """Copies of the recorded window (or of its ``last`` cycles): period, jitter, bus, compute, software (s)."""
+        n, capacity = self.cycles, self._data.shape[1]
+        if last is not None and last < n:
+            end = self._count % capacity
+            idx = np.arange(end - last, end) % capacity
+            data = self._data[:, idx].copy()
+        else:
+            data = self._data[:, :n].copy()
         return {
             "period": data[0],
             "jitter": data[1],
@@ -106,9 +112,10 @@ class TimingStats:
             "software": data[2] + data[3],
         }
 
-    def summary(self) -> TimingSummary:
-        arrays = self.arrays()
-        n = self.cycles
+    def summary(self, last: int | None = None) -> TimingSummary:
+        """Percentiles over the window, or over its ``last`` cycles (cheap enough for a live view)."""
+        arrays = self.arrays(last)
+        n = arrays["bus"].size
         overruns = self.total_overruns - self._overruns_at_reset
 
         def pct(name: str, q: float) -> float:

@@ -1,0 +1,159 @@
+"""Pre-flight check before the first episode (and on the operator's request): a table of checks, all of which
+must pass before motors are enabled.
+
+Checks: every motor replies (to limp commands: kp = kd = 0, harmless while disabled), no fault codes, motor
+temperatures below the limit, joint angles inside the limits (a folded leg would be pulled hard on enable), the
+IMU live and the robot upright, mocap live / tracked / inside the workspace, the calibration loaded, and the
+estimated bus load below ``bus.max_load`` (worst-case stuffed frame lengths, can_bus_budget.md §1–2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from minitaur_hil.can.motor_bus import MotorCommand
+from minitaur_hil.control.devices import readings_from_states
+from minitaur_hil.control.session import RobotSession
+
+__all__ = ["CheckRow", "PreflightReport", "bus_load", "run_preflight", "worst_case_frame_bits"]
+
+#: IMU frames per sample on the bus (Euler, rate of turn, sample time, status) and their payload bytes.
+_IMU_FRAME_BYTES = (6, 6, 4, 4)
+
+
+@dataclass(frozen=True, slots=True)
+class CheckRow:
+    name: str
+    ok: bool
+    detail: str
+
+
+@dataclass(frozen=True, slots=True)
+class PreflightReport:
+    rows: tuple[CheckRow, ...]
+
+    @property
+    def ok(self) -> bool:
+        return all(row.ok for row in self.rows)
+
+    @property
+    def failures(self) -> list[CheckRow]:
+        return [row for row in self.rows if not row.ok]
+
+
+def worst_case_frame_bits(data_bytes: int) -> int:
+    """Bits of a classic standard-ID frame with worst-case stuffing: 47 + 8n + ⌊(33 + 8n)/4⌋."""
+    return 47 + 8 * data_bytes + (33 + 8 * data_bytes) // 4
+
+
+def bus_load(session: RobotSession, imu_rate_hz: float | None = None) -> float:
+    """Fraction of the bus the loop uses: 8 commands + 8 replies per bus cycle, plus the IMU's frames."""
+    cfg = session.config
+    per_cycle = sum(worst_case_frame_bits(8) + worst_case_frame_bits(m.reply_len) for m in cfg.motors)
+    if imu_rate_hz is not None:
+        imu_hz = imu_rate_hz
+    elif session.emulator is not None and cfg.emulator.clock == "lockstep":
+        imu_hz = cfg.rates.bus_hz  # the lockstep emulator sends one IMU sample per bus cycle
+    else:
+        imu_hz = cfg.bus.imu_rate_hz
+    imu_bits = imu_hz * sum(worst_case_frame_bits(n) for n in _IMU_FRAME_BYTES)
+    return (per_cycle * cfg.rates.bus_hz + imu_bits) / cfg.bus.bitrate
+
+
+def run_preflight(session: RobotSession, cycles: int = 10) -> PreflightReport:
+    """Poll the robot with limp commands for ``cycles`` bus cycles and check what came back. Enables nothing."""
+    cfg = session.config
+    bus = session.motor_bus
+    if bus.enabled:
+        raise RuntimeError("pre-flight runs with the motors disabled")
+    limp = [MotorCommand.limp()] * len(bus.configs)
+    replied = np.ones(len(bus.configs), dtype=bool)
+    for _ in range(max(cycles, 1)):
+        states = bus.cycle(limp)
+        replied &= np.array([s.fresh for s in states], dtype=bool)
+    readings = readings_from_states(states)
+    rows: list[CheckRow] = []
+
+    missing = [name for name, ok in zip(bus.names, replied, strict=True) if not ok]
+    rows.append(
+        CheckRow(
+            "motors reply",
+            not missing,
+            f"{int(replied.sum())}/{len(replied)} over {cycles} cycles"
+            + (f"; silent: {missing}" if missing else ""),
+        )
+    )
+    faults = {bus.names[i]: code for i, code in enumerate(readings.fault) if code}
+    rows.append(CheckRow("motor faults", not faults, "none" if not faults else str(faults)))
+    limit = cfg.safety.motor_temperature_max_c
+    temps = readings.temperature
+    hottest = float(np.nanmax(temps)) if np.any(np.isfinite(temps)) else float("nan")
+    rows.append(
+        CheckRow(
+            "motor temperature",
+            limit is None or not np.isfinite(hottest) or hottest <= limit,
+            f"max {hottest:.0f} °C (limit {limit} °C)" if np.isfinite(hottest) else "not reported",
+        )
+    )
+    margin = cfg.safety.joint_margin_rad
+    low, high = cfg.legs.joint_min_rad - margin, cfg.legs.joint_max_rad + margin
+    q = readings.q
+    outside = [bus.names[i] for i in range(len(q)) if not (np.isfinite(q[i]) and low <= q[i] <= high)]
+    rows.append(
+        CheckRow(
+            "joint angles in limits",
+            not outside,
+            f"[{np.nanmin(q):.2f}, {np.nanmax(q):.2f}] rad within [{low:.2f}, {high:.2f}]"
+            if not outside
+            else f"outside [{low:.2f}, {high:.2f}] rad: {outside}",
+        )
+    )
+    imu = session.io.imu.latest()
+    rows.append(
+        CheckRow(
+            "IMU live",
+            imu.fresh and imu.age_s is not None,
+            "no sample"
+            if imu.age_s is None
+            else f"age {imu.age_s * 1e3:.0f} ms, t_sample {imu.t_sample:.3f} s",
+        )
+    )
+    upright = abs(imu.roll) <= cfg.safety.fall_roll_rad and abs(imu.pitch) <= cfg.safety.fall_pitch_rad
+    rows.append(CheckRow("robot upright", upright, f"roll {imu.roll:+.3f} rad, pitch {imu.pitch:+.3f} rad"))
+    rows.extend(_mocap_rows(session))
+    cal = session.calibration
+    rows.append(CheckRow("calibration loaded", True, f"{session.calibration_source} (robot {cal.robot!r})"))
+    load = bus_load(session)
+    rows.append(
+        CheckRow(
+            "bus load",
+            load <= cfg.bus.max_load,
+            f"{load * 100:.0f} % of {cfg.bus.bitrate / 1e6:g} Mbit/s at {cfg.rates.bus_hz:g} Hz "
+            f"(limit {cfg.bus.max_load * 100:.0f} %)",
+        )
+    )
+    return PreflightReport(tuple(rows))
+
+
+def _mocap_rows(session: RobotSession) -> list[CheckRow]:
+    cfg = session.config
+    if session.io.mocap is None:
+        if cfg.mocap.required:
+            return [CheckRow("mocap live", False, "no mocap source configured (mocap.url)")]
+        return [CheckRow("mocap live", True, "not required (mocap.required = false)")]
+    pose = session.io.mocap.latest()
+    if pose is None:
+        return [
+            CheckRow("mocap live", not cfg.mocap.required, f"no pose of body {cfg.mocap.body!r} received")
+        ]
+    x, y, z = pose.pos
+    (x0, x1), (y0, y1) = cfg.safety.workspace_x_m, cfg.safety.workspace_y_m
+    inside = x0 <= x <= x1 and y0 <= y <= y1
+    return [
+        CheckRow(
+            "mocap live", pose.tracked, f"frame {pose.frame}, {'tracked' if pose.tracked else 'UNTRACKED'}"
+        ),
+        CheckRow("inside workspace", inside, f"x {x:+.2f} m, y {y:+.2f} m, z {z:.3f} m"),
+    ]
