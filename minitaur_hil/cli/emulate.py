@@ -1,9 +1,293 @@
-"""CLI commands: emulate (not yet implemented)."""
+"""CLI: ``minitaur-hil emulate`` — the emulated Minitaur as its own process; ``emulate reset|push|fault|status``
+talk to a running one over its emulator-only control channel (never the CAN bus)."""
 
-from __future__ import annotations
+import json
+import time
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
 
 import typer
+from rich.console import Console
+from rich.table import Table
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+DEFAULT_SOCKETCAND_PORT = 29536
+DEFAULT_CONTROL_PORT = 29537
+DEFAULT_NATNET_PORT = 1510
+
+emulate_app = typer.Typer(
+    name="emulate",
+    help="Run the emulated Minitaur (pybullet behind the robot's CAN and NatNet protocols), or control a "
+    "running one.",
+    rich_markup_mode="rich",
+    invoke_without_command=True,
+)
+
+
+class ClockChoice(StrEnum):
+    lockstep = "lockstep"
+    realtime = "realtime"
+
+
+ControlOption = Annotated[
+    str,
+    typer.Option(
+        "--control",
+        help=f"HOST:PORT of the emulator's control channel (default 127.0.0.1:{DEFAULT_CONTROL_PORT}).",
+    ),
+]
+
+
+def _auto_can() -> str:
+    from minitaur_hil.can.spec import kernel_has_can
+
+    has_can, _ = kernel_has_can()
+    if has_can and Path("/sys/class/net/vcan0").exists():
+        return "socketcan:vcan0"
+    return f"socketcand:127.0.0.1:{DEFAULT_SOCKETCAND_PORT}"
+
+
+@emulate_app.callback()
+def emulate(
+    ctx: typer.Context,
+    *,
+    can: Annotated[
+        str,
+        typer.Option(
+            help="CAN transport: 'auto' (socketcan:vcan0 where the kernel has it, else the socketcand "
+            f"server on 127.0.0.1:{DEFAULT_SOCKETCAND_PORT}), socketcan:CHANNEL, socketcand:HOST:PORT "
+            "(served here; PORT 0 = free), or virtual:NAME (in-process only).",
+        ),
+    ] = "auto",
+    clock: Annotated[
+        ClockChoice,
+        typer.Option(
+            help="lockstep: physics advances one control period per full set of 8 motor "
+            "commands; realtime: physics paced to the wall clock at 1 kHz."
+        ),
+    ] = ClockChoice.realtime,
+    control_period: Annotated[
+        float,
+        typer.Option(help="Lockstep: sim seconds advanced per full command set (the bus cycle period), s."),
+    ] = 0.02,
+    terrain: Annotated[
+        str, typer.Option(help="flat, slope:DEG (ramp up; negative = down), blocks:N, steps:H (metres).")
+    ] = "flat",
+    seed: Annotated[int, typer.Option(help="Seed of the terrain layout, randomisation and faults.")] = 0,
+    randomize: Annotated[
+        bool, typer.Option(help="Randomise masses, friction, battery voltage, motor strength per reset.")
+    ] = False,
+    gui: Annotated[bool, typer.Option(help="Open the pybullet window to watch the robot.")] = False,
+    natnet: Annotated[bool, typer.Option(help="Stream the base pose over NatNet (Y-up, 120 Hz).")] = True,
+    natnet_host: Annotated[str, typer.Option(help="Address the NatNet server binds to.")] = "127.0.0.1",
+    natnet_port: Annotated[
+        int, typer.Option(help=f"NatNet command port (Motive's is {DEFAULT_NATNET_PORT}; 0 = free).")
+    ] = DEFAULT_NATNET_PORT,
+    control_port: Annotated[
+        int, typer.Option(help="Port of the emulator-only control channel on 127.0.0.1 (0 = free).")
+    ] = DEFAULT_CONTROL_PORT,
+    duration: Annotated[
+        float, typer.Option(help="Stop after this many wall-clock seconds (0 = run until Ctrl-C).")
+    ] = 0.0,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print the addresses as one JSON line (for scripts).")
+    ] = False,
+) -> None:
+    """Run the emulated robot until Ctrl-C, printing where to connect (CAN, NatNet, control)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from minitaur_hil.emulator import Emulator, EmulatorConfig
+    from minitaur_hil.emulator.randomization import RandomizationRanges
+
+    spec = _auto_can() if can == "auto" else can
+    try:
+        config = EmulatorConfig(
+            can=spec,
+            clock=clock.value,
+            seed=seed,
+            terrain=terrain,
+            gui=gui,
+            natnet=natnet,
+            natnet_host=natnet_host,
+            natnet_port=natnet_port,
+            control_period_s=control_period,
+            control_port=control_port,
+            randomization=RandomizationRanges.minitaur_v0() if randomize else RandomizationRanges(),
+        )
+        emulator = Emulator(config)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_USAGE) from None
+    try:
+        emulator.start()
+    except OSError as exc:
+        emulator.close()
+        typer.echo(f"error: cannot serve the emulator: {exc}", err=True)
+        raise typer.Exit(EXIT_FAILURE) from None
+    try:
+        _announce(emulator, json_out)
+        _run(emulator, duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.close()
+
+
+def _announce(emulator: Any, json_out: bool) -> None:
+    control = emulator.control_address
+    info = {
+        "can": emulator.can_spec,
+        "natnet": emulator.natnet_url,
+        "control": None if control is None else f"{control[0]}:{control[1]}",
+        "clock": emulator.config.clock,
+        "terrain": emulator.config.terrain,
+        "seed": emulator.config.seed,
+    }
+    if json_out:
+        typer.echo(json.dumps(info), nl=True)
+        return
+    table = Table(title="minitaur-hil emulator: connect here")
+    table.add_column("what")
+    table.add_column("address / value", no_wrap=True)
+    for key, value in info.items():
+        table.add_row(key, "-" if value is None else str(value))
+    Console().print(table)
+    typer.echo("robot config: bus.spec = the can address, mocap.url = the natnet address. Ctrl-C stops.")
+
+
+def _run(emulator: Any, duration: float) -> None:
+    start = time.monotonic()
+    while duration <= 0.0 or time.monotonic() - start < duration:
+        time.sleep(0.05 if duration <= 0.0 else min(0.05, max(0.0, duration - (time.monotonic() - start))))
+
+
+def _client(control: str) -> Any:
+    from minitaur_hil.emulator.control_channel import ControlClient, ControlError
+
+    host, _, port_text = control.rpartition(":")
+    try:
+        port = int(port_text)
+    except ValueError:
+        typer.echo(f"error: --control must be HOST:PORT, got {control!r}", err=True)
+        raise typer.Exit(EXIT_USAGE) from None
+    try:
+        return ControlClient(host or "127.0.0.1", port)
+    except ControlError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_FAILURE) from None
+
+
+def _call(control: str, op: str, **args: Any) -> Any:
+    from minitaur_hil.emulator.control_channel import ControlError
+
+    with _client(control) as client:
+        try:
+            return client.request(op=op, **args)
+        except ControlError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(EXIT_USAGE if "Error:" in str(exc) else EXIT_FAILURE) from None
+
+
+_DEFAULT_CONTROL = f"127.0.0.1:{DEFAULT_CONTROL_PORT}"
+
+
+@emulate_app.command()
+def reset(control: ControlOption = _DEFAULT_CONTROL) -> None:
+    """Put the emulated robot back in its start pose (re-randomised when --randomize is on)."""
+    _call(control, "reset")
+    typer.echo("reset")
+
+
+@emulate_app.command()
+def push(
+    force: Annotated[float, typer.Argument(help="Force, N (the paper's test: 220).")],
+    duration: Annotated[float, typer.Option(help="How long the force acts, sim seconds.")] = 0.5,
+    direction: Annotated[
+        str, typer.Option(help="left, right, forward or backward, relative to the robot's heading.")
+    ] = "left",
+    control: ControlOption = _DEFAULT_CONTROL,
+) -> None:
+    """Push the robot's base with FORCE newtons for --duration seconds."""
+    _call(control, "push", force_n=force, duration_s=duration, direction=direction)
+    typer.echo(f"pushing {force:g} N {direction} for {duration:g} s")
+
+
+@emulate_app.command()
+def fault(
+    knob: Annotated[
+        str,
+        typer.Argument(
+            help="drop_replies, drop_rate, reply_latency_s, corrupt, fault_code, silent, "
+            "imu_dropout, imu_drop_next, mocap_loss, mocap_drop_rate, mocap_occluded, mocap_nan; "
+            "or 'clear' to remove every fault."
+        ),
+    ],
+    value: Annotated[str, typer.Argument(help="Value: a number, true/false, or a corrupt mode.")] = "",
+    motor: Annotated[
+        str | None, typer.Option(help="Motor name (FL-L ... BR-R) or index 0..7; default: all.")
+    ] = None,
+    control: ControlOption = _DEFAULT_CONTROL,
+) -> None:
+    """Inject a fault (or 'clear' them all) on the running emulator."""
+    if knob == "clear":
+        _call(control, "clear_faults")
+        typer.echo("faults cleared")
+        return
+    _call(control, "fault", knob=knob, value=_parse_value(value), motor=motor)
+    typer.echo(f"{knob} = {value}" + (f" on {motor}" if motor else ""))
+
+
+def _parse_value(text: str) -> Any:
+    lowered = text.strip().lower()
+    if lowered in ("true", "on", "yes"):
+        return True
+    if lowered in ("false", "off", "no", ""):
+        return False if lowered else None
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+@emulate_app.command()
+def status(
+    control: ControlOption = _DEFAULT_CONTROL,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the raw status as JSON.")] = False,
+) -> None:
+    """Show sim time, base pose, steps and active faults of the running emulator."""
+    result = _call(control, "status")
+    if json_out:
+        typer.echo(json.dumps(result))
+        return
+    table = Table(title="emulator status")
+    table.add_column("field")
+    table.add_column("value")
+    for key in ("sim_time", "clock", "control_steps", "realtime_overruns", "can", "natnet", "terrain"):
+        value = result.get(key)
+        table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
+    x, y, z = result["base_pos"]
+    table.add_row("base x y z (m)", f"{x:.3f} {y:.3f} {z:.3f}")
+    table.add_row("roll pitch (rad)", f"{result['roll']:.3f} {result['pitch']:.3f}")
+    active = _active_faults(result["faults"])
+    table.add_row("faults", ", ".join(active) if active else "none")
+    Console().print(table)
+
+
+def _active_faults(faults: dict[str, Any]) -> list[str]:
+    out = []
+    for name, knobs in faults.get("motors", {}).items():
+        out += [f"{name}.{k}={v}" for k, v in knobs.items() if v not in (0, 0.0, False, "")]
+    out += [f"{k}={v}" for k, v in faults.items() if k != "motors" and v not in (0, 0.0, False, "")]
+    return out
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    """Add ``emulate`` (run) and its control sub-commands to the root app."""
+    app.add_typer(emulate_app, name="emulate")
