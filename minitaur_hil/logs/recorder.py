@@ -66,6 +66,8 @@ class EpisodeRecorder:
     :param fsync: fsync on every flush (off only for throwaway logs).
     :param on_file_complete: called in the writer thread with the final path of each finished file.
     :param recover_leftovers: salvage ``*.mcap.part`` files left in ``episodes_dir`` by a crash, first.
+    :param gil_slice_s: the writer releases the GIL after at most this much work in a row, so that the
+        control thread never waits longer for it (see ``scripts/bench_recorder.py``).
     """
 
     def __init__(
@@ -82,6 +84,7 @@ class EpisodeRecorder:
         fsync: bool = True,
         on_file_complete: Callable[[Path], None] | None = None,
         recover_leftovers: bool = True,
+        gil_slice_s: float = 0.0005,
     ) -> None:
         if episodes_per_file < 1:
             raise ValueError(f"episodes_per_file must be >= 1, got {episodes_per_file}")
@@ -105,6 +108,7 @@ class EpisodeRecorder:
         self._chunk_size = chunk_size
         self._fsync = fsync
         self._on_file_complete = on_file_complete
+        self._gil_slice_s = gil_slice_s
 
         self._queue: deque[_Item] = deque()
         self._wake = threading.Event()
@@ -234,6 +238,8 @@ class EpisodeRecorder:
 
     def _run(self) -> None:
         queue = self._queue
+        clock = time.perf_counter
+        slice_start = clock()
         while True:
             try:
                 item = queue.popleft()
@@ -242,6 +248,7 @@ class EpisodeRecorder:
                 wait = max(0.001, min(0.01, self._flush_interval_s - (time.monotonic() - self._last_flush)))
                 self._wake.wait(wait)
                 self._wake.clear()
+                slice_start = clock()
                 continue
             self._high_water = max(self._high_water, len(queue) + 1)
             try:
@@ -250,6 +257,12 @@ class EpisodeRecorder:
             except Exception as exc:  # noqa: BLE001 -- a disk error must not kill the thread: count and carry on
                 self._writer_error(exc)
             self._maybe_flush()
+            if clock() - slice_start > self._gil_slice_s:
+                # Encoding holds the GIL; a thread waiting for it (the control loop, back from a CAN
+                # reply) would otherwise wait for the interpreter's switch interval (5 ms by default).
+                # Sleeping releases it now, so the wait is bounded by one slice.
+                time.sleep(0)
+                slice_start = clock()
 
     def _handle(self, item: _Item) -> bool:
         """Process one queued item; True when the recorder is closing."""
