@@ -1,9 +1,301 @@
-"""CLI commands: robot (not yet implemented)."""
+"""CLI commands ``stand`` and ``walk``: run the robot (or the built-in emulator) with a live view of its state and
+of the safety supervisor.
 
-from __future__ import annotations
+Exit codes: 0 ok (time limit, operator stop), 1 failure (pre-flight failed, an error), 2 usage or config error,
+3 safety trip (a watchdog ended an episode, or a SafeStop could not confirm every motor disabled).
+"""
+
+import contextlib
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+if TYPE_CHECKING:
+    from minitaur_hil.config import RobotConfig
+    from minitaur_hil.control.loop import ControlLoop
+    from minitaur_hil.control.preflight import PreflightReport
+    from minitaur_hil.control.session import RobotSession
+    from minitaur_hil.safety.operator import OperatorStop
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFETY = 0, 1, 2, 3
+
+RobotOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--robot", help="Robot TOML file (see examples/). Default: the built-in emulator, in-process."
+    ),
+]
+ClockOption = Annotated[
+    str | None,
+    typer.Option(
+        "--clock",
+        help="Emulator only: 'lockstep' (as fast as physics) or 'realtime'. Default: the robot file's.",
+    ),
+]
+
+
+def _console() -> Console:
+    return Console(highlight=False)
+
+
+def _load(robot: Path | None, clock: str | None) -> "RobotConfig":
+    from minitaur_hil.config import RobotConfigError, load_robot_config
+
+    console = _console()
+    try:
+        config = load_robot_config(robot)
+        if clock is not None:
+            if not config.is_emulated:
+                raise RobotConfigError(str(robot), ["--clock: only for the emulator (mode = 'emulator')"])
+            if clock not in ("lockstep", "realtime"):
+                raise RobotConfigError("--clock", [f"--clock: {clock!r} is not 'lockstep' or 'realtime'"])
+            emulator = config.emulator.model_copy(update={"clock": clock})
+            config = config.model_copy(update={"emulator": emulator})
+    except RobotConfigError as err:
+        console.print(f"[red]{err}[/red]")
+        raise typer.Exit(EXIT_USAGE) from None
+    return config
+
+
+def _open(config: "RobotConfig") -> "RobotSession":
+    from minitaur_hil.control.session import describe, open_robot
+
+    console = _console()
+    try:
+        session = open_robot(config)
+    except Exception as err:  # noqa: BLE001 - a bus that will not open, a bad calibration file
+        console.print(f"[red]cannot open the robot: {err}[/red]")
+        raise typer.Exit(EXIT_FAILURE) from None
+    facts = describe(session)
+    console.print("  ".join(f"[bold]{k}[/bold] {v}" for k, v in facts.items()))
+    return session
+
+
+def _preflight_table(report: "PreflightReport") -> Table:
+    table = Table(title="pre-flight check", title_justify="left")
+    table.add_column("check")
+    table.add_column("result")
+    table.add_column("detail")
+    for row in report.rows:
+        table.add_row(row.name, "[green]ok[/green]" if row.ok else "[red]FAIL[/red]", row.detail)
+    return table
+
+
+def _status_view(loop: "ControlLoop") -> Group:
+    """The live table: motors, IMU, mocap, safety and timing, from the loop's latest status."""
+    status = loop.status
+    motors = Table(title="motors", title_justify="left")
+    for column in ("motor", "q rad", "q_des rad", "qd rad/s", "tau N·m", "temp °C", "fault", "reply"):
+        motors.add_column(column, justify="right")
+    if status is not None:
+        m = status.motors
+        names = [c.name for c in loop.config.motors]
+        for i, name in enumerate(names):
+            motors.add_row(
+                name,
+                f"{m.q[i]:+.3f}",
+                f"{status.q_des[i]:+.3f}",
+                f"{m.qd[i]:+.2f}",
+                f"{m.tau[i]:+.2f}",
+                f"{m.temperature[i]:.0f}",
+                str(m.fault[i]) if m.fault[i] else "-",
+                "ok" if m.fresh[i] else "[red]missed[/red]",
+            )
+    state = Table(title="state and safety", title_justify="left", show_header=False)
+    state.add_column("what")
+    state.add_column("value")
+    if status is not None:
+        imu = status.imu
+        state.add_row(
+            "mode", f"{status.mode}  episode {status.episode}  step {max(status.step, 0)}  t {status.t:.2f} s"
+        )
+        state.add_row(
+            "IMU",
+            f"roll {imu.roll:+.3f}  pitch {imu.pitch:+.3f} rad  rates {imu.roll_rate:+.2f} {imu.pitch_rate:+.2f} rad/s",
+        )
+        pose = status.pose
+        state.add_row(
+            "mocap",
+            "-"
+            if pose is None
+            else f"x {pose.pos[0]:+.3f}  y {pose.pos[1]:+.3f}  z {pose.pos[2]:.3f} m"
+            f"  {'tracked' if pose.tracked else '[red]untracked[/red]'}",
+        )
+        state.add_row("safety", "ok" if status.event is None else f"[red]{status.event.reason.value}[/red]")
+    timing = loop.timing.summary(last=250)
+    state.add_row(
+        "timing",
+        f"software p50 {timing.software_p50 * 1e3:.2f} / p99 {timing.software_p99 * 1e3:.2f} ms  "
+        f"jitter p99 {timing.jitter_p99 * 1e3:.2f} ms  overruns {loop.timing.total_overruns}",
+    )
+    state.add_row("stop", "q or Ctrl-C: damp, then disable")
+    return Group(motors, state)
+
+
+@contextlib.contextmanager
+def _key_stop(operator: "OperatorStop") -> Iterator[None]:
+    """On a terminal, 'q' or space requests an operator stop (cbreak mode, restored on exit)."""
+    if not sys.stdin.isatty():
+        yield
+        return
+    import select
+    import termios
+    import tty
+
+    fd = sys.stdin.fileno()
+    saved = termios.tcgetattr(fd)
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            ready, _, _ = select.select([sys.stdin], [], [], 0.1)
+            if ready and sys.stdin.read(1) in ("q", " "):
+                operator.request("key")
+
+    tty.setcbreak(fd)
+    thread = threading.Thread(target=watch, name="key-stop", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join(1.0)
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def _live(loop: "ControlLoop") -> contextlib.AbstractContextManager[Any]:
+    stack = contextlib.ExitStack()
+    stack.enter_context(_key_stop(loop.operator))
+    stack.enter_context(
+        Live(get_renderable=lambda: _status_view(loop), refresh_per_second=4, console=_console())
+    )
+    return stack
+
+
+def stand(
+    robot: RobotOption = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="Seconds to hold the pose. Default: until q or Ctrl-C.")
+    ] = None,
+    clock: ClockOption = None,
+) -> None:
+    """Hold the nominal pose (swing 0, extension 2.0 rad) with the paper's gains, with a live view of the motors,
+    the IMU, mocap and the safety supervisor. Ends with damping, then disable."""
+    from minitaur_hil.control.loop import ControlLoop
+    from minitaur_hil.control.preflight import run_preflight
+    from minitaur_hil.safety.reasons import ReasonCode
+
+    config = _load(robot, clock)
+    console = _console()
+    with _open(config) as session:
+        if session.is_emulated:
+            session.reset_robot()
+        report = run_preflight(session)
+        console.print(_preflight_table(report))
+        if not report.ok:
+            raise typer.Exit(EXIT_FAILURE)
+        loop = ControlLoop(config, session.io, session.clock)
+        if session.is_emulated:
+            session.reset_robot()
+        with loop.operator.signals(), _live(loop):
+            result = loop.stand(duration_s=duration)
+    reason = result.reason
+    console.print(f"stand ended: {reason.value}" + (f" — {result.event.message}" if result.event else ""))
+    if result.safe_stop is None or not result.safe_stop.confirmed:
+        console.print("[red]SafeStop did not confirm every motor disabled: cut motor power.[/red]")
+        raise typer.Exit(EXIT_SAFETY)
+    if reason not in (ReasonCode.TIME_LIMIT, ReasonCode.OPERATOR_STOP):
+        raise typer.Exit(EXIT_SAFETY)
+
+
+def walk(
+    policy: Annotated[
+        Path, typer.Option("--policy", help="Exported policy file (minitaur-hil-policy .npz).")
+    ],
+    robot: RobotOption = None,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Number of episodes. Default: 1.")] = 1,
+    max_steps: Annotated[
+        int | None,
+        typer.Option("--max-steps", min=1, help="Policy steps per episode. Default: episode.max_steps."),
+    ] = None,
+    auto_reset: Annotated[
+        bool,
+        typer.Option("--auto-reset", help="Emulator only: reset the robot between episodes without asking."),
+    ] = False,
+    smoothing_episode: Annotated[
+        int | None,
+        typer.Option(
+            "--smoothing-episode",
+            min=0,
+            help="Episode index for the action-smoothing schedule. Default: past the schedule (no smoothing).",
+        ),
+    ] = None,
+    clock: ClockOption = None,
+) -> None:
+    """Run a trained policy for N episodes (deterministic, numpy forward pass) with the same live view. Between
+    episodes: Enter continues, s stops, r re-runs the pre-flight check."""
+    from minitaur_hil.config import RobotConfig
+    from minitaur_hil.control.bench import run_bench
+    from minitaur_hil.control.loop import ControlLoop
+    from minitaur_hil.rl.numpy_policy import NumpyPolicy
+    from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
+    from minitaur_hil.safety.reasons import ReasonCode
+
+    config: RobotConfig = _load(robot, clock)
+    console = _console()
+    if auto_reset and not config.is_emulated:
+        console.print(
+            "[red]--auto-reset exists for the emulator only; on hardware the operator resets the robot.[/red]"
+        )
+        raise typer.Exit(EXIT_USAGE)
+    try:
+        net = NumpyPolicy.load(policy)
+    except (OSError, ValueError, KeyError) as err:
+        console.print(f"[red]cannot load policy {policy}: {err}[/red]")
+        raise typer.Exit(EXIT_USAGE) from None
+    if net.obs_dim != INPUT_DIM or int(net.action_spec["dim"]) != ACT_DIM:
+        console.print(
+            f"[red]policy {policy} maps {net.obs_dim} → {net.action_spec['dim']}, need {INPUT_DIM} → 8[/red]"
+        )
+        raise typer.Exit(EXIT_USAGE)
+    if max_steps is not None:
+        config = config.model_copy(
+            update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
+        )
+    first = config.legs.smoothing_episodes if smoothing_episode is None else smoothing_episode
+    with _open(config) as session:
+        loop = ControlLoop(config, session.io, session.clock)
+        with loop.operator.signals():
+            run = run_bench(
+                session,
+                loop,
+                lambda x: net(x).astype("float64"),
+                episodes,
+                auto_reset=auto_reset,
+                first_index=first,
+                say=console.print,
+                ask=lambda text: console.input(text),
+                show_preflight=lambda report: console.print(_preflight_table(report)),
+                episode_context=lambda index: _live(loop),
+            )
+    if run.preflight_failed:
+        raise typer.Exit(EXIT_FAILURE)
+    if run.unsafe_stop:
+        raise typer.Exit(EXIT_SAFETY)
+    trips = [r for r in run.results if r.reason not in (ReasonCode.TIME_LIMIT, ReasonCode.OPERATOR_STOP)]
+    console.print(f"{len(run.results)} episode(s); {len(trips)} ended by a safety trip")
+    if trips:
+        raise typer.Exit(EXIT_SAFETY)
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    """Add ``stand`` and ``walk`` to the root app."""
+    app.command("stand")(stand)
+    app.command("walk")(walk)

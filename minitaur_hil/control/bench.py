@@ -5,7 +5,8 @@ The prompt says what ended the episode and asks the operator to reset the robot:
 the emulator only and is refused on hardware. A SafeStop that could not confirm every motor disabled ends the run
 at once: nobody should walk up to a robot whose motors may still be live.
 
-The I/O is injected (``ask`` reads one answer, ``say`` prints), so the CLI uses the terminal and tests use lists.
+In the emulator the robot is reset (``Emulator.reset``) before every episode and every pre-flight, prompt or
+not: the prompt then only paces the run. The I/O is injected (``ask`` reads one answer, ``say`` prints), so the CLI uses the terminal and tests use lists.
 """
 
 from __future__ import annotations
@@ -99,6 +100,8 @@ def run_bench(
     shown = show_preflight or (lambda report: None)
 
     def preflight() -> bool:
+        if session.is_emulated:
+            session.reset_robot()  # an emulated robot cannot be put back by hand
         report = run_preflight(session)
         run.preflights.append(report)
         shown(report)
@@ -109,6 +112,8 @@ def run_bench(
         return run
     for k in range(episodes):
         index = first_index + k
+        if session.is_emulated:
+            session.reset_robot()  # the operator's reset, in the emulator (also after the pre-flight's cycles)
         with episode_context(index) if episode_context is not None else nullcontext():
             result = loop.run_episode(policy, episode_index=index)
         run.results.append(result)
@@ -126,7 +131,6 @@ def run_bench(
             break
         if auto_reset:
             say(reset_prompt(result, None))
-            session.reset_robot()
             loop.operator.clear()
             continue
         while True:

@@ -242,8 +242,9 @@ class ControlLoop:
         return max(self.clock.monotonic() - pose.t_receive, 0.0)
 
     def _stand_up(self, mode: str, episode: int) -> SafetyEvent | None:
-        """One limp cycle to read the pose, then a linear ramp to the nominal pose with the walking gains."""
-        limp = self._bus_cycle(self.nominal, 0.0, 0.0)
+        """One damping cycle (kp = 0) to read the pose, then a linear ramp to the nominal pose with the walking
+        gains: the set-point starts at the measured angles, so enabling never kicks."""
+        limp = self._bus_cycle(self.nominal, 0.0, self.config.gains.kd)
         self._finish(limp)
         if limp.event is not None:
             return limp.event

@@ -62,8 +62,10 @@ def bus_load(session: RobotSession, imu_rate_hz: float | None = None) -> float:
     return (per_cycle * cfg.rates.bus_hz + imu_bits) / cfg.bus.bitrate
 
 
-def run_preflight(session: RobotSession, cycles: int = 10) -> PreflightReport:
-    """Poll the robot with limp commands for ``cycles`` bus cycles and check what came back. Enables nothing."""
+def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
+    """Poll the robot with limp commands for ``cycles`` bus cycles and check what came back. Enables nothing.
+
+    (In lockstep emulation each cycle is a physics period of a limp robot, which sinks: keep ``cycles`` small.)"""
     cfg = session.config
     bus = session.motor_bus
     if bus.enabled:
