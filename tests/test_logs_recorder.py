@@ -92,8 +92,31 @@ def test_n_episodes_per_file_and_messages_between_episodes_are_kept(tmp_path: Pa
     assert all(a.observation.shape == (4, 12) and a.action.shape == (3, 8) for a in arrays)
 
 
-def test_messages_after_the_last_one_episode_file_go_to_a_post_file(tmp_path: Path) -> None:
+def test_steps_handed_over_after_end_episode_still_land_in_their_episode(tmp_path: Path) -> None:
+    # The loop's sink thread may deliver the last step after the collector called end_episode.
     with EpisodeRecorder(tmp_path, fsync=False) as rec:
+        rec.start_episode(0, t_ns=1)
+        for k in range(3):
+            rec.log(channels.OBSERVATION, 10 + k, {"episode": 0, "step": k, "obs": [float(k)] * 12})
+            rec.log(channels.ACTION, 10 + k, {"episode": 0, "step": k, "action": [0.5] * 8})
+            rec.log(channels.REWARD, 10 + k, {"episode": 0, "step": k, "reward": 1.0})
+        rec.end_episode({"terminated": True, "reason": "fall"}, t_ns=20)
+        rec.log(channels.OBSERVATION, 13, {"episode": 0, "step": 3, "obs": [3.0] * 12})  # s_T, late
+        rec.log(channels.SAFETY, 21, {"episode": 0, "level": "info", "reason": "safe_stop_confirmed"})
+        assert rec.flush()
+        assert (tmp_path / "000000.mcap.part").is_file()  # still open, lingering for late messages
+        rec.start_episode(1, t_ns=30)  # the next episode finishes it
+        assert rec.flush()
+        assert (tmp_path / "000000.mcap").is_file()
+        rec.end_episode({}, t_ns=40)
+    (episode,) = episodes_in_file(tmp_path / "000000.mcap")
+    assert episode.complete and episode.steps == 3 and episode.observation.shape == (4, 12)
+    assert episode.terminated and not episode.truncated
+    assert [e["reason"] for e in episode.safety_events] == ["safe_stop_confirmed"]
+
+
+def test_messages_after_the_last_one_episode_file_go_to_a_post_file(tmp_path: Path) -> None:
+    with EpisodeRecorder(tmp_path, fsync=False, finish_linger_s=0) as rec:
         _log_episode(rec, 4, steps=2, t0=1_000)
         rec.log(channels.SAFETY, 10**9, {"level": "trip", "reason": "safe_stop_confirmed"})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["000004-post.mcap", "000004.mcap"]

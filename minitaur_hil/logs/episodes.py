@@ -162,7 +162,7 @@ def _episode_arrays(log: LogFile, span: EpisodeSpan) -> EpisodeArrays:
         ),
         terminated=terminated,
         truncated=truncated,
-        end_reason=str(summary.get("end_reason", "" if ended else "log cut short")),
+        end_reason=str(summary.get("end_reason", summary.get("reason", "")) if ended else "log cut short"),
         complete=complete,
         summary=summary,
         mocap_t=np.asarray(mocap_times, dtype=np.float64) / 1e9,

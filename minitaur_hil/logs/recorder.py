@@ -8,9 +8,11 @@ end, so a kill -9 loses at most the last ``flush_interval_s`` plus the writer's 
 
 Files: one per ``episodes_per_file`` episodes, ``episodes/NNNNNN.mcap`` named by the first episode's index,
 written as ``NNNNNN.mcap.part`` and renamed when finished. Each file carries the attachments (DBC,
-calibration, config) and the run metadata. Messages logged between two episodes (a safe stop after the end, an
-operator prompt) are kept and written into the next file; at :meth:`close` with no next episode they go into
-``NNNNNN-post.mcap`` after the last episode's file.
+calibration, config) and the run metadata. A full file stays open for ``finish_linger_s`` after its last
+episode's end (or until the next episode starts, or :meth:`close`): the loop hands step records over through
+its own queue, so the last steps, the safe stop's events and late CAN frames can arrive after ``end_episode``
+and still land in that episode's file. Messages later than that are kept and written into the next file; at
+:meth:`close` with no next episode they go into ``NNNNNN-post.mcap``.
 """
 
 from __future__ import annotations
@@ -66,6 +68,8 @@ class EpisodeRecorder:
     :param fsync: fsync on every flush (off only for throwaway logs).
     :param on_file_complete: called in the writer thread with the final path of each finished file.
     :param recover_leftovers: salvage ``*.mcap.part`` files left in ``episodes_dir`` by a crash, first.
+    :param finish_linger_s: how long a full file stays open after its last episode ended, for the
+        messages still on their way (s; 0 = finish at once).
     :param gil_slice_s: the writer releases the GIL after at most this much work in a row, so that the
         control thread never waits longer for it (see ``scripts/bench_recorder.py``).
     """
@@ -85,6 +89,7 @@ class EpisodeRecorder:
         on_file_complete: Callable[[Path], None] | None = None,
         recover_leftovers: bool = True,
         gil_slice_s: float = 0.0005,
+        finish_linger_s: float = 1.0,
     ) -> None:
         if episodes_per_file < 1:
             raise ValueError(f"episodes_per_file must be >= 1, got {episodes_per_file}")
@@ -109,6 +114,8 @@ class EpisodeRecorder:
         self._fsync = fsync
         self._on_file_complete = on_file_complete
         self._gil_slice_s = gil_slice_s
+        self._finish_linger_s = finish_linger_s
+        self._finish_due: float | None = None  # monotonic time at which the full, open file is finished
 
         self._queue: deque[_Item] = deque()
         self._wake = threading.Event()
@@ -322,6 +329,8 @@ class EpisodeRecorder:
         if self._episode is not None:
             log.warning("episode %d started before episode %d ended; ending it", index, self._episode)
             self._end({"end_reason": "not ended (next episode started)"}, t_ns)
+        if self._finish_due is not None:  # the previous file is full and lingering: finish it now
+            self._finish_file()
         file = self._file if self._file is not None else self._open(f"{index:06d}")
         self._episode = index
         self._last_index = index
@@ -346,10 +355,11 @@ class EpisodeRecorder:
         )
         file.add_metadata(f"episode/{index:06d}", summary)
         self._episode = None
+        self._flush_now()
         if len(self._file_episodes) >= self._episodes_per_file:
-            self._finish_file()
-        else:
-            self._flush_now()
+            self._finish_due = time.monotonic() + self._finish_linger_s
+            if self._finish_linger_s <= 0:
+                self._finish_file()
 
     def _finish_file(self) -> None:
         file = self._file
@@ -366,6 +376,7 @@ class EpisodeRecorder:
             },
         )
         self._file = None
+        self._finish_due = None
         path = file.finish()
         self._completed.append(path)
         if self._on_file_complete is not None:
@@ -390,6 +401,8 @@ class EpisodeRecorder:
         self._last_flush = time.monotonic()
 
     def _maybe_flush(self) -> None:
+        if self._finish_due is not None and time.monotonic() >= self._finish_due:
+            self._finish_file()
         if time.monotonic() - self._last_flush < self._flush_interval_s:
             return
         if self._file is not None and self._file.dirty:
