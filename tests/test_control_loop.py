@@ -1,96 +1,24 @@
-"""The control loop against the drivers' device models on a virtual bus, in single-thread lockstep.
-
-The rig: 8 ``EmulatedMotor`` + ``EmulatedImu`` served by a ``DeviceHost`` that the ``MotorBus`` polls right after
-sending (``after_send``), and each motor driving one joint on a stand (inertia, viscous friction, no gravity),
-integrated in sim time after every full set of commands. Deterministic and fast; the pybullet emulator is
-exercised in test_control_exit_paths.py.
+"""The control loop against the drivers' device models on a virtual bus, in single-thread lockstep
+(``control.stand_rig.LockstepLockstepStandRig``: a robot on a stand, no pybullet). Deterministic and fast; the pybullet
+emulator is exercised in test_control_exit_paths.py and test_control_cli.py.
 """
 
 from __future__ import annotations
 
-import uuid
 from collections.abc import Callable, Iterator
 from typing import Any
 
-import can
 import jsonschema
 import numpy as np
 import pytest
 
-from minitaur_hil.can.config import ImuConfig, default_motor_configs
-from minitaur_hil.can.devices import DeviceHost, EmulatedImu, EmulatedMotor, FrameEvent
-from minitaur_hil.can.imu import Imu
-from minitaur_hil.can.motor_bus import MotorBus
-from minitaur_hil.can.spec import open_bus
 from minitaur_hil.config import RobotConfig, parse_robot_config
-from minitaur_hil.control.clock import SimClock
-from minitaur_hil.control.devices import ImuAdapter, MotorBusAdapter, RobotIO
+from minitaur_hil.control.devices import RobotIO
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.records import BoundedSink, StepRecord
+from minitaur_hil.control.stand_rig import LockstepStandRig
 from minitaur_hil.logs.channels import CHANNELS, timestamp
 from minitaur_hil.safety.reasons import ReasonCode
-
-SUBSTEP_S = 0.001
-
-
-class StandRig:
-    """Device models + joints on a stand, advanced in sim time when a full command set arrives."""
-
-    def __init__(self, period_s: float, pose: float = 2.0) -> None:
-        self.period_s = period_s
-        self.t = 0.0
-        self.channel = f"control-test-{uuid.uuid4().hex}"
-        self.configs = default_motor_configs()
-        self.motors = [EmulatedMotor(c, clock=lambda: self.t) for c in self.configs]
-        self.imu = EmulatedImu(ImuConfig())
-        self.bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
-        self.host = DeviceHost(self.bus, self.motors, self.imu)
-        self.host.on_after_frame(self._after_frame)
-        self.direction = np.array([c.direction for c in self.configs], dtype=float)
-        self.q = np.full(8, pose)  # joint side
-        self.qd = np.zeros(8)
-        #: Roll as a function of sim time (a test tilts the robot with it).
-        self.roll_at: Callable[[float], float] = lambda t: 0.0
-        self._publish()
-        self.host.send_imu()
-
-    def _after_frame(self, event: FrameEvent) -> None:
-        if not event.full_set:
-            return
-        for _ in range(round(self.period_s / SUBSTEP_S)):
-            for i, motor in enumerate(self.motors):
-                d = self.direction[i]
-                tau = d * motor.torque(d * self.q[i], d * self.qd[i], SUBSTEP_S)
-                self.qd[i] += (tau - 0.08 * self.qd[i]) / 0.004 * SUBSTEP_S
-                self.q[i] += self.qd[i] * SUBSTEP_S
-            self.t += SUBSTEP_S
-        self._publish()
-        self.host.send_imu()
-
-    def _publish(self) -> None:
-        for i, motor in enumerate(self.motors):
-            d = self.direction[i]
-            motor.set_measured(d * self.q[i], d * self.qd[i], 0.0)
-        self.imu.set_measured(self.roll_at(self.t), 0.0, 0.0, 0.0, self.t)
-
-    def robot_io(self, reply_timeout_s: float = 0.005) -> RobotIO:
-        bus = open_bus(f"virtual:{self.channel}")
-        imu = Imu(ImuConfig())
-        motor_bus = MotorBus(
-            bus,
-            self.configs,
-            reply_timeout_s=reply_timeout_s,
-            imu=imu,
-            after_send=lambda: self.host.poll(0.0),
-        )
-        return RobotIO(MotorBusAdapter(motor_bus), ImuAdapter(imu), None, closers=[bus.shutdown])
-
-    def any_enabled(self) -> bool:
-        return any(m.enabled for m in self.motors)
-
-    def close(self) -> None:
-        self.host.close()
-        self.bus.shutdown()
 
 
 def fast_config(**sections: Any) -> RobotConfig:
@@ -106,15 +34,15 @@ def fast_config(**sections: Any) -> RobotConfig:
 
 
 @pytest.fixture
-def rig_loop() -> Iterator[Callable[..., tuple[StandRig, ControlLoop]]]:
-    made: list[tuple[StandRig, RobotIO]] = []
+def rig_loop() -> Iterator[Callable[..., tuple[LockstepStandRig, ControlLoop]]]:
+    made: list[tuple[LockstepStandRig, RobotIO]] = []
 
-    def make(config: RobotConfig | None = None, **kwargs: Any) -> tuple[StandRig, ControlLoop]:
+    def make(config: RobotConfig | None = None, **kwargs: Any) -> tuple[LockstepStandRig, ControlLoop]:
         cfg = config or fast_config()
-        rig = StandRig(1.0 / cfg.rates.bus_hz)
+        rig = LockstepStandRig(1.0 / cfg.rates.bus_hz)
         io = rig.robot_io()
         made.append((rig, io))
-        clock = SimClock(lambda: rig.t)
+        clock = rig.clock()
         return rig, ControlLoop(cfg, io, clock, **kwargs)
 
     yield make
@@ -128,7 +56,9 @@ def zero_policy(x: np.ndarray) -> np.ndarray:
     return np.zeros(8)
 
 
-def test_time_limit_episode_shapes_and_disable(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_time_limit_episode_shapes_and_disable(
+    rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]],
+) -> None:
     rig, loop = rig_loop()
     result = loop.run_episode(zero_policy, max_steps=20, episode_index=3)
     assert result.reason is ReasonCode.TIME_LIMIT and result.truncated and not result.terminated
@@ -141,7 +71,7 @@ def test_time_limit_episode_shapes_and_disable(rig_loop: Callable[..., tuple[Sta
     assert np.allclose(result.observations[-1, 4:], 2.0, atol=0.05)
 
 
-def test_bus_multiple_runs_hold_cycles(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_bus_multiple_runs_hold_cycles(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop(fast_config(rates={"bus_multiple": 4}))
     result = loop.run_episode(zero_policy, max_steps=10)
     assert result.steps == 10 and np.allclose(np.diff(result.t), 0.02)
@@ -150,7 +80,7 @@ def test_bus_multiple_runs_hold_cycles(rig_loop: Callable[..., tuple[StandRig, C
     assert not rig.any_enabled()
 
 
-def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     _rig, loop = rig_loop(fast_config(legs={"smoothing_episodes": 0}))
 
     def extend(_: np.ndarray) -> np.ndarray:
@@ -161,7 +91,7 @@ def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[StandRig, Contro
     assert np.allclose(result.observations[-1, 4:], 2.25, atol=0.05)  # extension 2.0 + 0.5 × 0.5 rad
 
 
-def test_fall_is_terminal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_fall_is_terminal(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     rig.roll_at = lambda t: 0.0 if t < 0.3 else 0.7
     result = loop.run_episode(zero_policy, max_steps=100)
@@ -171,14 +101,14 @@ def test_fall_is_terminal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]])
     assert not rig.any_enabled()
 
 
-def test_nan_policy_trips_non_finite(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_nan_policy_trips_non_finite(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     result = loop.run_episode(lambda x: np.full(8, np.nan), max_steps=10)
     assert result.reason is ReasonCode.NON_FINITE and result.truncated and result.steps == 0
     assert not rig.any_enabled()
 
 
-def test_operator_stop_mid_episode(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_operator_stop_mid_episode(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     calls = [0]
 
@@ -195,7 +125,7 @@ def test_operator_stop_mid_episode(rig_loop: Callable[..., tuple[StandRig, Contr
 
 
 def test_silent_motor_trips_can_timeout_and_still_ends_disabled(
-    rig_loop: Callable[..., tuple[StandRig, ControlLoop]],
+    rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]],
 ) -> None:
     rig, loop = rig_loop()
     calls = [0]
@@ -213,7 +143,7 @@ def test_silent_motor_trips_can_timeout_and_still_ends_disabled(
     assert not rig.any_enabled()  # the silent motor still received its exit frame
 
 
-def test_joint_limit_command_trip(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_joint_limit_command_trip(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     # Joint limits narrower than the leg model's reach: the shaper clips, the supervisor never sees a bad command.
     _rig, loop = rig_loop(
         fast_config(legs={"joint_min_rad": 1.9, "joint_max_rad": 2.1, "smoothing_episodes": 0})
@@ -223,7 +153,7 @@ def test_joint_limit_command_trip(rig_loop: Callable[..., tuple[StandRig, Contro
     assert np.all(result.observations[:, 4:] <= 2.1 + 0.05)
 
 
-def test_records_match_the_log_schemas(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_records_match_the_log_schemas(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     records: list[StepRecord] = []
     sink = BoundedSink(records.append)
     _rig, loop = rig_loop(sink=sink)
@@ -237,7 +167,7 @@ def test_records_match_the_log_schemas(rig_loop: Callable[..., tuple[StandRig, C
     assert np.allclose(np.array([r.obs for r in records]), result.observations)
 
 
-def test_stand_holds_nominal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_stand_holds_nominal(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     result = loop.stand(duration_s=0.5)
     assert result.reason is ReasonCode.TIME_LIMIT and result.cycles == 25
