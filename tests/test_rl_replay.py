@@ -203,3 +203,25 @@ def test_memory_for_one_million_112d() -> None:
     expected = 1_000_000 * (4 * (2 * 112 + 8) + 12 + 8)
     assert ReplayBuffer.bytes_for(1_000_000, 112, 8) == expected
     assert ReplayBuffer(1000, 112, 8).nbytes == ReplayBuffer.bytes_for(1000, 112, 8)
+
+
+def test_step_wise_add_matches_add_episode(tmp_path: Path) -> None:
+    rng = np.random.default_rng(8)
+    e = episode(rng, 6, terminated=True)
+    whole = ReplayBuffer(20, OBS, ACT)
+    add(whole, e)
+    steps = ReplayBuffer(20, OBS, ACT, path=tmp_path)
+    for i in range(6):
+        steps.add(e.obs[i], e.actions[i], float(e.rewards[i]), e.next_obs[i], e.terminated[i], e.truncated[i])
+        assert len(steps) == i + 1  # sampleable at once
+    assert steps.pending == 0 and steps.episodes_added == 1
+    for name in ("obs", "next_obs", "actions", "rewards", "terminated", "truncated", "episode_id"):
+        np.testing.assert_array_equal(getattr(steps, name), getattr(whole, name), err_msg=name)
+    # An unfinished episode is in memory only; a reopen sees the finished ones.
+    steps.add(e.obs[0], e.actions[0], 0.0, e.next_obs[0], False, False)
+    assert steps.pending == 1
+    with pytest.raises(RuntimeError):
+        add(steps, e)
+    assert ReplayBuffer(20, OBS, ACT, path=tmp_path).transitions_added == 6
+    assert steps.end_episode() == 1 and steps.end_episode() is None
+    assert ReplayBuffer(20, OBS, ACT, path=tmp_path).transitions_added == 7

@@ -137,6 +137,7 @@ class ReplayBuffer:
         self.rng = np.random.default_rng(seed)
         self.transitions_added = 0
         self.episodes_added = 0
+        self._pending: list[tuple[np.ndarray, ...]] = []
         self.damaged: list[str] = []
         """Episode files found unreadable or with a wrong checksum when the buffer was opened."""
         self.path = Path(path) if path is not None else None
@@ -200,7 +201,59 @@ class ReplayBuffer:
             )
         return self._append(ep)
 
+    def add(
+        self,
+        obs: Any,
+        action: Any,
+        reward: float,
+        next_obs: Any,
+        terminated: bool,
+        truncated: bool,
+    ) -> None:
+        """Add one transition of the episode in progress; it can be sampled at once.
+
+        The episode is closed (written to disk when path is set) by the transition with ``terminated`` or
+        ``truncated``, or by :meth:`end_episode`. Until then it lives only in memory: a crash loses it.
+        """
+        o = np.asarray(obs, dtype=np.float32).reshape(self.obs_dim)
+        a = np.asarray(action, dtype=np.float32).reshape(self.act_dim)
+        no = np.asarray(next_obs, dtype=np.float32).reshape(self.obs_dim)
+        r = np.float32(reward)
+        if not (np.isfinite(o).all() and np.isfinite(a).all() and np.isfinite(no).all() and np.isfinite(r)):
+            raise ValueError("non-finite values in transition")
+        slot = self.transitions_added % self.capacity
+        self.obs[slot], self.actions[slot], self.next_obs[slot], self.rewards[slot] = o, a, no, r
+        self.terminated[slot], self.truncated[slot] = float(terminated), float(truncated)
+        self.episode_id[slot] = self.episodes_added
+        self._pending.append(
+            (o, a, np.asarray(r), no, np.asarray(bool(terminated)), np.asarray(bool(truncated)))
+        )
+        self.transitions_added += 1
+        if terminated or truncated:
+            self.end_episode()
+
+    @property
+    def pending(self) -> int:
+        """Transitions of the episode in progress (added with :meth:`add`, not yet durable)."""
+        return len(self._pending)
+
+    def end_episode(self) -> int | None:
+        """Close the episode in progress (e.g. after a safety stop); returns its id, None if there was none."""
+        if not self._pending:
+            return None
+        cols = list(zip(*self._pending, strict=True))
+        ep = make_episode(*(np.stack(c) for c in cols))
+        start = self.transitions_added - len(ep)
+        self._pending = []
+        episode_id = self.episodes_added
+        if self.path is not None:
+            self._write_episode(self.path, episode_id, start, ep)
+        self.episodes_added += 1
+        return episode_id
+
     def _append(self, ep: Episode) -> int:
+        if self._pending:
+            raise RuntimeError("an episode is in progress (add() without end_episode())")
         episode_id = self.episodes_added
         start = self.transitions_added
         if self.path is not None:
@@ -257,6 +310,7 @@ class ReplayBuffer:
             _fsync_dir(self.path)
         self.transitions_added = 0
         self.episodes_added = 0
+        self._pending = []
         self.episode_id.fill(-1)
         self.damaged = []
         for item in episodes:
