@@ -17,7 +17,7 @@ import dpkt
 import pytest
 
 from minitaur_hil.mocap.drops import DropReason
-from minitaur_hil.mocap.natnet_frame import FrameLayout, FrameOfData, decode_frame, encode_frame
+from minitaur_hil.mocap.natnet_frame import SECTIONS, FrameLayout, FrameOfData, decode_frame, encode_frame
 from minitaur_hil.mocap.natnet_messages import (
     ConnectRequest,
     MarkerSetDescription,
@@ -327,6 +327,11 @@ def test_the_251_printed_frames_match_the_sample_client(natnet_dir: Path, captur
     assert len(printed) == 251
     assert [p.frame_id for p in printed] == list(range(162734, 162985))
     decoded = {f.frame_number: f for f in _replay(capture).frames}
+    frame_payloads = {
+        decode_frame(payload, FrameLayout.V3).frame_number: payload
+        for _, src, datagram in capture.datagrams
+        if src == SERVER_IP and (payload := split_packet(datagram)[1]) and datagram[:2] == b"\x07\x00"
+    }
     for p in printed:
         frame = decoded[p.frame_id]
         assert _printed(p.timestamp, frame.timestamp), p.frame_id
@@ -346,6 +351,11 @@ def test_the_251_printed_frames_match_the_sample_client(natnet_dir: Path, captur
         assert _printed(p.rb_pose, (rb.x, rb.y, rb.z, rb.qx, rb.qy, rb.qz, rb.qw)), p.frame_id
         assert p.skeleton_count == len(frame.skeletons)
         assert p.labeled_count == len(frame.labeled_markers) == len(p.labeled)
+        # the reader's fast path (no marker objects) still reports the wire counts
+        fast = dict(
+            zip(SECTIONS, decode_frame(frame_payloads[p.frame_id], FrameLayout.V3).counts, strict=True)
+        )
+        assert (fast["other_markers"], fast["labeled_markers"]) == (p.other_count, p.labeled_count)
         for text, m in zip(p.labeled, frame.labeled_markers, strict=True):
             flags = (m.id >> 16, m.id & 0xFFFF, m.params & 1, (m.params >> 1) & 1, (m.params >> 2) & 1)
             assert tuple(int(t) for t in text[:5]) == flags, p.frame_id

@@ -39,6 +39,18 @@ _MIN_SKELETON = 8
 _MIN_ASSET = 12
 _MIN_ANALOG = 8
 
+#: Section names, in wire order, for :attr:`FrameOfData.counts` (assets are always 0 before 4.1).
+SECTIONS = (
+    "marker_sets",
+    "other_markers",
+    "rigid_bodies",
+    "skeletons",
+    "assets",
+    "labeled_markers",
+    "force_plates",
+    "devices",
+)
+
 FRAME_PARAM_RECORDING = 0x01
 FRAME_PARAM_MODELS_CHANGED = 0x02
 RB_PARAM_TRACKED = 0x01
@@ -118,10 +130,13 @@ class AnalogDevice:
     channels: tuple[tuple[float, ...], ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class FrameOfData:
     """A decoded NAT_FRAMEOFDATA. Section tuples other than ``rigid_bodies`` are empty unless decoded with
-    ``detail=True``; ``*_count`` always hold the counts found on the wire."""
+    ``detail=True``; ``counts`` always holds the item counts found on the wire, in :data:`SECTIONS` order.
+
+    Not frozen: a frozen dataclass pays an ``object.__setattr__`` per field, and this is built per datagram.
+    Treat it as read-only."""
 
     frame_number: int
     rigid_bodies: tuple[RigidBodyData, ...]
@@ -141,144 +156,140 @@ class FrameOfData:
     labeled_markers: tuple[LabeledMarker, ...] = ()
     force_plates: tuple[AnalogDevice, ...] = ()
     devices: tuple[AnalogDevice, ...] = ()
-    counts: dict[str, int] = field(default_factory=dict, compare=False)
+    counts: tuple[int, ...] = field(default=(), compare=False)
 
     @property
     def models_changed(self) -> bool:
         return bool(self.params & FRAME_PARAM_MODELS_CHANGED)
 
 
-class _Walker:
-    """Bounds-checked cursor over one payload; every failure is a :class:`ParseError`."""
-
-    __slots__ = ("buf", "end", "off")
-
-    def __init__(self, buf: bytes) -> None:
-        self.buf = buf
-        self.off = 0
-        self.end = len(buf)
-
-    def i32(self) -> int:
-        off = self.off
-        if off + 4 > self.end:
-            raise ParseError(DropReason.TRUNCATED, f"int32 at {off}")
-        self.off = off + 4
-        value: int = _I32.unpack_from(self.buf, off)[0]
-        return value
-
-    def count(self, min_item: int, what: str) -> int:
-        n = self.i32()
-        if n < 0:
-            raise ParseError(DropReason.NEGATIVE_COUNT, f"{what} count {n}")
-        if n * min_item > self.end - self.off:
-            raise ParseError(DropReason.ABSURD_COUNT, f"{what} count {n} with {self.end - self.off} B left")
-        return n
-
-    def byte_count(self, what: str) -> int:
-        n = self.i32()
-        if n < 0 or n > self.end - self.off:
-            raise ParseError(DropReason.BYTE_COUNT_MISMATCH, f"{what} byte count {n}")
-        return n
-
-    def skip(self, n: int) -> None:
-        if self.off + n > self.end:
-            raise ParseError(DropReason.TRUNCATED, f"skip {n} at {self.off}")
-        self.off += n
-
-    def cstr(self) -> str:
-        off = self.off
-        nul = self.buf.find(b"\0", off, min(self.end, off + MAX_NAME_BYTES + 1))
-        if nul < 0:
-            raise ParseError(DropReason.BAD_STRING, f"no NUL within {MAX_NAME_BYTES} B at {off}")
-        self.off = nul + 1
-        return self.buf[off:nul].decode("utf-8", errors="replace")
-
-    def check_section(self, start: int, declared: int, what: str) -> None:
-        if self.off - start != declared:
-            raise ParseError(
-                DropReason.BYTE_COUNT_MISMATCH, f"{what}: byte count {declared}, walked {self.off - start}"
-            )
+# The decoder is written as flat functions over (buf, off, end) with local variables: it runs for every
+# datagram at 120-240 Hz, and attribute access on a cursor object costs more than the struct calls.
+_unpack_i32 = _I32.unpack_from
+_unpack_rb = _RB.unpack_from
+_RB_SIZE = _RB.size
+_LM_SIZE = _LM.size
 
 
-def _rigid_bodies(w: _Walker, n: int) -> tuple[RigidBodyData, ...]:
-    size = _RB.size
-    if n * size > w.end - w.off:
+def _i32(buf: bytes, off: int, end: int) -> int:
+    if off + 4 > end:
+        raise ParseError(DropReason.TRUNCATED, f"int32 at {off}")
+    value: int = _unpack_i32(buf, off)[0]
+    return value
+
+
+def _count(buf: bytes, off: int, end: int, min_item: int, what: str) -> int:
+    """The int32 count at ``off``, checked: not negative, and count x min_item fits in what is left."""
+    n = _i32(buf, off, end)
+    if n < 0:
+        raise ParseError(DropReason.NEGATIVE_COUNT, f"{what} count {n}")
+    if n * min_item > end - off - 4:
+        raise ParseError(DropReason.ABSURD_COUNT, f"{what} count {n} with {end - off - 4} B left")
+    return n
+
+
+def _byte_count(buf: bytes, off: int, end: int, what: str) -> int:
+    n = _i32(buf, off, end)
+    if n < 0 or n > end - off - 4:
+        raise ParseError(DropReason.BYTE_COUNT_MISMATCH, f"{what} byte count {n}")
+    return n
+
+
+def _cstr(buf: bytes, off: int, end: int) -> tuple[str, int]:
+    nul = buf.find(b"\0", off, min(end, off + MAX_NAME_BYTES + 1))
+    if nul < 0:
+        raise ParseError(DropReason.BAD_STRING, f"no NUL within {MAX_NAME_BYTES} B at {off}")
+    return buf[off:nul].decode("utf-8", errors="replace"), nul + 1
+
+
+def _rigid_bodies(buf: bytes, off: int, end: int, n: int) -> tuple[tuple[RigidBodyData, ...], int]:
+    stop = off + n * _RB_SIZE
+    if stop > end:
         raise ParseError(DropReason.TRUNCATED, f"{n} rigid bodies")
-    buf, off = w.buf, w.off
     make = RigidBodyData._make
-    unpack = _RB.unpack_from
-    out = tuple([make(unpack(buf, off + i * size)) for i in range(n)])
-    w.off = off + n * size
-    return out
+    return tuple([make(_unpack_rb(buf, o)) for o in range(off, stop, _RB_SIZE)]), stop
 
 
-def _labeled_markers(w: _Walker, n: int, detail: bool) -> tuple[LabeledMarker, ...]:
-    size = _LM.size
-    if n * size > w.end - w.off:
+def _labeled_markers(
+    buf: bytes, off: int, end: int, n: int, detail: bool
+) -> tuple[tuple[LabeledMarker, ...], int]:
+    stop = off + n * _LM_SIZE
+    if stop > end:
         raise ParseError(DropReason.TRUNCATED, f"{n} labeled markers")
-    off = w.off
-    w.off = off + n * size
     if not detail:
-        return ()
-    return tuple(LabeledMarker._make(_LM.unpack_from(w.buf, off + i * size)) for i in range(n))
+        return (), stop
+    return tuple(LabeledMarker._make(_LM.unpack_from(buf, o)) for o in range(off, stop, _LM_SIZE)), stop
 
 
-def _points(w: _Walker, n: int, detail: bool) -> tuple[tuple[float, float, float], ...]:
-    if n * 12 > w.end - w.off:
+def _points(
+    buf: bytes, off: int, end: int, n: int, detail: bool
+) -> tuple[tuple[tuple[float, float, float], ...], int]:
+    stop = off + n * 12
+    if stop > end:
         raise ParseError(DropReason.TRUNCATED, f"{n} markers")
-    off = w.off
-    w.off = off + n * 12
     if not detail:
-        return ()
-    return tuple(_F32x3.unpack_from(w.buf, off + i * 12) for i in range(n))
+        return (), stop
+    return tuple(_F32x3.unpack_from(buf, o) for o in range(off, stop, 12)), stop
 
 
-def _marker_sets(w: _Walker, n: int, detail: bool) -> tuple[MarkerSet, ...]:
+def _marker_sets(buf: bytes, off: int, end: int, n: int, detail: bool) -> tuple[tuple[MarkerSet, ...], int]:
     out = []
     for _ in range(n):
-        name = w.cstr()
-        markers = _points(w, w.count(12, "marker set markers"), detail)
+        name, off = _cstr(buf, off, end)
+        m = _count(buf, off, end, 12, "marker set markers")
+        markers, off = _points(buf, off + 4, end, m, detail)
         if detail:
             out.append(MarkerSet(name, markers))
-    return tuple(out)
+    return tuple(out), off
 
 
-def _skeletons(w: _Walker, n: int, detail: bool) -> tuple[Skeleton, ...]:
+def _skeletons(buf: bytes, off: int, end: int, n: int, detail: bool) -> tuple[tuple[Skeleton, ...], int]:
     out = []
     for _ in range(n):
-        sid = w.i32()
-        bodies = _rigid_bodies(w, w.count(_RB.size, "skeleton bodies"))
+        sid = _i32(buf, off, end)
+        k = _count(buf, off + 4, end, _RB_SIZE, "skeleton bodies")
+        bodies, off = _rigid_bodies(buf, off + 8, end, k)
         if detail:
             out.append(Skeleton(sid, bodies))
-    return tuple(out)
+    return tuple(out), off
 
 
-def _assets(w: _Walker, n: int, detail: bool) -> tuple[Asset, ...]:
+def _assets(buf: bytes, off: int, end: int, n: int, detail: bool) -> tuple[tuple[Asset, ...], int]:
     out = []
     for _ in range(n):
-        aid = w.i32()
-        bodies = _rigid_bodies(w, w.count(_RB.size, "asset bodies"))
-        markers = _labeled_markers(w, w.count(_LM.size, "asset markers"), detail)
+        aid = _i32(buf, off, end)
+        k = _count(buf, off + 4, end, _RB_SIZE, "asset bodies")
+        bodies, off = _rigid_bodies(buf, off + 8, end, k)
+        m = _count(buf, off, end, _LM_SIZE, "asset markers")
+        markers, off = _labeled_markers(buf, off + 4, end, m, detail)
         if detail:
             out.append(Asset(aid, bodies, markers))
-    return tuple(out)
+    return tuple(out), off
 
 
-def _analog(w: _Walker, n: int, detail: bool) -> tuple[AnalogDevice, ...]:
+def _analog(buf: bytes, off: int, end: int, n: int, detail: bool) -> tuple[tuple[AnalogDevice, ...], int]:
     out = []
     for _ in range(n):
-        did = w.i32()
-        n_channels = w.count(4, "analog channels")
+        did = _i32(buf, off, end)
+        n_channels = _count(buf, off + 4, end, 4, "analog channels")
+        off += 8
         channels = []
         for _ in range(n_channels):
-            n_samples = w.count(4, "analog samples")
-            off = w.off
-            w.skip(4 * n_samples)
+            n_samples = _count(buf, off, end, 4, "analog samples")
+            off += 4
             if detail:
-                channels.append(struct.unpack_from(f"<{n_samples}f", w.buf, off))
+                channels.append(struct.unpack_from(f"<{n_samples}f", buf, off))
+            off += 4 * n_samples
         if detail:
             out.append(AnalogDevice(did, tuple(channels)))
-    return tuple(out)
+    return tuple(out), off
+
+
+def _check_section(start: int, off: int, declared: int, what: str) -> None:
+    if off - start != declared:
+        raise ParseError(
+            DropReason.BYTE_COUNT_MISMATCH, f"{what}: byte count {declared}, walked {off - start}"
+        )
 
 
 def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -> FrameOfData:
@@ -286,86 +297,101 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
 
     :raises ParseError: on any bounds, count, byte-count or length inconsistency.
     """
-    w = _Walker(payload)
+    buf = payload if isinstance(payload, bytes) else bytes(payload)
+    end = len(buf)
     v41 = layout is FrameLayout.V41
-    counts: dict[str, int] = {}
-    frame_number = w.i32()
+    head = 8 if v41 else 4  # a section starts with its count, and on 4.1+ a byte count after it
+    frame_number = _i32(buf, 0, end)
+    off = 4
 
-    def section(name: str, min_item: int) -> tuple[int, int, int]:
-        n = w.count(min_item, name)
-        declared = w.byte_count(name) if v41 else -1
-        counts[name] = n
-        return n, declared, w.off
+    n_sets = _count(buf, off, end, _MIN_MARKER_SET, "marker sets")
+    declared = _byte_count(buf, off + 4, end, "marker sets") if v41 else 0
+    start = off = off + head
+    marker_sets, off = _marker_sets(buf, off, end, n_sets, detail)
+    if v41:
+        _check_section(start, off, declared, "marker sets")
 
-    n, declared, start = section("marker_sets", _MIN_MARKER_SET)
-    marker_sets = _marker_sets(w, n, detail)
+    n_other = _count(buf, off, end, 12, "other markers")
+    declared = _byte_count(buf, off + 4, end, "other markers") if v41 else 0
+    start = off = off + head
+    other, off = _points(buf, off, end, n_other, detail)
     if v41:
-        w.check_section(start, declared, "marker sets")
-    n, declared, start = section("other_markers", 12)
-    other = _points(w, n, detail)
+        _check_section(start, off, declared, "other markers")
+
+    n_bodies = _count(buf, off, end, _RB_SIZE, "rigid bodies")
+    declared = _byte_count(buf, off + 4, end, "rigid bodies") if v41 else 0
+    start = off = off + head
+    bodies, off = _rigid_bodies(buf, off, end, n_bodies)
     if v41:
-        w.check_section(start, declared, "other markers")
-    n, declared, start = section("rigid_bodies", _RB.size)
-    bodies = _rigid_bodies(w, n)
-    if v41:
-        w.check_section(start, declared, "rigid bodies")
-    n, declared, start = section("skeletons", _MIN_SKELETON)
-    skeletons = _skeletons(w, n, detail)
+        _check_section(start, off, declared, "rigid bodies")
+
+    n_skeletons = _count(buf, off, end, _MIN_SKELETON, "skeletons")
+    declared = _byte_count(buf, off + 4, end, "skeletons") if v41 else 0
+    start = off = off + head
+    skeletons, off = _skeletons(buf, off, end, n_skeletons, detail)
     assets: tuple[Asset, ...] = ()
+    n_assets = 0
     if v41:
-        w.check_section(start, declared, "skeletons")
-        n, declared, start = section("assets", _MIN_ASSET)
-        assets = _assets(w, n, detail)
-        w.check_section(start, declared, "assets")
-    n, declared, start = section("labeled_markers", _LM.size)
-    labeled = _labeled_markers(w, n, detail)
+        _check_section(start, off, declared, "skeletons")
+        n_assets = _count(buf, off, end, _MIN_ASSET, "assets")
+        declared = _byte_count(buf, off + 4, end, "assets")
+        start = off = off + head
+        assets, off = _assets(buf, off, end, n_assets, detail)
+        _check_section(start, off, declared, "assets")
+
+    n_labeled = _count(buf, off, end, _LM_SIZE, "labeled markers")
+    declared = _byte_count(buf, off + 4, end, "labeled markers") if v41 else 0
+    start = off = off + head
+    labeled, off = _labeled_markers(buf, off, end, n_labeled, detail)
     if v41:
-        w.check_section(start, declared, "labeled markers")
-    n, declared, start = section("force_plates", _MIN_ANALOG)
-    plates = _analog(w, n, detail)
+        _check_section(start, off, declared, "labeled markers")
+
+    n_plates = _count(buf, off, end, _MIN_ANALOG, "force plates")
+    declared = _byte_count(buf, off + 4, end, "force plates") if v41 else 0
+    start = off = off + head
+    plates, off = _analog(buf, off, end, n_plates, detail)
     if v41:
-        w.check_section(start, declared, "force plates")
-    n, declared, start = section("devices", _MIN_ANALOG)
-    devices = _analog(w, n, detail)
+        _check_section(start, off, declared, "force plates")
+
+    n_devices = _count(buf, off, end, _MIN_ANALOG, "devices")
+    declared = _byte_count(buf, off + 4, end, "devices") if v41 else 0
+    start = off = off + head
+    devices, off = _analog(buf, off, end, n_devices, detail)
     if v41:
-        w.check_section(start, declared, "devices")
+        _check_section(start, off, declared, "devices")
 
     # The precision stamp is detected by what is left, so 4.1 servers that omit it are accepted too.
-    remaining = w.end - w.off
+    remaining = end - off
     if remaining == SUFFIX_BYTES_3:
-        has_precision = False
+        precision: tuple[int, int] | None = None
+        timecode, subframe, timestamp, mid, received, transmit = _SUFFIX_HEAD.unpack_from(buf, off)
+        params, end_tag = _SUFFIX_TAIL.unpack_from(buf, off + _SUFFIX_HEAD.size)
     elif remaining == SUFFIX_BYTES_41 and v41:
-        has_precision = True
+        timecode, subframe, timestamp, mid, received, transmit = _SUFFIX_HEAD.unpack_from(buf, off)
+        precision = _PRECISION.unpack_from(buf, off + _SUFFIX_HEAD.size)
+        params, end_tag = _SUFFIX_TAIL.unpack_from(buf, off + _SUFFIX_HEAD.size + _PRECISION.size)
     else:
         raise ParseError(DropReason.LENGTH_MISMATCH, f"{remaining} B left for the frame suffix")
-    off = w.off
-    timecode, subframe, timestamp, mid, received, transmit = _SUFFIX_HEAD.unpack_from(payload, off)
-    off += _SUFFIX_HEAD.size
-    precision: tuple[int, int] | None = None
-    if has_precision:
-        precision = _PRECISION.unpack_from(payload, off)
-        off += _PRECISION.size
-    params, end_tag = _SUFFIX_TAIL.unpack_from(payload, off)
     return FrameOfData(
-        frame_number=frame_number,
-        rigid_bodies=bodies,
-        timestamp=timestamp,
-        stamp_mid_exposure=mid,
-        stamp_data_received=received,
-        stamp_transmit=transmit,
-        params=params,
-        timecode=timecode,
-        timecode_subframe=subframe,
-        precision_timestamp=precision,
-        end_tag=end_tag,
-        marker_sets=marker_sets,
-        other_markers=other,
-        skeletons=skeletons,
-        assets=assets,
-        labeled_markers=labeled,
-        force_plates=plates,
-        devices=devices,
-        counts=counts,
+        frame_number,
+        bodies,
+        timestamp,
+        mid,
+        received,
+        transmit,
+        params,
+        timecode,
+        subframe,
+        precision,
+        end_tag,
+        marker_sets,
+        other,
+        skeletons,
+        assets,
+        labeled,
+        plates,
+        devices,
+        (n_sets, n_other, n_bodies, n_skeletons, n_assets, n_labeled, n_plates, n_devices),
     )
 
 

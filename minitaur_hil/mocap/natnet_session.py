@@ -285,8 +285,11 @@ class NatNetSession:
 
     def _samples(self, frame: FrameOfData, t_receive: float) -> list[MocapSample]:
         t_local, latency = self._timing(frame, t_receive)
-        ids = [rb.id for rb in frame.rigid_bodies]
-        duplicates = {i for i in ids if ids.count(i) > 1} if len(set(ids)) != len(ids) else set()
+        duplicates: set[int] = set()
+        if len(frame.rigid_bodies) > 1:
+            ids = [rb.id for rb in frame.rigid_bodies]
+            if len(set(ids)) != len(ids):
+                duplicates = {i for i in ids if ids.count(i) > 1}
         zup = self.up_axis == "y"
         out = []
         for rb in frame.rigid_bodies:
