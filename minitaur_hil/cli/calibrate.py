@@ -1,9 +1,479 @@
-"""CLI commands: calibrate (not yet implemented)."""
+"""``minitaur-hil calibrate motors | imu | show``: calibration from the CLI, interactively or scripted.
 
-from __future__ import annotations
+Without ``--robot`` (and without ``--bus``) the commands run against the bench rig: the drivers' device models
+on a virtual bus, with leg physics, so they can be tried anywhere; ``--demo-seed`` hides random offsets and
+biases for the procedure to find, ``--demo-flip`` mounts motors the wrong way round.
+
+Exit codes: 0 written, 1 refused (noisy, moving, out of range, fault, no reply) or declined, 2 usage or
+config error (bad robot file, output exists, a shipped file named as output), 3 safety stop during the
+direction check (a fault or a silent motor stopped the motion; the motors were disabled).
+"""
+
+import math
+import random
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    from rich.console import Console
+
+    from minitaur_hil.calibration.bench_rig import BenchRig
+    from minitaur_hil.calibration.model import Calibration
+    from minitaur_hil.calibration.refusal import CalibrationRefusedError
+    from minitaur_hil.calibration.target import CalibrationTarget
+
+RobotOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--robot",
+        help="Robot TOML file (its [bus], [[motors]], [imu] and calibration). Default: none, i.e. the bench "
+        "rig (device models on a virtual bus).",
+        exists=True,
+        dir_okay=False,
+    ),
+]
+BusOpt = Annotated[
+    str | None,
+    typer.Option("--bus", help="Bus spec, overrides the robot file: socketcan:can0, socketcand:HOST:PORT."),
+]
+FromOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--from",
+        help="Calibration to start from (CAN IDs, range sets, assumed directions, IMU axis mapping). Default: "
+        "the robot file's calibration, else its motor configs; without a robot the shipped emulated one.",
+        exists=True,
+        dir_okay=False,
+    ),
+]
+OutputOpt = Annotated[
+    Path,
+    typer.Option(
+        "--output",
+        "-o",
+        help="Where to write the calibration TOML (required; never a shipped file).",
+        dir_okay=False,
+    ),
+]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Replace the output file if it exists.")]
+YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Answer yes to every confirmation (scripted use).")]
+ReplyTimeoutOpt = Annotated[
+    float,
+    typer.Option(
+        "--reply-timeout-ms", min=1.0, max=1000.0, help="Reply deadline per bus cycle, ms (default 20)."
+    ),
+]
+DemoSeedOpt = Annotated[
+    int | None,
+    typer.Option("--demo-seed", help="Bench rig only: hide random offsets / biases drawn with this seed."),
+]
+
+
+def _fail(message: str, code: int) -> NoReturn:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+def _console() -> "Console":
+    from rich.console import Console
+
+    return Console()
+
+
+def _check_output(output: Path, force: bool) -> None:
+    """Exit 2 before any motor is touched if the result could not be written."""
+    from minitaur_hil.calibration.model import shipped_calibration_dir
+
+    shipped = shipped_calibration_dir()
+    if shipped is not None and output.expanduser().absolute().resolve().parent == shipped:
+        _fail(f"{output} is in the shipped calibration folder {shipped}: name a path of your own", 2)
+    if output.exists() and not force:
+        _fail(f"{output} exists: pass --force to replace it (use --from {output} to start from it)", 2)
+
+
+def _target(robot: Path | None, bus: str | None, start_from: Path | None) -> "CalibrationTarget":
+    from minitaur_hil.calibration.model import CalibrationError
+    from minitaur_hil.calibration.target import resolve_calibration_target
+    from minitaur_hil.can.spec import BusSpecError
+    from minitaur_hil.config import RobotConfigError
+
+    try:
+        return resolve_calibration_target(robot, bus, start_from)
+    except (RobotConfigError, BusSpecError, CalibrationError) as err:
+        _fail(str(err), 2)
+
+
+def _ask(question: str, yes: bool) -> bool:
+    from rich.prompt import Confirm
+
+    if yes:
+        typer.echo(f"{question} [yes: --yes]")
+        return True
+    return Confirm.ask(question, default=False)
+
+
+def _refused(err: "CalibrationRefusedError") -> NoReturn:
+    from rich.table import Table
+
+    table = Table(title="refused", title_style="bold red")
+    for column in ("motor", "reason", "detail"):
+        table.add_column(column)
+    for problem in err.problems:
+        table.add_row(problem.motor, problem.reason, problem.detail)
+    _console().print(table)
+    stopped = any(p.reason == "aborted" for p in err.problems)
+    _fail(
+        "calibration refused; nothing was written" + ("; motors disabled" if stopped else ""),
+        3 if stopped else 1,
+    )
+
+
+def _save(calibration: "Calibration", output: Path, force: bool) -> None:
+    from minitaur_hil.calibration.model import CalibrationError, save_calibration
+
+    try:
+        written = save_calibration(calibration, output, overwrite=force)
+    except (CalibrationError, OSError) as err:
+        _fail(str(err), 2)
+    typer.secho(f"wrote {written}", fg=typer.colors.GREEN)
+
+
+class _OperatorObserver:
+    """The operator watches each leg during the direction check and says which way it moved."""
+
+    def __init__(self, console: "Console") -> None:
+        self.console = console
+
+    def before(self, motor: str, expectation: str) -> None:
+        self.console.print(f"[bold]Watch {motor}[/bold]. {expectation}.")
+
+    def after(self, motor: str) -> int:
+        from rich.prompt import Prompt
+
+        answer = Prompt.ask(
+            f"Which way did {motor}'s upper link tip (down = as described)?",
+            choices=["down", "up", "none"],
+            default="none",
+        )
+        return {"down": 1, "up": -1, "none": 0}[answer]
+
+
+def motors(
+    output: OutputOpt,
+    robot: RobotOpt = None,
+    bus: BusOpt = None,
+    start_from: FromOpt = None,
+    force: ForceOpt = False,
+    yes: YesOpt = False,
+    direction_check: Annotated[
+        bool,
+        typer.Option(
+            "--direction-check/--no-direction-check",
+            help="After the offsets, enable the motors and move each one a little to check its direction "
+            "(default on; needs a person watching on a real robot).",
+        ),
+    ] = True,
+    step_deg: Annotated[
+        float,
+        typer.Option(min=1.0, max=17.0, help="Direction-check motion, degrees of joint angle (default 6)."),
+    ] = 6.0,
+    kp: Annotated[
+        float, typer.Option(min=0.1, max=10.0, help="Direction-check stiffness, N·m/rad (default 2).")
+    ] = 2.0,
+    kd: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Direction-check damping, N·m·s/rad (default 0.05).")
+    ] = 0.05,
+    motion_s: Annotated[
+        float, typer.Option(min=0.2, max=10.0, help="Duration of each motion (out, and back), s (default 1).")
+    ] = 1.0,
+    samples: Annotated[
+        int,
+        typer.Option(min=5, max=1000, help="Position polls per motor at the reference pose (default 50)."),
+    ] = 50,
+    pose_rad: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=math.pi,
+            help="Joint angle of the reference pose, rad (default π/2, see calibration/FORMAT.md).",
+        ),
+    ] = math.pi / 2,
+    reply_timeout_ms: ReplyTimeoutOpt = 20.0,
+    demo_seed: DemoSeedOpt = None,
+    demo_flip: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--demo-flip", help="Bench rig only: mount this motor the wrong way round (repeatable)."
+        ),
+    ] = None,
+) -> None:
+    """Calibrate the motors: offsets from the reference pose, then a direction check.
+
+    1. The motors stay disabled while you put every leg in the reference pose (calibration/FORMAT.md: both
+    upper links horizontal, toe below the hip). 2. Each motor is read with zero-gain polls (no torque); the
+    tool refuses noisy, moving, out-of-range, faulted or silent motors. 3. After your confirmation the motors
+    are enabled at low gain and each moves a few degrees and back while you watch which way it goes.
+    """
+    from minitaur_hil.calibration.bench_rig import RigObserver
+    from minitaur_hil.calibration.motors import (
+        DirectionCheckSettings,
+        MotionObserver,
+        ReadingLimits,
+        calibrate_motors,
+    )
+    from minitaur_hil.calibration.refusal import CalibrationRefusedError
+    from minitaur_hil.calibration.target import open_calibration_bus
+    from minitaur_hil.can.motor_bus import MotorBusError
+
+    _check_output(output, force)
+    target = _target(robot, bus, start_from)
+    console = _console()
+    console.print(f"[cyan]{target.description}[/cyan]")
+    if not target.is_rig and yes and direction_check:
+        _fail(
+            "--yes on a robot cannot watch the legs: add --no-direction-check (directions stay unverified)", 2
+        )
+    if demo_flip and not target.is_rig:
+        _fail("--demo-flip is for the bench rig only", 2)
+    unknown = [n for n in demo_flip or [] if n not in target.base.motor_names()]
+    if unknown:
+        _fail(f"--demo-flip: unknown motor(s) {unknown}; motors: {target.base.motor_names()}", 2)
+    console.print(
+        f"Reference pose: every joint at {pose_rad:.4f} rad ({math.degrees(pose_rad):.0f}°): each leg's two upper "
+        "links horizontal, inner one forward, outer one backward, toe plumb below the hip (calibration/FORMAT.md)."
+    )
+    if not _ask(
+        "Are all legs in the reference pose, robot on its stand, hands off? Motors stay disabled.", yes
+    ):
+        _fail("declined: put the legs in the reference pose and run again", 1)
+
+    def prepare(rig: "BenchRig") -> None:
+        rng = random.Random(demo_seed)
+        for motor in target.base.motors:
+            rig.set_joint(motor.name, noise_std=0.0002)  # a real encoder's jitter at rest
+            if demo_seed is not None:
+                rig.set_joint(motor.name, encoder_offset=round(rng.uniform(-0.5, 0.5), 4))
+            if motor.name in (demo_flip or []):
+                rig.set_joint(motor.name, direction=-motor.direction)
+        rig.pose(pose_rad)
+
+    pose = dict.fromkeys(target.base.motor_names(), pose_rad)
+    settings = (
+        DirectionCheckSettings(step_rad=math.radians(step_deg), duration_s=motion_s, kp=kp, kd=kd)
+        if direction_check
+        else None
+    )
+    with open_calibration_bus(target, reply_timeout_s=reply_timeout_ms / 1e3, prepare_rig=prepare) as (
+        motor_bus,
+        rig,
+    ):
+        observer: MotionObserver = RigObserver(rig) if rig is not None else _OperatorObserver(console)
+        try:
+            result = calibrate_motors(
+                motor_bus,
+                target.base,
+                pose=pose,
+                limits=ReadingLimits(samples=samples),
+                direction_check=settings,
+                observer=observer,
+                confirm_motion=lambda message: _ask(message, yes),
+            )
+        except CalibrationRefusedError as err:
+            _refused(err)
+        except MotorBusError as err:
+            _fail(str(err), 1)
+        hidden = {n: rig.joints[n].truth for n in rig.joints} if rig is not None else None
+    _motor_table(console, target.base, result.calibration, result.readings, result.flipped(), hidden)
+    _save(result.calibration, output, force)
+
+
+def _motor_table(
+    console: "Console",
+    base: "Calibration",
+    new: "Calibration",
+    readings: "Mapping[str, object]",
+    flipped: list[str],
+    hidden: "Mapping[str, object] | None",
+) -> None:
+    from rich import box
+    from rich.table import Table
+
+    from minitaur_hil.calibration.motors import MotorReading
+
+    table = Table(title="motor calibration", box=box.SIMPLE_HEAD)
+    columns = ["motor", "ID", "raw", "σ mrad", "offset", "was", "direction"]
+    if hidden is not None:
+        columns.append("truth")
+    for column in columns:
+        table.add_column(
+            column, justify="left" if column in ("motor", "direction") else "right", no_wrap=True
+        )
+    table.caption = "angles in rad; raw = motor reading at the reference pose"
+    for motor in new.motors:
+        reading = readings.get(motor.name)
+        raw = f"{reading.mean:+.4f}" if isinstance(reading, MotorReading) else "-"
+        std = f"{reading.std * 1e3:.2f}" if isinstance(reading, MotorReading) else "-"
+        state = (
+            "[red]flipped[/red]"
+            if motor.name in flipped
+            else ("checked" if motor.direction_verified else "assumed")
+        )
+        row = [
+            motor.name,
+            f"{motor.can_id:#04x}",
+            raw,
+            std,
+            f"{motor.offset:+.4f}",
+            f"{base.motor(motor.name).offset:+.4f}",
+            f"{motor.direction:+d} {state}",
+        ]
+        if hidden is not None:
+            row.append(f"{getattr(hidden[motor.name], 'encoder_offset', 0.0):+.4f}")
+        table.add_row(*row)
+    console.print(table)
+
+
+def imu(
+    output: OutputOpt,
+    robot: RobotOpt = None,
+    bus: BusOpt = None,
+    start_from: FromOpt = None,
+    force: ForceOpt = False,
+    yes: YesOpt = False,
+    duration_s: Annotated[
+        float,
+        typer.Option("--duration", min=0.5, max=120.0, help="How long to measure at rest, s (default 5)."),
+    ] = 5.0,
+    reply_timeout_ms: ReplyTimeoutOpt = 20.0,
+    demo_seed: DemoSeedOpt = None,
+    demo_wobble_deg: Annotated[
+        float,
+        typer.Option("--demo-wobble-deg", min=0.0, max=10.0, help="Bench rig only: rock the robot (deg)."),
+    ] = 0.0,
+) -> None:
+    """Calibrate the IMU: the robot at rest on a level surface for --duration seconds.
+
+    The mean roll and pitch become the offsets, the mean roll and pitch rates the gyro bias (after the
+    starting calibration's axis mapping). Refuses when the robot moves, the surface is not level or the IMU
+    sends no fresh samples. The motors stay disabled (zero-gain polls carry the bus).
+    """
+    from minitaur_hil.calibration.bench_rig import ImuTruth
+    from minitaur_hil.calibration.imu import RestLimits, calibrate_imu, pump_through_motor_bus
+    from minitaur_hil.calibration.refusal import CalibrationRefusedError
+    from minitaur_hil.calibration.target import open_calibration_bus
+
+    _check_output(output, force)
+    target = _target(robot, bus, start_from)
+    console = _console()
+    console.print(f"[cyan]{target.description}[/cyan]")
+    if not _ask(f"Robot on a level surface, at rest, nobody touching it, for {duration_s:.1f} s?", yes):
+        _fail("declined", 1)
+
+    def prepare(rig: "BenchRig") -> None:
+        rng = random.Random(demo_seed)
+        base = target.base.imu
+        truth = ImuTruth(
+            roll_offset=base.roll_offset,
+            pitch_offset=base.pitch_offset,
+            roll_rate_bias=base.roll_rate_bias,
+            pitch_rate_bias=base.pitch_rate_bias,
+            angle_noise_std=0.0003,
+            rate_noise_std=0.004,
+            wobble_rad=math.radians(demo_wobble_deg),
+        )
+        if demo_seed is not None:
+            truth.roll_offset, truth.pitch_offset = rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03)
+            truth.roll_rate_bias, truth.pitch_rate_bias = rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02)
+        rig.set_imu(truth)
+
+    with open_calibration_bus(target, reply_timeout_s=reply_timeout_ms / 1e3, prepare_rig=prepare) as (
+        motor_bus,
+        rig,
+    ):
+        try:
+            result = calibrate_imu(
+                pump_through_motor_bus(motor_bus), target.base, limits=RestLimits(duration_s=duration_s)
+            )
+        except CalibrationRefusedError as err:
+            _refused(err)
+        truth = rig.imu_truth if rig is not None else None
+    _imu_table(console, result.calibration, result.statistics, truth)
+    _save(result.calibration, output, force)
+
+
+def _imu_table(console: "Console", cal: "Calibration", stats: object, truth: object | None) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"IMU calibration ({getattr(stats, 'samples', 0)} samples)")
+    for column in ("quantity", "value", "unit", "std at rest", *(["rig truth"] if truth is not None else [])):
+        table.add_column(column, justify="left" if column in ("quantity", "unit") else "right")
+    imu = cal.imu
+    rows = [
+        ("roll offset", imu.roll_offset, "rad", "roll_std", "roll_offset"),
+        ("pitch offset", imu.pitch_offset, "rad", "pitch_std", "pitch_offset"),
+        ("roll rate bias", imu.roll_rate_bias, "rad/s", "roll_rate_std", "roll_rate_bias"),
+        ("pitch rate bias", imu.pitch_rate_bias, "rad/s", "pitch_rate_std", "pitch_rate_bias"),
+    ]
+    for name, value, unit, std_field, truth_field in rows:
+        row = [name, f"{value:+.5f}", unit, f"{getattr(stats, std_field):.5f}"]
+        if truth is not None:
+            row.append(f"{getattr(truth, truth_field):+.5f}")
+        table.add_row(*row)
+    console.print(table)
+
+
+def show(
+    path: Annotated[
+        Path, typer.Argument(help="Calibration TOML file to validate and print.", dir_okay=False)
+    ],
+) -> None:
+    """Validate a calibration file and print it as tables. Exit 2 with the offending field if it is invalid."""
+    from rich.table import Table
+
+    from minitaur_hil.calibration.model import CalibrationError, load_calibration
+
+    try:
+        cal = load_calibration(path)
+    except CalibrationError as err:
+        _fail(str(err), 2)
+    console = _console()
+    table = Table(title=f"{path}: robot {cal.robot!r}, format version {cal.version}")
+    for column in ("motor", "CAN ID", "direction", "offset (rad)", "range set", "checked"):
+        table.add_column(column)
+    for m in cal.motors:
+        table.add_row(
+            m.name,
+            f"{m.can_id:#04x}",
+            f"{m.direction:+d}",
+            f"{m.offset:+.4f}",
+            m.range_set,
+            "yes" if m.direction_verified else "no",
+        )
+    console.print(table)
+    imu = cal.imu
+    console.print(
+        f"IMU: roll offset {imu.roll_offset:+.5f} rad, pitch offset {imu.pitch_offset:+.5f} rad, gyro bias "
+        f"{imu.roll_rate_bias:+.5f} / {imu.pitch_rate_bias:+.5f} rad/s, swap roll/pitch {imu.swap_roll_pitch}, "
+        f"signs {imu.roll_sign:+d} / {imu.pitch_sign:+d}"
+    )
+    p = cal.provenance
+    for label, record in (("file", p), ("motors", p.motors), ("imu", p.imu)):
+        console.print(
+            f"{label}: {record.method} at {record.created.isoformat()} by {record.tool_version} {record.notes}"
+        )
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
+    """Add the ``calibrate`` command group to the root app."""
+    sub = typer.Typer(
+        help="Calibrate motor offsets and directions and the IMU (the bench rig when no robot is configured).",
+        no_args_is_help=True,
+    )
+    sub.command()(motors)
+    sub.command()(imu)
+    sub.command()(show)
+    app.add_typer(sub, name="calibrate")
