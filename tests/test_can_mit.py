@@ -151,3 +151,18 @@ def test_batched_command_packing_equals_scalar_firmware_conversion(
         float_to_uint(t, -18.0, 18.0, 12),
     )
     assert raw == expected
+
+
+def test_fast_path_agrees_with_float32_at_every_lsb_boundary() -> None:
+    # values a hair either side of each raw step, where double and float32 truncation could disagree
+    ranges = MitRanges(p_min=-12.5, p_max=12.5, v_min=-22.5, v_max=22.5, t_min=-25.64, t_max=25.64)
+    codec = MitCodec(ranges)
+    for k in range(0, 65535, 97):
+        for eps in (-1e-9, 0.0, 1e-9, 1e-6):
+            p = -12.5 + k * 25.0 / 65535 + eps
+            v = -22.5 + (k % 4095) * 45.0 / 4095 + eps
+            t = -25.64 + (k % 4095) * 51.28 / 4095 + eps
+            raw = unpack_command_raw(codec.pack_command(p, v, 0.0, 0.0, t))
+            assert raw[0] == min(float_to_uint(min(max(p, -12.5), 12.5), -12.5, 12.5, 16), 0xFFFE)
+            assert raw[1] == float_to_uint(min(max(v, -22.5), 22.5), -22.5, 22.5, 12)
+            assert raw[4] == float_to_uint(min(max(t, -25.64), 25.64), -25.64, 25.64, 12)

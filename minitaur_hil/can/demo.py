@@ -1,4 +1,4 @@
-"""A demo robot: emulated motors and IMU served on a virtual bus, driven by simple dynamics.
+"""A demo robot: emulated motors and IMU served on an in-process bus, driven by simple dynamics.
 
 What the CLI talks to when no robot is configured, and what the tests and ``scripts/bench_can.py`` use as
 the far end of the bus. Each motor is a rotor (inertia, viscous friction) driven by the firmware's own PD
@@ -23,12 +23,13 @@ import threading
 import time
 import uuid
 from collections.abc import Sequence
-from typing import Self
+from typing import Literal, Self
 
 import can
 
 from minitaur_hil.can.config import ImuConfig, MotorConfig, default_motor_configs
 from minitaur_hil.can.devices import DeviceHost, EmulatedImu, EmulatedMotor, Firmware, FrameEvent
+from minitaur_hil.can.spec import open_bus
 
 
 class DemoRobot:
@@ -45,6 +46,7 @@ class DemoRobot:
         zero_silence_s: float = 0.2,
         threaded: bool = True,
         physics: bool = True,
+        transport: Literal["virtual", "inproc"] = "virtual",
         inertia: float = 0.005,
         friction: float = 0.02,
     ) -> None:
@@ -53,10 +55,11 @@ class DemoRobot:
             frames unless ``host.send_imu()`` is called).
         :param step_s: physics time per full command set (s); None follows the wall clock.
         :param zero_silence_s: how long an STM32-profile motor stays silent after a set-zero (s).
+        :param transport: ``virtual`` (python-can) or ``inproc`` (no per-frame deep copy).
         :param inertia: rotor inertia, output side (kg·m²); :param friction: viscous friction (N·m·s/rad).
         """
         self.channel = channel or f"demo-{uuid.uuid4().hex[:12]}"
-        self.spec = f"virtual:{self.channel}"
+        self.spec = f"{transport}:{self.channel}"
         self.motor_configs = list(motors) if motors is not None else default_motor_configs()
         self.step_s = step_s
         self.threaded = threaded
@@ -72,7 +75,7 @@ class DemoRobot:
         self._q = [0.05 * (i + 1) * (-1) ** i for i in range(len(self.motors))]
         self._qd = [0.0] * len(self.motors)
         self._t_wall = self._t_start = time.monotonic()
-        self.bus: can.BusABC = can.Bus(interface="virtual", channel=self.channel, ignore_config=True)
+        self.bus: can.BusABC = open_bus(self.spec)
         self.host = DeviceHost(self.bus, self.motors, self.imu)
         if physics:
             self.host.on_after_frame(self._after_frame)

@@ -68,7 +68,8 @@ class MotorFaults:
     drop_probability: float = 0.0
     #: Send replies this much later (s, wall clock); later frames on the host are not held up.
     extra_latency_s: float = 0.0
-    #: Corrupt replies: "motor_id" (wrong byte 0), "dlc" (truncated to 4 bytes), "random" (random bytes).
+    #: Corrupt replies: "motor_id" (byte 0 names no motor: ID | 0x80), "dlc" (truncated to 4 bytes),
+    #: "random" (random bytes, same length).
     corrupt: Literal["motor_id", "dlc", "random"] | None = None
     #: Error code in byte 7 of 8-byte replies (1 over-temperature, 2 over-current, ... 6).
     fault_code: int = 0
@@ -134,6 +135,11 @@ class EmulatedMotor:
         self._q, self._qd, self._tau = q, qd, tau
         if temperature is not None:
             self._temperature = temperature
+
+    @property
+    def measured(self) -> tuple[float, float, float, float]:
+        """What ``set_measured`` last set: (q, qd, tau, temperature), physics frame."""
+        return (self._q, self._qd, self._tau, self._temperature)
 
     @property
     def command(self) -> FirmwareCommand:
@@ -424,7 +430,7 @@ class DeviceHost:
             k.dropped += 1
             return False
         if f.corrupt == "motor_id":
-            data = bytes(((data[0] + 1) & 0xFF,)) + data[1:]
+            data = bytes((data[0] | 0x80,)) + data[1:]
         elif f.corrupt == "dlc":
             data = data[:4]
         elif f.corrupt == "random":

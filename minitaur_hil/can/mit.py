@@ -30,6 +30,7 @@ SET_ZERO = bytes((0xFF,) * 7 + (0xFE,))
 
 P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS = 16, 12, 12, 12, 12
 P_MAX_RAW = 0xFFFE  # raw p below all-ones: no command can look like a special frame
+_SAFE_LO, _SAFE_HI = 0.05, 0.95  # fractional parts where double and float32 truncation surely agree
 
 
 class Special(Enum):
@@ -52,6 +53,7 @@ _F1 = struct.Struct("<f")
 _F5 = struct.Struct("<5f")
 _F3 = struct.Struct("<3f")
 _REPLY6 = struct.Struct(">BHBBB")
+REPLY_HEAD = _REPLY6  #: motor ID, p16, then v/t nibbles (bytes 3..5) of a reply, big-endian
 _CMD = struct.Struct(">Q")
 
 
@@ -85,14 +87,10 @@ class RawReply:
     error: int | None
 
 
-def _clamp(x: float, lo: float, hi: float) -> float:
-    return lo if x < lo else min(x, hi)
-
-
 class MitCodec:
     """Encode and decode MIT frames for one set of ranges (create once per motor, reuse every cycle)."""
 
-    __slots__ = ("_fmax", "_fmin", "_fspan", "_scale_p", "_scale_t", "_scale_v", "ranges")
+    __slots__ = ("_fmax", "_fmin", "_fspan", "_k", "_scale_p", "_scale_t", "_scale_v", "ranges")
 
     def __init__(self, ranges: MitRanges) -> None:
         self.ranges = ranges
@@ -102,6 +100,10 @@ class MitCodec:
         self._fmin = tuple(f32(m) for m in mins)
         self._fmax = maxs
         self._fspan = tuple(f32(f32(hi) - f32(lo)) for lo, hi in zip(mins, maxs, strict=True))
+        self._k = tuple(
+            float((1 << bits) - 1) / (hi - lo)
+            for bits, lo, hi in zip((P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS), mins, maxs, strict=True)
+        )
         # Host-side decode in double precision: one multiply-add per field.
         self._scale_p = (r.p_max - r.p_min) / 0xFFFF
         self._scale_v = (r.v_max - r.v_min) / 0xFFF
@@ -112,29 +114,37 @@ class MitCodec:
     def command_raw(self, p: float, v: float, kp: float, kd: float, t: float) -> tuple[int, int, int, int, int]:
         """Clamp in SI units, then convert like the firmware (float32, truncation). Inputs must be finite."""
         r = self.ranges
-        xs = (
-            _clamp(p, r.p_min, r.p_max),
-            _clamp(v, r.v_min, r.v_max),
-            _clamp(kp, r.kp_min, r.kp_max),
-            _clamp(kd, r.kd_min, r.kd_max),
-            _clamp(t, r.t_min, r.t_max),
-        )
-        # The five conversions are done side by side, one float32 rounding per C operation.
-        x32 = _F5.unpack(_F5.pack(*xs))
+        p = r.p_min if p < r.p_min else min(p, r.p_max)
+        v = r.v_min if v < r.v_min else min(v, r.v_max)
+        kp = r.kp_min if kp < r.kp_min else min(kp, r.kp_max)
+        kd = r.kd_min if kd < r.kd_min else min(kd, r.kd_max)
+        t = r.t_min if t < r.t_min else min(t, r.t_max)
+        # Fast path in double precision. float32 rounding moves a result by < 0.03 LSB (four roundings of
+        # 2^-24 relative on at most 65535 LSB), so truncation agrees unless the value sits that close to an
+        # integer; only then is the exact float32 sequence replayed.
+        k = self._k
+        dp, dv = (p - r.p_min) * k[0], (v - r.v_min) * k[1]
+        dkp, dkd, dt = (kp - r.kp_min) * k[2], (kd - r.kd_min) * k[3], (t - r.t_min) * k[4]
+        ip, iv, ikp, ikd, it = int(dp), int(dv), int(dkp), int(dkd), int(dt)
+        # (a field at exactly its minimum is 0 on both paths: zero gains stay on the fast path)
+        if not ((_SAFE_LO < dp - ip < _SAFE_HI or dp == 0.0) and (_SAFE_LO < dv - iv < _SAFE_HI or dv == 0.0)
+                and (_SAFE_LO < dkp - ikp < _SAFE_HI or dkp == 0.0)
+                and (_SAFE_LO < dkd - ikd < _SAFE_HI or dkd == 0.0)
+                and (_SAFE_LO < dt - it < _SAFE_HI or dt == 0.0)):
+            ip, iv, ikp, ikd, it = self._command_raw_f32(p, v, kp, kd, t)
+        ip &= 0xFFFF
+        return (min(ip, P_MAX_RAW), iv & 0xFFF, ikp & 0xFFF, ikd & 0xFFF, it & 0xFFF)
+
+    def _command_raw_f32(self, p: float, v: float, kp: float, kd: float, t: float) -> tuple[int, int, int, int, int]:
+        """The firmware's float32 sequence, one rounding per C operation, five fields side by side."""
+        x32 = _F5.unpack(_F5.pack(p, v, kp, kd, t))
         mins, spans = self._fmin, self._fspan
         d = _F5.unpack(_F5.pack(*(x - m for x, m in zip(x32, mins, strict=True))))
         s = _F5.unpack(
             _F5.pack(d[0] * 65535.0, d[1] * 4095.0, d[2] * 4095.0, d[3] * 4095.0, d[4] * 4095.0)
         )
         q = _F5.unpack(_F5.pack(*(a / b for a, b in zip(s, spans, strict=True))))
-        p_raw = int(q[0]) & 0xFFFF
-        return (
-            min(p_raw, P_MAX_RAW),
-            int(q[1]) & 0xFFF,
-            int(q[2]) & 0xFFF,
-            int(q[3]) & 0xFFF,
-            int(q[4]) & 0xFFF,
-        )
+        return (int(q[0]), int(q[1]), int(q[2]), int(q[3]), int(q[4]))
 
     def pack_command(self, p: float, v: float, kp: float, kd: float, t: float) -> bytes:
         """The 8-byte command frame for motor-side set-points (clamped; never a special frame)."""
@@ -144,13 +154,18 @@ class MitCodec:
 
     def unpack_command(self, data: bytes | bytearray) -> tuple[float, float, float, float, float]:
         """Firmware ``unpack_cmd``: raw fields → (p, v, kp, kd, t) in float32 arithmetic."""
-        raws = unpack_command_raw(data)
-        mins, spans = self._fmin, self._fspan
-        prod = _F5.unpack(_F5.pack(*(float(x) * s for x, s in zip(raws, spans, strict=True))))
+        b = data
+        sp = self._fspan
+        m = self._fmin
+        prod = _F5.unpack(_F5.pack(
+            float(b[0] << 8 | b[1]) * sp[0], float(b[2] << 4 | b[3] >> 4) * sp[1],
+            float((b[3] & 0xF) << 8 | b[4]) * sp[2], float(b[5] << 4 | b[6] >> 4) * sp[3],
+            float((b[6] & 0xF) << 8 | b[7]) * sp[4],
+        ))
         div = _F5.unpack(
             _F5.pack(prod[0] / 65535.0, prod[1] / 4095.0, prod[2] / 4095.0, prod[3] / 4095.0, prod[4] / 4095.0)
         )
-        out = _F5.unpack(_F5.pack(*(a + m for a, m in zip(div, mins, strict=True))))
+        out = _F5.unpack(_F5.pack(div[0] + m[0], div[1] + m[1], div[2] + m[2], div[3] + m[3], div[4] + m[4]))
         return (out[0], out[1], out[2], out[3], out[4])
 
     def pack_reply(

@@ -34,8 +34,27 @@ import can
 from minitaur_hil.can.config import MotorConfig, check_unique_ids
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.mit import ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO, MitCodec
+from minitaur_hil.can.mit import REPLY_HEAD as _REPLY6
 
 log = logging.getLogger(__name__)
+
+_WARN_EVERY_S = 5.0
+
+
+class _Throttle:
+    """Log a repeating warning once per interval with a count, not once per frame (500 Hz floods)."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, tuple[float, int]] = {}
+
+    def warn(self, key: str, text: str, *args: object) -> None:
+        now = time.monotonic()
+        last, suppressed = self._last.get(key, (-math.inf, 0))
+        if now - last >= _WARN_EVERY_S:
+            log.warning(text + (f" (+{suppressed} more since last report)" if suppressed else ""), *args)
+            self._last[key] = (now, 0)
+        else:
+            self._last[key] = (last, suppressed + 1)
 
 FAULT_NAMES = {
     0: "ok", 1: "over-temperature", 2: "over-current", 3: "over-voltage", 4: "under-voltage",
@@ -184,6 +203,7 @@ class MotorBus:
         self._count_missing = True
         self.enabled = False
         self._closed = False
+        self._warn = _Throttle()
 
     # -- the control path ---------------------------------------------------------------------------------
 
@@ -241,7 +261,7 @@ class MotorBus:
                 bus.send(out)
             except (can.CanError, OSError, ValueError) as exc:
                 stats.send_errors += 1
-                log.warning("motor bus: send to %s failed: %s", self.names[i], exc)
+                self._warn.warn("send", "motor bus: send to %s failed: %s", self.names[i], exc)
                 continue
             stats.sent += 1
             pending.add(i)
@@ -250,14 +270,14 @@ class MotorBus:
         deadline = self.clock() + (self.reply_timeout_s if timeout_s is None else timeout_s)
         recv = bus.recv
         while pending:
-            remaining = deadline - self.clock()
-            if remaining <= 0:
-                break
+            # Past the deadline, still take what is already queued: a reply that arrived in time must not
+            # count as missing because this thread was descheduled.
+            remaining = max(0.0, deadline - self.clock())
             try:
                 msg = recv(timeout=remaining)
             except (can.CanError, OSError, ValueError) as exc:
                 stats.recv_errors += 1
-                log.warning("motor bus: receive failed: %s", exc)
+                self._warn.warn("recv", "motor bus: receive failed: %s", exc)
                 break
             if msg is None:
                 break
@@ -268,7 +288,7 @@ class MotorBus:
             for i in pending:
                 stats.missing_by_motor[self.names[i]] += 1
         self._overdue |= pending
-        replied = {i for i, _ in frames} - pending
+        replied = set(self._fresh)
         pending.clear()
         return replied
 
@@ -279,7 +299,7 @@ class MotorBus:
                 msg = self.bus.recv(timeout=0.0)
             except (can.CanError, OSError, ValueError) as exc:
                 self.stats.recv_errors += 1
-                log.warning("motor bus: receive failed: %s", exc)
+                self._warn.warn("recv", "motor bus: receive failed: %s", exc)
                 return
             if msg is None:
                 return
@@ -289,6 +309,7 @@ class MotorBus:
         stats = self.stats
         if msg.is_error_frame:
             stats.error_frames += 1
+            self._warn.warn("error-frame", "motor bus: error frame on the bus (id %#x)", msg.arbitration_id)
             return
         aid = msg.arbitration_id
         if not msg.is_extended_id and not msg.is_remote_frame and aid in self._reply_ids:
@@ -303,10 +324,14 @@ class MotorBus:
         i = self._by_id.get(data[0]) if len(data) > 0 else None
         if i is None or self._slots[i].cfg.reply_id != aid:
             stats.wrong_motor_id += 1
+            self._warn.warn("motor-id", "motor bus: reply on %#x names no configured motor (byte 0 = %s)",
+                            aid, data[0] if len(data) else None)
             return
         s = self._slots[i]
         if len(data) != s.cfg.reply_len:
             stats.bad_dlc += 1
+            self._warn.warn("dlc", "motor bus: %s replied with %d bytes, expected %d", s.cfg.name, len(data),
+                            s.cfg.reply_len)
             return
         if i in self._pending:
             late = False
@@ -315,23 +340,27 @@ class MotorBus:
         else:
             stats.duplicate += 1  # no command outstanding: a replayed, foreign or doubled frame
             return
-        r = s.codec.unpack_reply(data)
+        _, p_raw, b3, b4, b5 = _REPLY6.unpack_from(data)
         turns = s.turns
         if s.raw_last is not None:
-            step = r.p_raw - s.raw_last
+            step = p_raw - s.raw_last
             if step > 0x8000:
                 turns -= 1
             elif step < -0x8000:
                 turns += 1
-        p = s.codec.position(r.p_raw + turns * 0x10000)
+        p = s.codec.position(p_raw + turns * 0x10000)
         if s.raw_last is not None and not self._plausible(s, p, now):
             stats.implausible += 1
+            self._warn.warn("jump", "motor bus: %s reply rejected: position %.3f rad is out of reach of %.3f",
+                            s.cfg.name, p, s.p_motor)
             return
-        s.raw_last, s.turns = r.p_raw, turns
-        s.p_motor, s.qd_motor, s.tau_motor = p, s.codec.velocity(r.v_raw), s.codec.torque(r.t_raw)
-        if r.temperature_raw is not None:
-            s.temperature = s.cfg.temperature_c(r.temperature_raw)
-            s.fault = r.error or 0
+        s.raw_last, s.turns = p_raw, turns
+        s.p_motor = p
+        s.qd_motor = s.codec.velocity((b3 << 4) | (b4 >> 4))
+        s.tau_motor = s.codec.torque(((b4 & 0xF) << 8) | b5)
+        if len(data) == 8:
+            s.temperature = s.cfg.temperature_c(data[6])
+            s.fault = data[7]
         s.t_rx = now
         stats.replies += 1
         if late:

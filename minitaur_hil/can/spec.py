@@ -1,9 +1,11 @@
-"""One bus-spec string everywhere: ``virtual:NAME``, ``socketcan:CHANNEL``, ``socketcand:HOST:PORT[:CHANNEL]``.
+"""One bus-spec string everywhere: ``virtual:NAME``, ``inproc:NAME``, ``socketcan:CHANNEL``,
+``socketcand:HOST:PORT[:CHANNEL]``.
 
 Usage::
 
     from minitaur_hil.can.spec import open_bus, SocketcandServer
     bus = open_bus("virtual:robot")                  # in-process (tests, the built-in emulator)
+    bus = open_bus("inproc:robot")                   # in-process, no per-frame deep copy (training)
     bus = open_bus("socketcan:can0")                 # the robot; vcan0 for a separate emulator process
     with SocketcandServer("virtual:robot") as srv:   # cross-process without kernel CAN, 127.0.0.1 only
         client = open_bus(f"socketcand:127.0.0.1:{srv.port}")
@@ -33,7 +35,7 @@ class BusSpecError(ValueError):
 
 @dataclass(frozen=True)
 class BusSpec:
-    kind: Literal["virtual", "socketcan", "socketcand"]
+    kind: Literal["virtual", "inproc", "socketcan", "socketcand"]
     channel: str
     host: str = ""
     port: int = 0
@@ -47,10 +49,10 @@ class BusSpec:
 def parse_bus_spec(spec: str) -> BusSpec:
     """Parse a bus spec; raise ``BusSpecError`` naming the accepted forms."""
     kind, sep, rest = spec.strip().partition(":")
-    forms = "virtual:NAME, socketcan:can0, socketcand:127.0.0.1:29536"
+    forms = "virtual:NAME, inproc:NAME, socketcan:can0, socketcand:127.0.0.1:29536"
     if not sep or not rest:
         raise BusSpecError(f"bad bus spec {spec!r}; expected one of {forms}")
-    if kind in ("virtual", "socketcan"):
+    if kind in ("virtual", "inproc", "socketcan"):
         return BusSpec(kind, rest)  # type: ignore[arg-type]
     if kind == "socketcand":
         parts = rest.split(":")
@@ -89,6 +91,10 @@ def open_bus(spec: str, *, receive_own_messages: bool = False) -> can.BusABC:
     if s.kind == "virtual":
         return can.Bus(interface="virtual", channel=s.channel, ignore_config=True,
                        receive_own_messages=receive_own_messages)
+    if s.kind == "inproc":
+        from minitaur_hil.can.inproc import InProcessBus
+
+        return InProcessBus(s.channel, receive_own_messages=receive_own_messages)
     if s.kind == "socketcan":
         try:
             return can.Bus(interface="socketcan", channel=s.channel, ignore_config=True,

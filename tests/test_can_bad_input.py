@@ -1,0 +1,178 @@
+"""Bad input on the bus is counted, never raised, never turned into a wrong state (issue 2, point 10)."""
+
+from __future__ import annotations
+
+import random
+import socket
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import can
+import pytest
+
+from minitaur_hil.can.demo import DemoRobot
+from minitaur_hil.can.imu import Imu
+from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
+from minitaur_hil.can.spec import SocketcandServer, open_bus
+
+TIMEOUT = 0.03
+LIMP = [MotorCommand.limp()] * 8
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_virtual_channels() -> Iterator[None]:
+    yield
+    from can.interfaces import virtual
+
+    assert not virtual.channels, f"virtual buses left open: {list(virtual.channels)}"
+
+
+@pytest.fixture
+def rig() -> Iterator[tuple[DemoRobot, MotorBus, can.BusABC]]:
+    """Devices without dynamics, the MotorBus, and a third node on the bus that injects frames."""
+    robot = DemoRobot(physics=False).start()
+    bus = open_bus(robot.spec)
+    injector = open_bus(robot.spec)
+    motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=TIMEOUT, imu=Imu())
+    for i, m in enumerate(robot.motors):
+        m.set_measured(0.1 * i, 0.0, 0.0)
+    try:
+        yield robot, motors, injector
+    finally:
+        motors.close()
+        injector.shutdown()
+        bus.shutdown()
+        robot.close()
+
+
+def truth(robot: DemoRobot) -> list[float]:
+    """Joint-side positions the device models report (direction applied, offset 0)."""
+    return [m.config.direction * m.measured[0] for m in robot.motors]
+
+
+def test_wrong_dlc_replies_are_counted_and_stale(rig: Any) -> None:
+    robot, motors, _ = rig
+    motors.cycle(LIMP)
+    robot.motors[1].faults.corrupt = "dlc"
+    states = motors.cycle(LIMP)
+    assert motors.stats.bad_dlc == 1 and not states[1].fresh
+    assert states[1].q == pytest.approx(0.1 * robot.motor_configs[1].direction, abs=1e-3)  # last good value
+
+
+def test_wrong_motor_id_in_byte_0(rig: Any) -> None:
+    robot, motors, injector = rig
+    robot.motors[2].faults.corrupt = "motor_id"
+    states = motors.cycle(LIMP)
+    assert motors.stats.wrong_motor_id == 1 and not states[2].fresh
+    # a reply naming a motor that exists but arriving on another motor's reply ID is not accepted either
+    injector.send(can.Message(arbitration_id=0x123, data=bytes([8, 0, 0, 0, 0, 0, 0, 0]), is_extended_id=False))
+    motors.cycle(LIMP)
+    assert motors.stats.unknown_id == 1
+
+
+def test_unknown_ids_error_frames_remote_and_extended(rig: Any) -> None:
+    robot, motors, injector = rig
+    injector.send(can.Message(arbitration_id=0x7AB, data=b"\x01\x02", is_extended_id=False))
+    injector.send(can.Message(arbitration_id=0x1ABCDE, data=b"\x08" * 8, is_extended_id=True))
+    injector.send(can.Message(arbitration_id=0, is_remote_frame=True, dlc=8, is_extended_id=False))
+    injector.send(can.Message(is_error_frame=True, arbitration_id=0x20000004, data=b"\x00" * 8))
+    states = motors.cycle(LIMP)
+    s = motors.stats
+    assert s.error_frames == 1 and s.unknown_id == 3
+    assert all(st.fresh for st in states)
+    assert [st.q for st in states] == pytest.approx(truth(robot), abs=1e-3)
+    assert robot.host.counters.error_frames == 1 and robot.host.counters.extended_or_remote == 2
+
+
+def test_burst_of_random_frames_never_crashes_or_corrupts_state(rig: Any) -> None:
+    robot, motors, injector = rig
+    rng = random.Random(1234)
+    motors.cycle(LIMP)
+    for _ in range(40):
+        for _ in range(25):
+            dlc = rng.randint(0, 8)
+            injector.send(can.Message(
+                arbitration_id=rng.choice([0, 0, 5, 8, 9, 0x11, 0x22, 0x32, rng.randint(0, 0x7FF)]),
+                data=bytes(rng.getrandbits(8) for _ in range(dlc)), is_extended_id=False))
+        states = motors.cycle(LIMP)
+        # a random frame can only be taken for a reply if it is no further than a motor could move
+        assert [st.q for st in states] == pytest.approx(truth(robot), abs=0.25)
+    assert motors.stats.bad_input() > 0
+    imu = motors.imu
+    assert imu is not None and imu.counters.bad_dlc > 0
+    for _ in range(3):
+        states = motors.cycle(LIMP)
+    assert all(st.fresh for st in states)
+
+
+def test_random_reply_bytes_rejected(rig: Any) -> None:
+    robot, motors, _ = rig
+    motors.cycle(LIMP)
+    robot.motors[4].faults.corrupt = "random"
+    for _ in range(30):
+        states = motors.cycle(LIMP)
+        assert states[4].q == pytest.approx(truth(robot)[4], abs=0.25)
+    assert motors.stats.bad_input() > 0
+
+
+def test_device_host_counts_bad_frames_on_motor_ids(rig: Any) -> None:
+    robot, motors, injector = rig
+    injector.send(can.Message(arbitration_id=8, data=b"\x01\x02\x03", is_extended_id=False))
+    motors.cycle(LIMP)
+    assert robot.motors[0].counters.bad_dlc == 1
+    assert motors.stats.missing == 0
+
+
+class BrokenBus(can.BusABC):
+    """A bus whose adapter fails: every send and receive raises (unplugged USB adapter)."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="broken")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("adapter gone")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        raise can.CanOperationError("adapter gone")
+
+
+def test_cycle_never_raises_on_a_failing_adapter() -> None:
+    from minitaur_hil.can.config import default_motor_configs
+
+    with BrokenBus() as bus:
+        motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.001)
+        states = motors.cycle(LIMP)
+        assert not any(s.fresh for s in states)
+        assert motors.stats.send_errors == 8 and motors.stats.recv_errors >= 1
+        assert motors.disable() == [m.name for m in default_motor_configs()]
+
+
+def test_wrong_number_of_commands_is_counted(rig: Any) -> None:
+    _, motors, _ = rig
+    states = motors.cycle(LIMP[:5])
+    assert len(states) == 8 and motors.stats.invalid_commands == 3
+
+
+def test_socketcand_server_survives_malformed_clients() -> None:
+    robot = DemoRobot(physics=False).start()
+    with SocketcandServer(robot.spec) as server:
+        raw = socket.create_connection(("127.0.0.1", server.port))
+        assert raw.recv(64) == b"< hi >"
+        raw.sendall(b"< send 008 8 0 0 0 0 0 0 0 0 >")  # before rawmode: refused
+        raw.sendall(b"< open can0 >")
+        assert raw.recv(64) == b"< ok >"
+        raw.sendall(b"< rawmode >")
+        assert raw.recv(64) == b"< ok >"
+        raw.sendall(b"garbage < send zz 8 1 >< send 008 9 0 0 0 0 0 0 0 0 0 >< send 008 2 1 >< bogus >"
+                    + b"<" + b"x" * 5000)
+        time.sleep(0.2)
+        assert server.counters.malformed >= 4 and server.counters.unknown_commands == 1
+        raw.close()
+        bus = open_bus(server.spec)
+        try:
+            motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=0.2)
+            assert all(s.fresh for s in motors.cycle(LIMP))
+        finally:
+            bus.shutdown()
+    robot.close()
