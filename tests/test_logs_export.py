@@ -103,7 +103,8 @@ def test_frames_tapped_from_a_virtual_bus_export_like_candump(tmp_path: Path, mi
         can.Bus(interface="virtual", channel=channel, receive_own_messages=False) as sender,
         can.Bus(interface="virtual", channel=channel) as tapped,
     ):
-        notifier = can.Notifier(tapped, [RecorderListener(rec)], timeout=0.05)
+        command_ids = {frame_id for frame_id, _, _, is_rx in frames if not is_rx}
+        notifier = can.Notifier(tapped, [RecorderListener(rec, sent_ids=command_ids)], timeout=0.05)
         try:
             for frame_id, data, _, _ in frames:
                 sender.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
@@ -124,6 +125,8 @@ def test_frames_tapped_from_a_virtual_bus_export_like_candump(tmp_path: Path, mi
     )
     read_back = list(can.LogReader(out))
     assert [(m.arbitration_id, bytes(m.data)) for m in read_back[:-1]] == [(f, d) for f, d, _, _ in frames]
+    logged = read_episode(tmp_path / "000001.mcap").topic(channels.CAN)
+    assert [f["rx"] for f in logged[:-1]] == [is_rx for _, _, _, is_rx in frames]  # commands marked as sent
     assert read_back[-1].is_extended_id and read_back[-1].arbitration_id == 0x1ABCDE0
     assert all(CANDUMP_LINE.match(line) for line in out.read_text().splitlines())
 

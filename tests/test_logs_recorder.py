@@ -208,6 +208,34 @@ def test_a_gap_from_a_dropped_message_keeps_only_the_complete_prefix(tmp_path: P
     assert (episode.terminated, episode.truncated) == (False, True)  # cut: bootstrap, never a terminal
 
 
+def test_a_write_error_is_counted_and_the_next_episode_is_still_recorded(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from minitaur_hil.logs import mcap_file
+
+    real_add = mcap_file.LogFileWriter.add
+    failures = {"left": 1}
+
+    def failing_add(self: mcap_file.LogFileWriter, topic: str, t_ns: int, data: bytes) -> None:
+        if topic == channels.TIMING and failures["left"]:
+            failures["left"] -= 1
+            raise OSError(28, "No space left on device")
+        real_add(self, topic, t_ns, data)
+
+    monkeypatch.setattr(mcap_file.LogFileWriter, "add", failing_add)
+    with EpisodeRecorder(tmp_path, fsync=False) as rec:
+        _log_episode(rec, 0, steps=2, t0=10)
+        rec.start_episode(1, t_ns=10**9)
+        rec.log(channels.TIMING, 10**9 + 1, {"step": 0})  # this write fails
+        rec.log(channels.TIMING, 10**9 + 2, {"step": 1})
+        rec.end_episode({}, t_ns=10**9 + 3)
+        _log_episode(rec, 2, steps=2, t0=2 * 10**9)
+    assert rec.stats.error is not None and "No space left" in rec.stats.error
+    assert rec.drops_by_channel == {recorder.DROP_WRITER_ERROR: 1}
+    assert read_episode(tmp_path / "000001.mcap").counts[channels.TIMING] == 1
+    assert [a.index for a in iter_episode_arrays(tmp_path)] == [0, 1, 2]
+
+
 @pytest.mark.parametrize("bad", [{"episodes_per_file": 0}, {"max_queue": 0}, {"flush_interval_s": 2.0}])
 def test_settings_out_of_range_are_refused(tmp_path: Path, bad: dict[str, Any]) -> None:
     with pytest.raises(ValueError, match=next(iter(bad))):
