@@ -4,6 +4,7 @@ URLs, the Vicon codec and reader, and the MocapSource queue."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 
@@ -251,3 +252,12 @@ def test_source_queue_is_bounded_and_counts_overflow() -> None:
     assert source.closed
     with pytest.raises(RuntimeError):
         source.start()
+
+
+def test_echo_json_of_an_invalid_pose_is_strict_json() -> None:
+    nan = math.nan
+    sample = MocapSample(
+        1, 2, "", (nan, 0.0, 0.0), (0.0, 0.0, 0.0, nan), False, nan, None, 1.0, 1.0, None, False
+    )
+    line = json.dumps(sample.to_json_dict(), allow_nan=False)
+    assert json.loads(line)["pos"] == [None, 0.0, 0.0] and json.loads(line)["latency"] is None

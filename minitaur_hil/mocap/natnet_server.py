@@ -72,6 +72,7 @@ class NatNetFaults:
     """Fault-injection knobs; change them while the server runs (each send reads them afresh).
 
     :ivar drop_rate: fraction of frames not sent (the frame number still advances, so clients see gaps).
+    :ivar duplicate_rate: fraction of frames sent twice (clients must drop the copy).
     :ivar latency_s: system latency the stamps report (mid-exposure this long before transmit), seconds.
     :ivar occluded: body ids reported untracked; like Motive, their last tracked pose is repeated.
     :ivar nan_bodies: body ids whose position is sent as NaN.
@@ -81,6 +82,7 @@ class NatNetFaults:
     """
 
     drop_rate: float = 0.0
+    duplicate_rate: float = 0.0
     latency_s: float = 0.004
     occluded: set[int] = field(default_factory=set)
     nan_bodies: set[int] = field(default_factory=set)
@@ -100,6 +102,8 @@ class NatNetServer:
     :param rate_hz: frame rate of the streaming thread (only started when ``pose_provider`` is given).
     :param pose_provider: called once per frame by the streaming thread for the bodies to send.
     :param clock_frequency: host tick rate announced in NAT_SERVERINFO (ticks per second).
+    :param unicast_data_port: send unicast frames to the client's IP at this port instead of the address
+        that connected (for clients that bind 1511); never both, which would duplicate frames.
     :param client_timeout_s: a unicast client that neither connected nor kept alive this long stops
         receiving frames.
     :param seed: seed of the fault-injection random generator.
@@ -117,6 +121,7 @@ class NatNetServer:
         pose_provider: PoseProvider | None = None,
         clock_frequency: int = 10_000_000,
         server_name: str = "Motive",
+        unicast_data_port: int | None = None,
         client_timeout_s: float = 10.0,
         faults: NatNetFaults | None = None,
         seed: int | None = None,
@@ -134,6 +139,7 @@ class NatNetServer:
         self.clock_frequency = clock_frequency
         self.server_name = server_name
         self.client_timeout_s = client_timeout_s
+        self.unicast_data_port = unicast_data_port
         self.faults = faults or NatNetFaults()
         self._rng = random.Random(seed)
         self._lock = threading.Lock()
@@ -282,7 +288,10 @@ class NatNetServer:
             layout = layout.other
         if faults.drop_rate > 0 and self._rng.random() < faults.drop_rate:
             return number
-        self._send_data(encode_frame(frame, layout))
+        datagram = encode_frame(frame, layout)
+        self._send_data(datagram)
+        if faults.duplicate_rate > 0 and self._rng.random() < faults.duplicate_rate:
+            self._send_data(datagram)
         return number
 
     def _announced_layout_version(self) -> tuple[int, int]:
@@ -327,6 +336,8 @@ class NatNetServer:
                 for address in stale:
                     del self._clients[address]
                 targets = list(self._clients)
+            if self.unicast_data_port is not None:
+                targets = sorted({(ip, self.unicast_data_port) for ip, _ in targets})
         for target in targets:
             try:
                 sock.sendto(datagram, target)

@@ -58,8 +58,8 @@ class MocapSample:
             "frame": self.frame,
             "body": self.body_id,
             "name": self.name,
-            "pos": list(self.pos),
-            "quat": list(self.quat),
+            "pos": [_json_float(c) for c in self.pos],  # NaN (an invalid pose) becomes null
+            "quat": [_json_float(c) for c in self.quat],
             "tracked": self.tracked,
             "valid": self.valid,
             "mean_error": _json_float(self.mean_error),
