@@ -1,5 +1,5 @@
 """The control loop against the drivers' device models on a virtual bus, in single-thread lockstep
-(``control.stand_rig.LockstepLockstepStandRig``: a robot on a stand, no pybullet). Deterministic and fast; the pybullet
+(``control.stand_rig.LockstepStandRig``: a robot on a stand, no pybullet). Deterministic and fast; the pybullet
 emulator is exercised in test_control_exit_paths.py and test_control_cli.py.
 """
 
@@ -16,7 +16,7 @@ from minitaur_hil.config import RobotConfig, parse_robot_config
 from minitaur_hil.control.devices import RobotIO
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.records import BoundedSink, StepRecord
-from minitaur_hil.control.stand_rig import LockstepStandRig
+from minitaur_hil.control.stand_rig import StandRig
 from minitaur_hil.logs.channels import CHANNELS, timestamp
 from minitaur_hil.safety.reasons import ReasonCode
 
@@ -34,12 +34,12 @@ def fast_config(**sections: Any) -> RobotConfig:
 
 
 @pytest.fixture
-def rig_loop() -> Iterator[Callable[..., tuple[LockstepStandRig, ControlLoop]]]:
-    made: list[tuple[LockstepStandRig, RobotIO]] = []
+def rig_loop() -> Iterator[Callable[..., tuple[StandRig, ControlLoop]]]:
+    made: list[tuple[StandRig, RobotIO]] = []
 
-    def make(config: RobotConfig | None = None, **kwargs: Any) -> tuple[LockstepStandRig, ControlLoop]:
+    def make(config: RobotConfig | None = None, **kwargs: Any) -> tuple[StandRig, ControlLoop]:
         cfg = config or fast_config()
-        rig = LockstepStandRig(1.0 / cfg.rates.bus_hz)
+        rig = StandRig(1.0 / cfg.rates.bus_hz)
         io = rig.robot_io()
         made.append((rig, io))
         clock = rig.clock()
@@ -57,7 +57,7 @@ def zero_policy(x: np.ndarray) -> np.ndarray:
 
 
 def test_time_limit_episode_shapes_and_disable(
-    rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]],
+    rig_loop: Callable[..., tuple[StandRig, ControlLoop]],
 ) -> None:
     rig, loop = rig_loop()
     result = loop.run_episode(zero_policy, max_steps=20, episode_index=3)
@@ -71,7 +71,7 @@ def test_time_limit_episode_shapes_and_disable(
     assert np.allclose(result.observations[-1, 4:], 2.0, atol=0.05)
 
 
-def test_bus_multiple_runs_hold_cycles(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_bus_multiple_runs_hold_cycles(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop(fast_config(rates={"bus_multiple": 4}))
     result = loop.run_episode(zero_policy, max_steps=10)
     assert result.steps == 10 and np.allclose(np.diff(result.t), 0.02)
@@ -80,7 +80,7 @@ def test_bus_multiple_runs_hold_cycles(rig_loop: Callable[..., tuple[LockstepSta
     assert not rig.any_enabled()
 
 
-def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     _rig, loop = rig_loop(fast_config(legs={"smoothing_episodes": 0}))
 
     def extend(_: np.ndarray) -> np.ndarray:
@@ -91,7 +91,7 @@ def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[LockstepStandRig
     assert np.allclose(result.observations[-1, 4:], 2.25, atol=0.05)  # extension 2.0 + 0.5 × 0.5 rad
 
 
-def test_fall_is_terminal(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_fall_is_terminal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     rig.roll_at = lambda t: 0.0 if t < 0.3 else 0.7
     result = loop.run_episode(zero_policy, max_steps=100)
@@ -101,14 +101,14 @@ def test_fall_is_terminal(rig_loop: Callable[..., tuple[LockstepStandRig, Contro
     assert not rig.any_enabled()
 
 
-def test_nan_policy_trips_non_finite(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_nan_policy_trips_non_finite(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     result = loop.run_episode(lambda x: np.full(8, np.nan), max_steps=10)
     assert result.reason is ReasonCode.NON_FINITE and result.truncated and result.steps == 0
     assert not rig.any_enabled()
 
 
-def test_operator_stop_mid_episode(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_operator_stop_mid_episode(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     calls = [0]
 
@@ -125,7 +125,7 @@ def test_operator_stop_mid_episode(rig_loop: Callable[..., tuple[LockstepStandRi
 
 
 def test_silent_motor_trips_can_timeout_and_still_ends_disabled(
-    rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]],
+    rig_loop: Callable[..., tuple[StandRig, ControlLoop]],
 ) -> None:
     rig, loop = rig_loop()
     calls = [0]
@@ -143,7 +143,7 @@ def test_silent_motor_trips_can_timeout_and_still_ends_disabled(
     assert not rig.any_enabled()  # the silent motor still received its exit frame
 
 
-def test_joint_limit_command_trip(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_joint_limit_command_trip(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     # Joint limits narrower than the leg model's reach: the shaper clips, the supervisor never sees a bad command.
     _rig, loop = rig_loop(
         fast_config(legs={"joint_min_rad": 1.9, "joint_max_rad": 2.1, "smoothing_episodes": 0})
@@ -153,7 +153,7 @@ def test_joint_limit_command_trip(rig_loop: Callable[..., tuple[LockstepStandRig
     assert np.all(result.observations[:, 4:] <= 2.1 + 0.05)
 
 
-def test_records_match_the_log_schemas(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_records_match_the_log_schemas(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     records: list[StepRecord] = []
     sink = BoundedSink(records.append)
     _rig, loop = rig_loop(sink=sink)
@@ -167,7 +167,7 @@ def test_records_match_the_log_schemas(rig_loop: Callable[..., tuple[LockstepSta
     assert np.allclose(np.array([r.obs for r in records]), result.observations)
 
 
-def test_stand_holds_nominal(rig_loop: Callable[..., tuple[LockstepStandRig, ControlLoop]]) -> None:
+def test_stand_holds_nominal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
     result = loop.stand(duration_s=0.5)
     assert result.reason is ReasonCode.TIME_LIMIT and result.cycles == 25

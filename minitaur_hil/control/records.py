@@ -10,8 +10,8 @@ of the final step T has no action. :meth:`StepRecord.to_messages` gives the log 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -188,25 +188,41 @@ class EpisodeResult:
 
 
 class BoundedSink:
-    """A ``Callable[[StepRecord], None]`` that never blocks: records go to a bounded queue drained by a thread
-    that calls ``consumer``; when the queue is full the record is dropped and counted in ``drops``."""
+    """A ``Callable[[StepRecord], None]`` that never blocks: records go to a bounded deque that a thread drains
+    every ``interval_s`` into ``consumer``; when full, the record is dropped and counted in ``drops``.
 
-    def __init__(self, consumer: Callable[[StepRecord], object], maxsize: int = 4096) -> None:
+    Why a deque and a timed drain rather than ``queue.Queue``: a blocking ``get`` wakes the consumer thread on every
+    record, and each wake-up competes with the control thread for the GIL at 50–500 Hz; ``deque.append`` is
+    atomic and wakes nobody.
+    """
+
+    def __init__(
+        self, consumer: Callable[[StepRecord], object], maxsize: int = 4096, interval_s: float = 0.05
+    ) -> None:
         self.consumer = consumer
+        self.maxsize = maxsize
+        self.interval_s = interval_s
         self.drops = 0
         self.consumer_errors = 0
-        self._queue: queue.Queue[StepRecord | None] = queue.Queue(maxsize=maxsize)
-        self._thread = threading.Thread(target=self._drain, name="step-sink", daemon=True)
+        self._queue: deque[StepRecord] = deque()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="step-sink", daemon=True)
         self._thread.start()
 
     def __call__(self, record: StepRecord) -> None:
-        try:
-            self._queue.put_nowait(record)
-        except queue.Full:
+        if len(self._queue) >= self.maxsize:
             self.drops += 1
+            return
+        self._queue.append(record)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            self._drain()
+        self._drain()
 
     def _drain(self) -> None:
-        while (record := self._queue.get()) is not None:
+        while self._queue:
+            record = self._queue.popleft()
             try:
                 self.consumer(record)
             except Exception:  # a consumer bug must not stop the drain (nor reach the loop)
@@ -215,9 +231,7 @@ class BoundedSink:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Deliver what is queued, then stop the thread."""
-        try:
-            self._queue.put(None, timeout=timeout_s)
-        except queue.Full:
-            LOG.warning("step sink: consumer stuck, %d records left undelivered", self._queue.qsize())
-            return
+        self._stop.set()
         self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            LOG.warning("step sink: consumer stuck, %d records left undelivered", len(self._queue))

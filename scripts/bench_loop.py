@@ -1,0 +1,230 @@
+"""Control-loop benchmark: software time per cycle and period jitter at 50 Hz real time, and the highest loop rate
+sustained in lockstep.
+
+Aims (issue 5): p99 software time ≤ 1 ms, jitter p99 ≤ 0.5 ms, lockstep rate above the 1 Mbit/s bus limit
+(≈ 500 Hz for 8 MIT motors). Every loop step runs a 2×256 numpy policy (random weights) and the full pipeline:
+bus cycle, IMU, supervisor, 112-d observation, policy, leg model, command checks, a StepRecord to a BoundedSink.
+
+Real time, 50 Hz (RealTimeClock):
+* ``rig`` — StandRig in real time (device models + joints on a stand, served from the DeviceHost thread);
+* ``pybullet`` — the emulator in real-time mode (physics thread at 1 kHz in this process, like ``train``).
+  Baseline in the same run: the bare clock (RealTimeClock ticking an empty loop), whose jitter is the floor.
+
+Lockstep (SimClock, as fast as it goes):
+* ``rig`` — StandRig (device models, no physics engine): the loop + drivers + device models;
+* ``pybullet`` — the emulator with one 1 ms physics step per bus cycle.
+  Baseline in the same run: bare ``MotorBus.cycle`` on the same rig (no loop around it).
+
+"software" = bus round trip + the loop's own compute (everything but waiting for the tick); "compute" = the
+loop's own work only. Median of ``--repeats`` runs. Run: ``.venv/bin/python scripts/bench_loop.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from minitaur_hil.config import RobotConfig, parse_robot_config
+from minitaur_hil.control.clock import RealTimeClock
+from minitaur_hil.control.loop import ControlLoop
+from minitaur_hil.control.records import BoundedSink, StepRecord
+from minitaur_hil.control.stand_rig import StandRig
+from minitaur_hil.control.timing import TimingSummary
+from minitaur_hil.rl.numpy_policy import NumpyPolicy
+
+
+def make_policy(seed: int = 0) -> Callable[[np.ndarray], np.ndarray]:
+    rng = np.random.default_rng(seed)
+    sizes = [112, 256, 256]
+    layers = [(rng.normal(0, 0.05, (o, i)), np.zeros(o)) for i, o in itertools.pairwise(sizes)]
+    net = NumpyPolicy(
+        layers,
+        (rng.normal(0, 0.01, (8, 256)), np.zeros(8)),
+        {
+            "obs_spec": {"dim": 112},
+            "action_spec": {"dim": 8},
+            "config_hash": "bench",
+            "hidden_sizes": [256, 256],
+        },
+    )
+    return lambda x: net(x).astype(np.float64)
+
+
+def config(policy_hz: float, clock: str = "lockstep", **extra: Any) -> RobotConfig:
+    data: dict[str, Any] = {
+        "rates": {"policy_hz": policy_hz},
+        "mocap": {"required": False},
+        "gains": {"stand_ramp_s": 0.1},
+        "safestop": {"damping_s": 0.05},
+        "emulator": {"clock": clock},
+        # Benchmarks measure overruns, they must not end the run on them.
+        "safety": {"overrun_streak": 10_000, "imu_timeout_s": 1.0},
+    }
+    data.update(extra)
+    return parse_robot_config(data)
+
+
+def run_loop(cfg: RobotConfig, io: Any, clock: Any, steps: int) -> tuple[TimingSummary, float, int]:
+    """One episode of ``steps`` policy steps; returns timing of the policy phase, wall seconds and cycles."""
+    records: list[StepRecord] = []
+    sink = BoundedSink(records.append)
+    loop = ControlLoop(cfg, io, clock, sink=sink)
+    policy = make_policy()
+    start_cycles = [0]
+    t_policy = [0.0]
+
+    def timed(x: np.ndarray) -> np.ndarray:
+        if not start_cycles[0]:
+            start_cycles[0] = loop.timing.total_cycles
+            t_policy[0] = time.perf_counter()
+            loop.timing.reset()  # exclude the stand-up ramp from the figures
+        return policy(x)
+
+    result = loop.run_episode(timed, max_steps=steps)
+    wall = time.perf_counter() - t_policy[0] - (result.safe_stop.duration_s if result.safe_stop else 0.0)
+    sink.close()
+    if result.reason.value != "time_limit":
+        raise RuntimeError(f"benchmark episode ended early: {result.reason.value} {result.event}")
+    return result.timing, wall, loop.timing.total_cycles - start_cycles[0]
+
+
+def bare_clock_jitter(period_s: float, cycles: int) -> float:
+    clock = RealTimeClock()
+    clock.start(period_s)
+    jitters = []
+    for _ in range(cycles):
+        scheduled, actual = clock.wait_next()
+        jitters.append(actual - scheduled)
+    return float(np.percentile(jitters, 99))
+
+
+def realtime_rig(steps: int) -> tuple[TimingSummary, float]:
+    cfg = config(50.0)
+    rig = StandRig(1.0 / cfg.rates.bus_hz, realtime=True)
+    io = rig.robot_io(reply_timeout_s=0.004)
+    try:
+        timing, _, _ = run_loop(cfg, io, rig.clock(), steps)
+    finally:
+        io.close()
+        rig.close()
+    return timing, 0.0
+
+
+def realtime_pybullet(steps: int) -> tuple[TimingSummary, float]:
+    from minitaur_hil.control.session import open_robot
+
+    cfg = config(50.0, clock="realtime")
+    with open_robot(cfg) as robot:
+        robot.reset_robot()
+        timing, _, _ = run_loop(cfg, robot.io, robot.clock, steps)
+    return timing, 0.0
+
+
+def lockstep_rig(steps: int) -> tuple[float, float]:
+    """(loop rate Hz, bare MotorBus.cycle rate Hz) on the device-model stand rig."""
+    from minitaur_hil.can.motor_bus import MotorCommand
+
+    cfg = config(500.0)
+    rig = StandRig(1.0 / cfg.rates.bus_hz)
+    io = rig.robot_io()
+    try:
+        _, wall, cycles = run_loop(cfg, io, rig.clock(), steps)
+        assert rig.motor_bus is not None
+        commands = [MotorCommand.limp()] * 8
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            rig.motor_bus.cycle(commands)
+        bare = steps / (time.perf_counter() - t0)
+    finally:
+        io.close()
+        rig.close()
+    return cycles / wall, bare
+
+
+def lockstep_pybullet(steps: int) -> tuple[float, float]:
+    from minitaur_hil.can.motor_bus import MotorCommand
+    from minitaur_hil.control.session import open_robot
+
+    cfg = config(1000.0)  # control period 1 ms = one physics step per bus cycle
+    with open_robot(cfg) as robot:
+        robot.reset_robot()
+        _, wall, cycles = run_loop(cfg, robot.io, robot.clock, steps)
+        commands = [MotorCommand.limp()] * 8
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            robot.motor_bus.cycle(commands)
+        bare = steps / (time.perf_counter() - t0)
+    return cycles / wall, bare
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--realtime-steps", type=int, default=500, help="policy steps per real-time run (50 Hz)"
+    )
+    parser.add_argument("--lockstep-steps", type=int, default=3000, help="steps per lockstep run")
+    parser.add_argument("--skip-pybullet", action="store_true")
+    args = parser.parse_args()
+    console = Console()
+
+    realtime: list[tuple[str, Callable[[int], tuple[TimingSummary, float]]]] = [("rig", realtime_rig)]
+    lockstep: list[tuple[str, Callable[[int], tuple[float, float]]]] = [("rig", lockstep_rig)]
+    if not args.skip_pybullet:
+        realtime.append(("pybullet", realtime_pybullet))
+        lockstep.append(("pybullet", lockstep_pybullet))
+
+    floor = statistics.median(bare_clock_jitter(0.02, args.realtime_steps) for _ in range(args.repeats))
+    table = Table(title=f"50 Hz real time (median of {args.repeats}; ms)")
+    for column in (
+        "robot",
+        "software p50",
+        "software p99",
+        "compute p50",
+        "compute p99",
+        "bus p99",
+        "jitter p99",
+        "bare clock jitter p99",
+        "overruns",
+    ):
+        table.add_column(column, justify="right")
+    for name, bench in realtime:
+        runs = [bench(args.realtime_steps)[0] for _ in range(args.repeats)]
+
+        def med(field: str, runs: list[TimingSummary] = runs) -> float:
+            return statistics.median(getattr(r, field) for r in runs) * 1e3
+
+        table.add_row(
+            name,
+            f"{med('software_p50'):.3f}",
+            f"{med('software_p99'):.3f}",
+            f"{med('compute_p50'):.3f}",
+            f"{med('compute_p99'):.3f}",
+            f"{med('bus_p99'):.3f}",
+            f"{med('jitter_p99'):.3f}",
+            f"{floor * 1e3:.3f}",
+            str(int(statistics.median(r.overruns for r in runs))),
+        )
+    console.print(table)
+
+    rates = Table(title=f"lockstep, highest sustained rate (median of {args.repeats}; Hz)")
+    for column in ("robot", "loop rate", "bare MotorBus.cycle rate", "loop / bare", "aim"):
+        rates.add_column(column, justify="right")
+    for name, bench in lockstep:
+        results = [bench(args.lockstep_steps) for _ in range(args.repeats)]
+        loop_rate = statistics.median(r[0] for r in results)
+        bare = statistics.median(r[1] for r in results)
+        rates.add_row(name, f"{loop_rate:.0f}", f"{bare:.0f}", f"{loop_rate / bare:.2f}", "> 500")
+    console.print(rates)
+
+
+if __name__ == "__main__":
+    main()
