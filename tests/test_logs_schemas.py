@@ -101,6 +101,43 @@ SAMPLES: dict[str, dict[str, Any]] = {
 }
 
 
+def _validator(schema: dict[str, Any]) -> Any:
+    """A strict draft 2020-12 validator with the format's one exception: ``null`` in a number field (NaN)."""
+    number = jsonschema.Draft202012Validator.TYPE_CHECKER.redefine(
+        "number",
+        lambda checker, value: (
+            value is None or jsonschema.Draft202012Validator.TYPE_CHECKER.is_type(value, "number")
+        ),
+    )
+    cls = jsonschema.validators.extend(jsonschema.Draft202012Validator, type_checker=number)
+    return cls(schema)
+
+
+FOXGLOVE_FIELD_TYPES = {"boolean", "string", "number", "integer", "object", "array"}
+
+
+def _foxglove_definition(schema: dict[str, Any], path: str) -> None:
+    """The rules Foxglove's JSON-schema channel parser applies (one ``type`` string per field, ``properties``
+    on every object, base64 the only ``contentEncoding``, arrays of plain items); raise where it would."""
+    assert schema.get("type") == "object", f"{path}: Foxglove needs type object"
+    assert isinstance(schema.get("properties"), dict), f"{path}: Foxglove needs properties"
+    for name, field in schema["properties"].items():
+        kind = field.get("type")
+        assert isinstance(kind, str) and kind in FOXGLOVE_FIELD_TYPES, f"{path}.{name}: type {kind!r}"
+        if kind == "string":
+            assert field.get("contentEncoding") in (None, "base64"), f"{path}.{name}"
+        elif kind == "object":
+            _foxglove_definition(field, f"{path}.{name}")
+        elif kind == "array":
+            items = field["items"]
+            assert items.get("type") in {"boolean", "string", "number", "integer", "object"}, (
+                f"{path}.{name}[]"
+            )
+            assert items.get("contentEncoding") is None, f"{path}.{name}[]"
+            if items["type"] == "object":
+                _foxglove_definition(items, f"{path}.{name}[]")
+
+
 def _record(tmp_path: Path) -> Path:
     rec = EpisodeRecorder(tmp_path, {"mit_motor.dbc": b'VERSION ""'}, {"config_hash": "x"}, fsync=False)
     rec.start_episode(3, t_ns=1_700_000_000_000_000_000)
@@ -118,6 +155,7 @@ def _record(tmp_path: Path) -> Path:
 @pytest.mark.parametrize("spec", list(channels.CHANNELS.values()), ids=list(channels.CHANNELS))
 def test_every_schema_is_a_valid_foxglove_json_schema(spec: channels.ChannelSpec) -> None:
     jsonschema.Draft202012Validator.check_schema(spec.schema)
+    _foxglove_definition(spec.schema, spec.topic)
     assert spec.schema["type"] == "object"  # Foxglove requires an object at the top
     assert spec.schema["properties"]["timestamp"]["required"] == ["sec", "nsec"]
     assert "timestamp" in spec.schema["required"]
@@ -135,7 +173,7 @@ def test_every_message_decodes_with_the_schema_its_channel_declares(tmp_path: Pa
             assert schema is not None and schema.encoding == "jsonschema"
             assert channel.message_encoding == "json"
             decoded = json.loads(message.data)
-            jsonschema.Draft202012Validator(json.loads(schema.data)).validate(decoded)
+            _validator(json.loads(schema.data)).validate(decoded)
             assert channels.timestamp_ns(decoded["timestamp"]) == message.log_time
             seen[channel.topic] = seen.get(channel.topic, 0) + 1
     assert set(seen) == set(channels.CHANNELS)  # every channel was exercised
@@ -143,13 +181,18 @@ def test_every_message_decodes_with_the_schema_its_channel_declares(tmp_path: Pa
 
 
 def test_the_check_rejects_what_breaks_a_schema(tmp_path: Path) -> None:
-    validator = jsonschema.Draft202012Validator(channels.CHANNELS[channels.SAFETY].schema)
+    validator = _validator(channels.CHANNELS[channels.SAFETY].schema)
     good = {"timestamp": channels.timestamp(5), "level": "trip", "reason": "imu_timeout"}
     validator.validate(good)
     assert not validator.is_valid({**good, "level": "catastrophe"})
     assert not validator.is_valid({"timestamp": channels.timestamp(5), "reason": "x"})
     assert not validator.is_valid({**good, "typo_field": 1})
-    mocap = jsonschema.Draft202012Validator(channels.CHANNELS[channels.MOCAP].schema)
+    assert not validator.is_valid({**good, "reason": None})  # null stands in for NaN numbers only
+    assert validator.is_valid({**good, "value": None})
+    mocap = _validator(channels.CHANNELS[channels.MOCAP].schema)
+    assert not mocap.is_valid(
+        {"timestamp": channels.timestamp(5), "pos": None, "quat": [0, 0, 0, 1], "tracked": True}
+    )
     assert not mocap.is_valid(
         {"timestamp": channels.timestamp(5), "pos": [1, 2], "quat": [0, 0, 0, 1], "tracked": True}
     )

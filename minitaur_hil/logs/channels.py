@@ -5,8 +5,11 @@ opens in Foxglove with plottable fields (``/motors.q[3]``, ``/imu.roll``). Conve
 
 - ``timestamp`` is ``{"sec": int, "nsec": int}`` (Foxglove's time type); the recorder fills it from the
   ``t_ns`` given to :meth:`EpisodeRecorder.log` when the message has none.
-- Floats may be ``null``: JSON has no NaN or infinity, so the encoder writes non-finite values as ``null`` and
-  the reader turns them back into NaN (a NaN mocap pose is a real fault the log must keep).
+- A ``number`` field holds ``null`` where the value was NaN or infinite: JSON cannot carry them, and a NaN
+  mocap pose is a real fault the log must keep; the reader turns ``null`` back into NaN. The schemas still
+  say ``"type": "number"``, not ``["number", "null"]``: Foxglove builds its message definition from each
+  field's single ``type`` string (and every object's ``properties``) and rejects a channel whose schema has
+  type lists, so ``null`` is this file format's one documented exception to its schemas.
 - Arrays are per motor in the emulator's motor order (the drivers' ``default_motor_configs()``).
 - ``episode`` and ``step`` tie a message to a control step: step ``k`` of ``/observation`` is s_k (T+1 of them,
   the last is s_T), step ``k`` of ``/action`` and ``/reward`` is a_k and r_k (T of them).
@@ -46,7 +49,7 @@ _TIME: dict[str, Any] = {
     "required": ["sec", "nsec"],
     "additionalProperties": False,
 }
-_NUM: dict[str, Any] = {"type": ["number", "null"]}
+_NUM: dict[str, Any] = {"type": "number"}
 _INT: dict[str, Any] = {"type": "integer"}
 _BOOL: dict[str, Any] = {"type": "boolean"}
 _STR: dict[str, Any] = {"type": "string"}
@@ -218,7 +221,12 @@ _SPECS: tuple[ChannelSpec, ...] = (
             {
                 **_EPISODE_STEP,
                 "reward": _num("total reward"),
-                "terms": {"type": "object", "additionalProperties": _NUM, "description": "reward terms"},
+                "terms": {
+                    "type": "object",
+                    "description": "weighted reward terms (reward = forward - accel - roll - front)",
+                    "properties": dict.fromkeys(("forward", "accel", "roll", "front"), _NUM),
+                    "additionalProperties": _NUM,
+                },
                 "terminated": _BOOL,
                 "truncated": _BOOL,
             },
@@ -293,7 +301,12 @@ _SPECS: tuple[ChannelSpec, ...] = (
             {
                 "episode": _INT,
                 "event": {"type": "string", "enum": list(EPISODE_EVENTS)},
-                "summary": {"type": "object", "description": "return, length, end reason, terminated, ..."},
+                "summary": {
+                    "type": "object",
+                    "description": "return, steps, reason, terminated, truncated, recorder_drops, ...",
+                    "properties": {},
+                    "additionalProperties": True,
+                },
             },
             ["episode", "event"],
         ),
