@@ -10,165 +10,69 @@ datagram byte for byte.
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field
-from enum import Enum
-from typing import NamedTuple
 
 from minitaur_hil.mocap.drops import DropReason, ParseError
-
-NAT_FRAMEOFDATA = 7
-MAX_NAME_BYTES = 256
-
-_HEADER = struct.Struct("<HH")
-_I32 = struct.Struct("<i")
-_I32x2 = struct.Struct("<ii")
-_F32 = struct.Struct("<f")
-_F32x3 = struct.Struct("<3f")
-_RB = struct.Struct("<i3f4ffh")  # 38 bytes
-_LM = struct.Struct("<i3ffhf")  # 26 bytes
-_SUFFIX_HEAD = struct.Struct("<IIdQQQ")  # timecode, subframe, timestamp, 3 host tick stamps: 40 bytes
-_PRECISION = struct.Struct("<II")
-_SUFFIX_TAIL = struct.Struct("<hi")  # frame params, end-of-data tag
-
-SUFFIX_BYTES_3 = _SUFFIX_HEAD.size + _SUFFIX_TAIL.size  # 46
-SUFFIX_BYTES_41 = SUFFIX_BYTES_3 + _PRECISION.size  # 54
-
-# Minimal item sizes for "count x size <= remaining" checks before any loop (natnet.md §5).
-_MIN_MARKER_SET = 5
-_MIN_SKELETON = 8
-_MIN_ASSET = 12
-_MIN_ANALOG = 8
-
-#: Section names, in wire order, for :attr:`FrameOfData.counts` (assets are always 0 before 4.1).
-SECTIONS = (
-    "marker_sets",
-    "other_markers",
-    "rigid_bodies",
-    "skeletons",
-    "assets",
-    "labeled_markers",
-    "force_plates",
-    "devices",
+from minitaur_hil.mocap.natnet_frame_types import (
+    FRAME_PARAM_MODELS_CHANGED,
+    FRAME_PARAM_RECORDING,
+    HEADER,
+    I32,
+    LM,
+    MAX_NAME_BYTES,
+    MIN_ANALOG,
+    MIN_ASSET,
+    MIN_MARKER_SET,
+    MIN_SKELETON,
+    NAT_FRAMEOFDATA,
+    PRECISION,
+    RB,
+    RB_PARAM_TRACKED,
+    SECTIONS,
+    SUFFIX_BYTES_3,
+    SUFFIX_BYTES_41,
+    SUFFIX_HEAD,
+    SUFFIX_TAIL,
+    AnalogDevice,
+    Asset,
+    F32x3,
+    FrameLayout,
+    FrameOfData,
+    I32x2,
+    LabeledMarker,
+    MarkerSet,
+    RigidBodyData,
+    Skeleton,
+    layout_for_version,
 )
 
-FRAME_PARAM_RECORDING = 0x01
-FRAME_PARAM_MODELS_CHANGED = 0x02
-RB_PARAM_TRACKED = 0x01
-
-
-class FrameLayout(Enum):
-    """The two NAT_FRAMEOFDATA layouts: 3.0 == 3.1 == 4.0, and 4.1+ (byte counts, assets, precision)."""
-
-    V3 = "3"
-    V41 = "4.1"
-
-    @property
-    def other(self) -> FrameLayout:
-        return FrameLayout.V41 if self is FrameLayout.V3 else FrameLayout.V3
-
-
-def layout_for_version(major: int, minor: int) -> FrameLayout:
-    """The frame layout a server speaking NatNet ``major.minor`` uses (3.0–4.0 vs 4.1+)."""
-    return FrameLayout.V41 if (major, minor) >= (4, 1) else FrameLayout.V3
-
-
-class RigidBodyData(NamedTuple):
-    """One rigid body as on the wire (Motive's frame, usually Y-up); ``params`` bit 0 = tracking valid."""
-
-    id: int
-    x: float
-    y: float
-    z: float
-    qx: float
-    qy: float
-    qz: float
-    qw: float
-    mean_error: float
-    params: int
-
-    @property
-    def tracked(self) -> bool:
-        return bool(self.params & RB_PARAM_TRACKED)
-
-
-class LabeledMarker(NamedTuple):
-    """A labeled (or asset) marker: id = model << 16 | marker; ``params`` bit 0 = occluded."""
-
-    id: int
-    x: float
-    y: float
-    z: float
-    size: float
-    params: int
-    residual: float
-
-
-@dataclass(frozen=True, slots=True)
-class MarkerSet:
-    name: str
-    markers: tuple[tuple[float, float, float], ...]
-
-
-@dataclass(frozen=True, slots=True)
-class Skeleton:
-    id: int
-    bodies: tuple[RigidBodyData, ...]
-
-
-@dataclass(frozen=True, slots=True)
-class Asset:
-    id: int
-    bodies: tuple[RigidBodyData, ...]
-    markers: tuple[LabeledMarker, ...]
-
-
-@dataclass(frozen=True, slots=True)
-class AnalogDevice:
-    """A force plate or a device: per channel, the analog samples of this mocap frame."""
-
-    id: int
-    channels: tuple[tuple[float, ...], ...]
-
-
-@dataclass(slots=True)
-class FrameOfData:
-    """A decoded NAT_FRAMEOFDATA. Section tuples other than ``rigid_bodies`` are empty unless decoded with
-    ``detail=True``; ``counts`` always holds the item counts found on the wire, in :data:`SECTIONS` order.
-
-    Not frozen: a frozen dataclass pays an ``object.__setattr__`` per field, and this is built per datagram.
-    Treat it as read-only."""
-
-    frame_number: int
-    rigid_bodies: tuple[RigidBodyData, ...]
-    timestamp: float
-    stamp_mid_exposure: int
-    stamp_data_received: int
-    stamp_transmit: int
-    params: int = 0
-    timecode: int = 0
-    timecode_subframe: int = 0
-    precision_timestamp: tuple[int, int] | None = None
-    end_tag: int = 0
-    marker_sets: tuple[MarkerSet, ...] = ()
-    other_markers: tuple[tuple[float, float, float], ...] = ()
-    skeletons: tuple[Skeleton, ...] = ()
-    assets: tuple[Asset, ...] = ()
-    labeled_markers: tuple[LabeledMarker, ...] = ()
-    force_plates: tuple[AnalogDevice, ...] = ()
-    devices: tuple[AnalogDevice, ...] = ()
-    counts: tuple[int, ...] = field(default=(), compare=False)
-
-    @property
-    def models_changed(self) -> bool:
-        return bool(self.params & FRAME_PARAM_MODELS_CHANGED)
-
+__all__ = [
+    "FRAME_PARAM_MODELS_CHANGED",
+    "FRAME_PARAM_RECORDING",
+    "MAX_NAME_BYTES",
+    "NAT_FRAMEOFDATA",
+    "RB_PARAM_TRACKED",
+    "SECTIONS",
+    "SUFFIX_BYTES_3",
+    "SUFFIX_BYTES_41",
+    "AnalogDevice",
+    "Asset",
+    "FrameLayout",
+    "FrameOfData",
+    "LabeledMarker",
+    "MarkerSet",
+    "RigidBodyData",
+    "Skeleton",
+    "decode_frame",
+    "encode_frame",
+    "layout_for_version",
+]
 
 # The decoder is written as flat functions over (buf, off, end) with local variables: it runs for every
 # datagram at 120-240 Hz, and attribute access on a cursor object costs more than the struct calls.
-_unpack_i32 = _I32.unpack_from
-_unpack_rb = _RB.unpack_from
-_RB_SIZE = _RB.size
-_LM_SIZE = _LM.size
+_unpack_i32 = I32.unpack_from
+_unpack_rb = RB.unpack_from
+_RB_SIZE = RB.size
+_LM_SIZE = LM.size
 
 
 def _i32(buf: bytes, off: int, end: int) -> int:
@@ -218,7 +122,7 @@ def _labeled_markers(
         raise ParseError(DropReason.TRUNCATED, f"{n} labeled markers")
     if not detail:
         return (), stop
-    return tuple(LabeledMarker._make(_LM.unpack_from(buf, o)) for o in range(off, stop, _LM_SIZE)), stop
+    return tuple(LabeledMarker._make(LM.unpack_from(buf, o)) for o in range(off, stop, _LM_SIZE)), stop
 
 
 def _points(
@@ -229,7 +133,7 @@ def _points(
         raise ParseError(DropReason.TRUNCATED, f"{n} markers")
     if not detail:
         return (), stop
-    return tuple(_F32x3.unpack_from(buf, o) for o in range(off, stop, 12)), stop
+    return tuple(F32x3.unpack_from(buf, o) for o in range(off, stop, 12)), stop
 
 
 def _marker_sets(buf: bytes, off: int, end: int, n: int, detail: bool) -> tuple[tuple[MarkerSet, ...], int]:
@@ -304,7 +208,7 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
     frame_number = _i32(buf, 0, end)
     off = 4
 
-    n_sets = _count(buf, off, end, _MIN_MARKER_SET, "marker sets")
+    n_sets = _count(buf, off, end, MIN_MARKER_SET, "marker sets")
     declared = _byte_count(buf, off + 4, end, "marker sets") if v41 else 0
     start = off = off + head
     marker_sets, off = _marker_sets(buf, off, end, n_sets, detail)
@@ -325,7 +229,7 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
     if v41:
         _check_section(start, off, declared, "rigid bodies")
 
-    n_skeletons = _count(buf, off, end, _MIN_SKELETON, "skeletons")
+    n_skeletons = _count(buf, off, end, MIN_SKELETON, "skeletons")
     declared = _byte_count(buf, off + 4, end, "skeletons") if v41 else 0
     start = off = off + head
     skeletons, off = _skeletons(buf, off, end, n_skeletons, detail)
@@ -333,7 +237,7 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
     n_assets = 0
     if v41:
         _check_section(start, off, declared, "skeletons")
-        n_assets = _count(buf, off, end, _MIN_ASSET, "assets")
+        n_assets = _count(buf, off, end, MIN_ASSET, "assets")
         declared = _byte_count(buf, off + 4, end, "assets")
         start = off = off + head
         assets, off = _assets(buf, off, end, n_assets, detail)
@@ -346,14 +250,14 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
     if v41:
         _check_section(start, off, declared, "labeled markers")
 
-    n_plates = _count(buf, off, end, _MIN_ANALOG, "force plates")
+    n_plates = _count(buf, off, end, MIN_ANALOG, "force plates")
     declared = _byte_count(buf, off + 4, end, "force plates") if v41 else 0
     start = off = off + head
     plates, off = _analog(buf, off, end, n_plates, detail)
     if v41:
         _check_section(start, off, declared, "force plates")
 
-    n_devices = _count(buf, off, end, _MIN_ANALOG, "devices")
+    n_devices = _count(buf, off, end, MIN_ANALOG, "devices")
     declared = _byte_count(buf, off + 4, end, "devices") if v41 else 0
     start = off = off + head
     devices, off = _analog(buf, off, end, n_devices, detail)
@@ -364,12 +268,12 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
     remaining = end - off
     if remaining == SUFFIX_BYTES_3:
         precision: tuple[int, int] | None = None
-        timecode, subframe, timestamp, mid, received, transmit = _SUFFIX_HEAD.unpack_from(buf, off)
-        params, end_tag = _SUFFIX_TAIL.unpack_from(buf, off + _SUFFIX_HEAD.size)
+        timecode, subframe, timestamp, mid, received, transmit = SUFFIX_HEAD.unpack_from(buf, off)
+        params, end_tag = SUFFIX_TAIL.unpack_from(buf, off + SUFFIX_HEAD.size)
     elif remaining == SUFFIX_BYTES_41 and v41:
-        timecode, subframe, timestamp, mid, received, transmit = _SUFFIX_HEAD.unpack_from(buf, off)
-        precision = _PRECISION.unpack_from(buf, off + _SUFFIX_HEAD.size)
-        params, end_tag = _SUFFIX_TAIL.unpack_from(buf, off + _SUFFIX_HEAD.size + _PRECISION.size)
+        timecode, subframe, timestamp, mid, received, transmit = SUFFIX_HEAD.unpack_from(buf, off)
+        precision = PRECISION.unpack_from(buf, off + SUFFIX_HEAD.size)
+        params, end_tag = SUFFIX_TAIL.unpack_from(buf, off + SUFFIX_HEAD.size + PRECISION.size)
     else:
         raise ParseError(DropReason.LENGTH_MISMATCH, f"{remaining} B left for the frame suffix")
     return FrameOfData(
@@ -396,15 +300,15 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
 
 
 def _enc_bodies(bodies: tuple[RigidBodyData, ...]) -> bytes:
-    return b"".join(_RB.pack(*b) for b in bodies)
+    return b"".join(RB.pack(*b) for b in bodies)
 
 
 def _enc_markers(markers: tuple[LabeledMarker, ...]) -> bytes:
-    return b"".join(_LM.pack(*m) for m in markers)
+    return b"".join(LM.pack(*m) for m in markers)
 
 
 def _enc_points(points: tuple[tuple[float, float, float], ...]) -> bytes:
-    return b"".join(_F32x3.pack(*p) for p in points)
+    return b"".join(F32x3.pack(*p) for p in points)
 
 
 def _enc_cstr(text: str) -> bytes:
@@ -417,9 +321,9 @@ def _enc_cstr(text: str) -> bytes:
 def _enc_analog(items: tuple[AnalogDevice, ...]) -> bytes:
     parts = []
     for item in items:
-        parts.append(_I32x2.pack(item.id, len(item.channels)))
+        parts.append(I32x2.pack(item.id, len(item.channels)))
         for channel in item.channels:
-            parts.append(_I32.pack(len(channel)) + struct.pack(f"<{len(channel)}f", *channel))
+            parts.append(I32.pack(len(channel)) + struct.pack(f"<{len(channel)}f", *channel))
     return b"".join(parts)
 
 
@@ -433,7 +337,7 @@ def encode_frame(frame: FrameOfData, layout: FrameLayout) -> bytes:
         (
             len(frame.marker_sets),
             b"".join(
-                _enc_cstr(s.name) + _I32.pack(len(s.markers)) + _enc_points(s.markers)
+                _enc_cstr(s.name) + I32.pack(len(s.markers)) + _enc_points(s.markers)
                 for s in frame.marker_sets
             ),
         ),
@@ -441,7 +345,7 @@ def encode_frame(frame: FrameOfData, layout: FrameLayout) -> bytes:
         (len(frame.rigid_bodies), _enc_bodies(frame.rigid_bodies)),
         (
             len(frame.skeletons),
-            b"".join(_I32x2.pack(s.id, len(s.bodies)) + _enc_bodies(s.bodies) for s in frame.skeletons),
+            b"".join(I32x2.pack(s.id, len(s.bodies)) + _enc_bodies(s.bodies) for s in frame.skeletons),
         ),
     ]
     if v41:
@@ -449,9 +353,9 @@ def encode_frame(frame: FrameOfData, layout: FrameLayout) -> bytes:
             (
                 len(frame.assets),
                 b"".join(
-                    _I32x2.pack(a.id, len(a.bodies))
+                    I32x2.pack(a.id, len(a.bodies))
                     + _enc_bodies(a.bodies)
-                    + _I32.pack(len(a.markers))
+                    + I32.pack(len(a.markers))
                     + _enc_markers(a.markers)
                     for a in frame.assets
                 ),
@@ -462,12 +366,12 @@ def encode_frame(frame: FrameOfData, layout: FrameLayout) -> bytes:
         (len(frame.force_plates), _enc_analog(frame.force_plates)),
         (len(frame.devices), _enc_analog(frame.devices)),
     ]
-    parts = [_I32.pack(frame.frame_number)]
+    parts = [I32.pack(frame.frame_number)]
     for n, body in sections:
-        parts.append(_I32x2.pack(n, len(body)) if v41 else _I32.pack(n))
+        parts.append(I32x2.pack(n, len(body)) if v41 else I32.pack(n))
         parts.append(body)
     parts.append(
-        _SUFFIX_HEAD.pack(
+        SUFFIX_HEAD.pack(
             frame.timecode,
             frame.timecode_subframe,
             frame.timestamp,
@@ -477,7 +381,7 @@ def encode_frame(frame: FrameOfData, layout: FrameLayout) -> bytes:
         )
     )
     if v41 and frame.precision_timestamp is not None:
-        parts.append(_PRECISION.pack(*frame.precision_timestamp))
-    parts.append(_SUFFIX_TAIL.pack(frame.params, frame.end_tag))
+        parts.append(PRECISION.pack(*frame.precision_timestamp))
+    parts.append(SUFFIX_TAIL.pack(frame.params, frame.end_tag))
     payload = b"".join(parts)
-    return _HEADER.pack(NAT_FRAMEOFDATA, len(payload)) + payload
+    return HEADER.pack(NAT_FRAMEOFDATA, len(payload)) + payload
