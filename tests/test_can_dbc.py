@@ -46,7 +46,7 @@ def drain(bus: can.BusABC) -> list[can.Message]:
 
 def motor_side(cfg: MotorConfig, c: MotorCommand) -> dict[str, float]:
     r, d = cfg.ranges, cfg.direction
-    clamp = lambda x, lo, hi: min(max(x, lo), hi)  # noqa: E731
+    clamp = lambda x, lo, hi: min(max(x, lo), hi)
     return {"p_des": clamp(d * c.q + cfg.offset, r.p_min, r.p_max), "v_des": clamp(d * c.qd, r.v_min, r.v_max),
             "kp": clamp(c.kp, r.kp_min, r.kp_max), "kd": clamp(c.kd, r.kd_min, r.kd_max),
             "t_ff": clamp(d * c.tau, r.t_min, r.t_max)}

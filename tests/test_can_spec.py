@@ -18,7 +18,14 @@ from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.inproc import open_channels
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.socketcand import format_frame, parse_send
-from minitaur_hil.can.spec import BusSpec, BusSpecError, SocketcandServer, kernel_has_can, open_bus, parse_bus_spec
+from minitaur_hil.can.spec import (
+    BusSpec,
+    BusSpecError,
+    SocketcandServer,
+    kernel_has_can,
+    open_bus,
+    parse_bus_spec,
+)
 
 HAS_CAN, WHY_NO_CAN = kernel_has_can()
 
@@ -50,7 +57,7 @@ def test_parse_errors_name_the_accepted_forms(bad: str) -> None:
 
 @pytest.mark.skipif(HAS_CAN, reason="this kernel has AF_CAN; the missing-CAN message cannot be shown")
 def test_socketcan_without_kernel_support_says_what_to_do() -> None:
-    with pytest.raises(BusSpecError, match="no SocketCAN support.*virtual:NAME.*socketcand"):
+    with pytest.raises(BusSpecError, match=r"no SocketCAN support.*virtual:NAME.*socketcand"):
         open_bus("socketcan:vcan0")
 
 
