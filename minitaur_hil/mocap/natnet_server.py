@@ -19,11 +19,11 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Literal, Self
 
 from minitaur_hil.mocap.axes import position_zup_to_yup, quat_zup_to_yup
 from minitaur_hil.mocap.drops import ParseError
+from minitaur_hil.mocap.natnet_faults import PROFILES, NatNetFaults
 from minitaur_hil.mocap.natnet_frame import (
     FRAME_PARAM_MODELS_CHANGED,
     RB_PARAM_TRACKED,
@@ -57,38 +57,9 @@ Profile = Literal["4.1", "3.1"]
 PoseProvider = Callable[[], Sequence[RigidBodyPose]]
 
 DEFAULT_MULTICAST_GROUP = "239.255.42.99"
-_PROFILES: dict[str, tuple[Version, Version]] = {
-    # profile: (application version, NatNet version), as Motive 3.1 and Motive 2.1 report them
-    "4.1": ((3, 1, 0, 0), (4, 1, 0, 0)),
-    "3.1": ((2, 1, 0, 0), (3, 1, 0, 0)),
-}
 _MODELS_CHANGED_FRAMES = 120  # keep the flag up this long so a client that lost one frame still sees it
 _F32 = struct.Struct("<f")
 _I32 = struct.Struct("<i")
-
-
-@dataclass
-class NatNetFaults:
-    """Fault-injection knobs; change them while the server runs (each send reads them afresh).
-
-    :ivar drop_rate: fraction of frames not sent (the frame number still advances, so clients see gaps).
-    :ivar duplicate_rate: fraction of frames sent twice (clients must drop the copy).
-    :ivar latency_s: system latency the stamps report (mid-exposure this long before transmit), seconds.
-    :ivar occluded: body ids reported untracked; like Motive, their last tracked pose is repeated.
-    :ivar nan_bodies: body ids whose position is sent as NaN.
-    :ivar version_mismatch: send frames in the other layout than the announced NatNet version.
-    :ivar announce_version: announce this NatNet version instead of the profile's (e.g. (0, 0, 0, 0)).
-    :ivar name_garbage: fill the server-name field after its NUL with junk, as real Motive does.
-    """
-
-    drop_rate: float = 0.0
-    duplicate_rate: float = 0.0
-    latency_s: float = 0.004
-    occluded: set[int] = field(default_factory=set)
-    nan_bodies: set[int] = field(default_factory=set)
-    version_mismatch: bool = False
-    announce_version: Version | None = None
-    name_garbage: bool = False
 
 
 class NatNetServer:
@@ -126,8 +97,8 @@ class NatNetServer:
         faults: NatNetFaults | None = None,
         seed: int | None = None,
     ) -> None:
-        if profile not in _PROFILES:
-            raise ValueError(f"profile must be one of {sorted(_PROFILES)}, got {profile!r}")
+        if profile not in PROFILES:
+            raise ValueError(f"profile must be one of {sorted(PROFILES)}, got {profile!r}")
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.host = host
@@ -249,7 +220,7 @@ class NatNetServer:
 
     @property
     def natnet_version(self) -> Version:
-        return self.faults.announce_version or _PROFILES[self.profile][1]
+        return self.faults.announce_version or PROFILES[self.profile][1]
 
     # -- frames ------------------------------------------------------------------------------------------
 
@@ -295,7 +266,7 @@ class NatNetServer:
         return number
 
     def _announced_layout_version(self) -> tuple[int, int]:
-        major, minor = _PROFILES[self.profile][1][:2]
+        major, minor = PROFILES[self.profile][1][:2]
         return major, minor
 
     def _wire_body(self, body: RigidBodyPose, faults: NatNetFaults) -> RigidBodyData:
@@ -365,7 +336,7 @@ class NatNetServer:
     # -- commands ----------------------------------------------------------------------------------------
 
     def server_info(self) -> ServerInfo:
-        app, _ = _PROFILES[self.profile]
+        app, _ = PROFILES[self.profile]
         raw = None
         if self.faults.name_garbage:
             name = self.server_name.encode()[:200] + b"\0"
@@ -445,7 +416,7 @@ class NatNetServer:
             return packet(MessageId.RESPONSE, _I32.pack(0))
         if name == "Bitstream":
             if argument:
-                if argument not in _PROFILES:
+                if argument not in PROFILES:
                     return packet(MessageId.RESPONSE, b"Bitstream,unsupported\0")
                 self.profile = argument  # type: ignore[assignment]
             major, minor = self._announced_layout_version()
@@ -461,5 +432,5 @@ class NatNetServer:
 
 def layout_of(profile: Profile) -> FrameLayout:
     """The frame layout a server profile streams."""
-    major, minor = _PROFILES[profile][1][:2]
+    major, minor = PROFILES[profile][1][:2]
     return layout_for_version(major, minor)
