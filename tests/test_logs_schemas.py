@@ -214,3 +214,28 @@ def test_values_round_trip_nan_as_null(tmp_path: Path) -> None:
         (0x1F3A5B7C, True, False, 3, "00ff10"),
         (0x008, False, True, 8, "0001020304050607"),
     ]
+
+
+def test_the_fast_can_encoder_writes_exactly_what_json_would() -> None:
+    import base64
+
+    from minitaur_hil.logs.codec import can_frame_message
+
+    rng = np.random.default_rng(3)
+    validator = _validator(channels.CHANNELS[channels.CAN].schema)
+    for n in range(200):
+        data = rng.integers(0, 256, size=int(rng.integers(0, 9)), dtype=np.uint8).tobytes()
+        extended = bool(n % 2)
+        ident = int(rng.integers(0, 0x1FFFFFFF if extended else 0x7FF))
+        t_ns = int(rng.integers(0, 2**62))
+        decoded = json.loads(can_frame_message(t_ns, ident, data, extended, n % 3 == 0))
+        assert decoded == {
+            "timestamp": channels.timestamp(t_ns),
+            "id": ident,
+            "extended": extended,
+            "rx": n % 3 == 0,
+            "dlc": len(data),
+            "data": base64.b64encode(data).decode(),
+            "hex": data.hex(),
+        }
+        validator.validate(decoded)

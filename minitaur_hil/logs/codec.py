@@ -55,19 +55,18 @@ def encode_message(message: dict[str, Any], t_ns: int) -> bytes:
 
 
 def can_frame_message(t_ns: int, arbitration_id: int, data: bytes, is_extended: bool, is_rx: bool) -> bytes:
-    """Encode one raw CAN frame for the ``/can`` channel."""
-    return encode_message(
-        {
-            "timestamp": timestamp(t_ns),
-            "id": int(arbitration_id),
-            "extended": bool(is_extended),
-            "rx": bool(is_rx),
-            "dlc": len(data),
-            "data": base64.b64encode(data).decode("ascii"),
-            "hex": data.hex(),
-        },
-        t_ns,
-    )
+    """Encode one raw CAN frame for the ``/can`` channel.
+
+    Frames are most of the log's messages (16 per bus cycle), so this builds the fixed JSON layout directly
+    (every value is an int, a bool or a base64/hex string: nothing to escape) at a fraction of
+    ``json.dumps``'s cost, all of it time the writer thread holds the GIL.
+    """
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return (
+        f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"id":{int(arbitration_id)},'
+        f'"extended":{"true" if is_extended else "false"},"rx":{"true" if is_rx else "false"},'
+        f'"dlc":{len(data)},"data":"{base64.b64encode(data).decode("ascii")}","hex":"{data.hex()}"}}'
+    ).encode()
 
 
 def decode_message(data: bytes) -> dict[str, Any]:
