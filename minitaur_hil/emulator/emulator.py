@@ -111,6 +111,7 @@ class Emulator:
         self._bus: Any = None
         self._control: Any = None
         self._physics_thread: threading.Thread | None = None
+        self._yield_before_step = cfg.serve_in_thread
         self._stop = threading.Event()
         self._started = False
         self._closed = False
@@ -295,6 +296,10 @@ class Emulator:
     def _after_frame(self, event: FrameEvent) -> None:
         """Lockstep: the reply to the command completing a set has been sent; advance one period."""
         if event.full_set:
+            if self._yield_before_step:
+                # Let a control thread in this process take the reply it is waiting for before physics
+                # holds the GIL for a whole period: otherwise it waits for the 5 ms switch interval.
+                time.sleep(0)
             with self._lock:
                 self._advance(self.config.steps_per_period)
                 self.control_steps += 1

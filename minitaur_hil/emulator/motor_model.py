@@ -33,6 +33,7 @@ length 8, in the direction-corrected joint frame (see ``world.py``).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,16 +75,58 @@ class MotorParameters:
 
 
 class DcMotorModel:
-    """Vectorised torque computation for the 8 motors (one call per sim step)."""
+    """Torque computation for the 8 motors, once per sim step.
+
+    The kernel works on Python lists of 8 floats: for arrays this short, plain float arithmetic costs a
+    fraction of numpy's per-call overhead, and this runs 1000 times per simulated second.
+    """
 
     def __init__(self, params: MotorParameters | None = None) -> None:
         self.params = params or MotorParameters()
-        self._table_i = TABLE_CURRENT_A
-        self._table_t = TABLE_TORQUE_NM
-        self.last_current_a: FloatArray = np.zeros(8)
+        self.set_parameters(self.params)
 
     def set_parameters(self, params: MotorParameters) -> None:
         self.params = params
+        v = params.battery_voltage_v
+        self._v = v
+        self._emf = TORQUE_CONSTANT_NM_PER_A + params.viscous_damping
+        self._obs_gain = TORQUE_CONSTANT_NM_PER_A * v / RESISTANCE_OHM
+        self._strength = [1.0] * 8 if params.strength is None else [float(x) for x in params.strength]
+        self._limit = min(params.torque_limit_nm, MAX_TORQUE_NM)
+
+    def torques_list(
+        self,
+        q_pd: list[float],
+        qd_pd: list[float],
+        qd_true: list[float],
+        q_des: list[float],
+        qd_des: list[float],
+        kp: list[float],
+        kd: list[float],
+        tau_ff: list[float],
+        enabled: list[float],
+    ) -> tuple[list[float], list[float], list[float]]:
+        """Applied torque, observed torque (N·m) and winding current (A) per motor; ``enabled`` 1.0/0.0."""
+        v_batt, emf, obs_gain, limit = self._v, self._emf, self._obs_gain, self._limit
+        strength = self._strength
+        inv_r = 1.0 / RESISTANCE_OHM
+        tau_out = [0.0] * 8
+        obs_out = [0.0] * 8
+        cur_out = [0.0] * 8
+        for j in range(8):
+            if enabled[j] == 0.0:
+                continue  # bridge off: no torque, no current, nothing observed
+            pwm = (
+                kp[j] * (q_des[j] - q_pd[j]) + kd[j] * (qd_des[j] - qd_pd[j]) + tau_ff[j]
+            ) / TORQUE_PER_PWM_NM
+            pwm = min(max(pwm, -1.0), 1.0)
+            v_net = min(max(pwm * v_batt - emf * qd_true[j], -VOLTAGE_CLIP_V), VOLTAGE_CLIP_V)
+            current = v_net * inv_r
+            tau = min(_table_torque(abs(current)) * strength[j], limit)
+            tau_out[j] = tau if current >= 0.0 else -tau
+            obs_out[j] = min(max(obs_gain * pwm, -OBSERVED_TORQUE_LIMIT_NM), OBSERVED_TORQUE_LIMIT_NM)
+            cur_out[j] = current
+        return tau_out, obs_out, cur_out
 
     def torques(
         self,
@@ -97,30 +140,31 @@ class DcMotorModel:
         tau_ff: FloatArray,
         enabled: FloatArray,
     ) -> tuple[FloatArray, FloatArray]:
-        """Applied and observed torque (N·m) for MIT commands; ``enabled`` is 1.0 or 0.0 per motor."""
-        p = self.params
-        tau_cmd = kp * (q_des - q_pd) + kd * (qd_des - qd_pd) + tau_ff
-        # np.minimum/np.maximum instead of np.clip: np.clip's Python wrapper costs more than the math here.
-        pwm = np.minimum(np.maximum(tau_cmd * (enabled / TORQUE_PER_PWM_NM), -1.0), 1.0)
-        v_net = np.minimum(
-            np.maximum(
-                pwm * p.battery_voltage_v - (TORQUE_CONSTANT_NM_PER_A + p.viscous_damping) * qd_true,
-                -VOLTAGE_CLIP_V,
-            ),
-            VOLTAGE_CLIP_V,
+        """:meth:`torques_list` for numpy arrays: applied and observed torque (N·m)."""
+        tau, obs, _ = self.torques_list(
+            q_pd.tolist(),
+            qd_pd.tolist(),
+            qd_true.tolist(),
+            q_des.tolist(),
+            qd_des.tolist(),
+            kp.tolist(),
+            kd.tolist(),
+            tau_ff.tolist(),
+            enabled.tolist(),
         )
-        current = v_net * (enabled / RESISTANCE_OHM)
-        self.last_current_a = current
-        tau = np.copysign(np.interp(np.abs(current), self._table_i, self._table_t), current)
-        if p.strength is not None:
-            tau = tau * p.strength
-        if p.torque_limit_nm < MAX_TORQUE_NM:
-            tau = np.minimum(np.maximum(tau, -p.torque_limit_nm), p.torque_limit_nm)
-        observed = np.minimum(
-            np.maximum(
-                pwm * (TORQUE_CONSTANT_NM_PER_A * p.battery_voltage_v / RESISTANCE_OHM),
-                -OBSERVED_TORQUE_LIMIT_NM,
-            ),
-            OBSERVED_TORQUE_LIMIT_NM,
-        )
-        return tau, observed
+        return np.array(tau), np.array(obs)
+
+
+_TABLE_I: list[float] = TABLE_CURRENT_A.tolist()
+_TABLE_T: list[float] = TABLE_TORQUE_NM.tolist()
+_TABLE_STEP_A = _TABLE_I[1] - _TABLE_I[0]
+_TABLE_SLOPES = [(_TABLE_T[k + 1] - _TABLE_T[k]) / _TABLE_STEP_A for k in range(len(_TABLE_I) - 1)]
+assert all(abs(b - a - _TABLE_STEP_A) < 1e-12 for a, b in itertools.pairwise(_TABLE_I)), "uniform table"
+
+
+def _table_torque(current_abs: float) -> float:
+    """The current → torque table (linear between 10 A points, flat beyond 60 A), like ``np.interp``."""
+    k = int(current_abs / _TABLE_STEP_A)
+    if k >= len(_TABLE_SLOPES):
+        return _TABLE_T[-1]
+    return _TABLE_T[k] + _TABLE_SLOPES[k] * (current_abs - _TABLE_I[k])

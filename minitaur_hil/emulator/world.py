@@ -33,10 +33,12 @@ from minitaur_hil.emulator.terrain import TerrainSpec, build_terrain
 LEG_NAMES = ("front_left", "back_left", "front_right", "back_right")
 MOTOR_NAMES = ("FL-L", "FL-R", "BL-L", "BL-R", "FR-L", "FR-R", "BR-L", "BR-R")
 MOTOR_DIRECTION = np.array([-1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
+_DIRECTION_LIST = MOTOR_DIRECTION.tolist()
 KNEE_ANGLE_RAD = -2.1834
 TOE_PIVOT_RIGHT = (0.0, 0.005, 0.2)
 TOE_PIVOT_LEFT = (0.0, 0.01, 0.2)
 SPAWN_HEIGHT_M = 0.2
+_CHASSIS_LINKS = (0, 13)  # chassis_right, chassis_left: fixed to the base
 SETTLE_GAINS_PWM = (1.0, 0.015)
 _OVERHEAT_TORQUE_NM = 2.45
 _OVERHEAT_TIME_S = 1.0
@@ -88,17 +90,19 @@ class MinitaurWorld:
         self.tau_applied = np.zeros(8)
         self.tau_observed = np.zeros(8)
         self.temperature_c = np.full(8, self.config.ambient_temperature_c)
-        self._history = np.zeros((_HISTORY, 16))
-        self._imu_history = np.zeros((_HISTORY, 4))
+        # Ring buffers (one entry per sim step) of joint angles, velocities and IMU readings, as lists.
+        self._hist_q: list[list[float]] = [[0.0] * 8] * _HISTORY
+        self._hist_qd: list[list[float]] = [[0.0] * 8] * _HISTORY
+        self._hist_imu: list[tuple[float, float, float, float]] = [(0.0, 0.0, 0.0, 0.0)] * _HISTORY
         self._hist_i = 0
         self._obs_delay = (0, 0.0)
         self._pd_delay = (0, 0.0)
         self._push_force = (0.0, 0.0, 0.0)
         self._push_left = 0
-        self._overheat_steps = np.zeros(8)
         self._overheated = np.zeros(8, dtype=bool)
-        self._i2_sum = np.zeros(8)
+        self._i2_sum = [0.0] * 8
         self._i2_n = 0
+        self._overheat_list = [0] * 8
         self.ground_height = 0.0
 
     # ---------------------------------------------------------------- building and resetting
@@ -138,6 +142,8 @@ class MinitaurWorld:
         self._motor_ids = [names[f"motor_{leg}{side}_joint"] for leg in LEG_NAMES for side in "LR"]
         self._knee_ids = [names[f"knee_{leg}{side}_link"] for leg in LEG_NAMES for side in "LR"]
         self._apply_variation(self.variation)
+        if self.config.self_collision:
+            self._filter_mounted_contacts()
         for i, (m, k) in enumerate(zip(self._motor_ids, self._knee_ids, strict=True)):
             d = MOTOR_DIRECTION[i]
             pb.resetJointState(self.robot, m, d * math.pi / 2.0, 0.0, physicsClientId=c)
@@ -171,14 +177,28 @@ class MinitaurWorld:
         self.sim_time = 0.0
         self.steps = 0
         self._push_left = 0
-        self._overheat_steps[:] = 0.0
+        self._overheat_list = [0] * 8
         self._overheated[:] = False
         self.temperature_c[:] = self.config.ambient_temperature_c
         self._set_latencies(self.variation.observation_latency_s, self.variation.pd_latency_s)
         self._read_state()
-        self._history[:] = np.concatenate([self.q, self.qd])
-        self._imu_history[:] = self.imu()
+        self._hist_q = [self.q.tolist()] * _HISTORY
+        self._hist_qd = [self.qd.tolist()] * _HISTORY
+        self._hist_imu = [self.imu()] * _HISTORY
         self._settle()
+
+    def _filter_mounted_contacts(self) -> None:
+        """Drop self-collision pairs that touch by construction: each motor housing on the chassis, and the
+        two lower legs of a leg, pinned together at the toe. Their permanent contacts are artefacts that cost
+        a third of the sim step; legs against the body and against each other still collide."""
+        c, r = self._client, self.robot
+        for m in self._motor_ids:
+            for chassis in (-1, *_CHASSIS_LINKS):
+                pb.setCollisionFilterPair(r, r, chassis, m, 0, physicsClientId=c)
+        for leg in range(4):
+            pb.setCollisionFilterPair(
+                r, r, self._knee_ids[2 * leg], self._knee_ids[2 * leg + 1], 0, physicsClientId=c
+            )
 
     def _apply_variation(self, v: PhysicsVariation) -> None:
         c = self._client
@@ -188,7 +208,7 @@ class MinitaurWorld:
         if v.leg_mass_scale != 1.0:
             for link in range(pb.getNumJoints(self.robot, physicsClientId=c)):
                 m = pb.getDynamicsInfo(self.robot, link, physicsClientId=c)[0]
-                if m > 0.0 and link not in (0, 13):  # chassis halves are part of the base
+                if m > 0.0 and link not in _CHASSIS_LINKS:  # the chassis halves are part of the base
                     pb.changeDynamics(self.robot, link, mass=m * v.leg_mass_scale, physicsClientId=c)
         for k in self._knee_ids:  # the lower legs carry the toes
             pb.changeDynamics(self.robot, k, lateralFriction=v.foot_friction, physicsClientId=c)
@@ -244,68 +264,88 @@ class MinitaurWorld:
         if n <= 0:
             return
         c, robot, ids = self._client, self.robot, self._motor_ids
-        direction = MOTOR_DIRECTION
-        hist = self._history
+        direction = _DIRECTION_LIST
+        hist_q, hist_qd, hist_imu = self._hist_q, self._hist_qd, self._hist_imu
         pd_k, pd_f = self._pd_delay
-        dt = self.config.sim_dt_s
-        model = self.motor
+        delayed_pd = pd_k != 0 or pd_f != 0.0
+        record_imu = self._obs_delay != (0, 0.0)
+        torques = self.motor.torques_list
+        q_des, qd_des = self.q_des.tolist(), self.qd_des.tolist()
+        kp, kd, tau_ff, enabled = (
+            self.kp.tolist(),
+            self.kd.tolist(),
+            self.tau_ff.tolist(),
+            self.enabled.tolist(),
+        )
+        i2 = self._i2_sum
+        overheat = self.config.overheat_protection
         get_states, set_array, step_sim = pb.getJointStates, pb.setJointMotorControlArray, pb.stepSimulation
         torque_mode = pb.TORQUE_CONTROL
-        # history[_hist_i] is always the current state: read once after each stepSimulation, used by the
-        # next sim step's PD (delayed by pd_latency) and for back-EMF (undelayed).
-        q, qd = self.q, self.qd
-        record_imu = self._obs_delay != (0, 0.0)
+        i = self._hist_i
+        # hist[i] is always the current state: read once after each stepSimulation, used by the next sim
+        # step's PD (delayed by pd_latency) and for back-EMF (undelayed).
+        q, qd = hist_q[i], hist_qd[i]
+        tau: list[float] = []
+        observed: list[float] = []
         for _ in range(n):
-            i = self._hist_i
-            if pd_k == 0 and pd_f == 0.0:
-                q_pd, qd_pd = q, qd
+            if delayed_pd:
+                q_pd = _interpolate(hist_q, i - pd_k, pd_f)
+                qd_pd = _interpolate(hist_qd, i - pd_k, pd_f)
             else:
-                a = hist[(i - pd_k) % _HISTORY]
-                b = hist[(i - pd_k - 1) % _HISTORY]
-                row = a + pd_f * (b - a)
-                q_pd, qd_pd = row[:8], row[8:]
-            tau, observed = model.torques(
-                q_pd, qd_pd, qd, self.q_des, self.qd_des, self.kp, self.kd, self.tau_ff, self.enabled
+                q_pd, qd_pd = q, qd
+            tau, observed, current = torques(q_pd, qd_pd, qd, q_des, qd_des, kp, kd, tau_ff, enabled)
+            if overheat:
+                tau = self._overheat(tau)
+            for j in range(8):
+                i2[j] += current[j] * current[j]
+            set_array(
+                robot,
+                ids,
+                torque_mode,
+                forces=[t * d for t, d in zip(tau, direction, strict=True)],
+                physicsClientId=c,
             )
-            if self.config.overheat_protection:
-                tau = self._overheat(tau, dt)
-            self._i2_sum += model.last_current_a * model.last_current_a
-            self._i2_n += 1
-            set_array(robot, ids, torque_mode, forces=(tau * direction).tolist(), physicsClientId=c)
             if self._push_left > 0:
                 self._push_left -= 1
                 pos = pb.getBasePositionAndOrientation(robot, physicsClientId=c)[0]
                 pb.applyExternalForce(robot, -1, self._push_force, pos, pb.WORLD_FRAME, physicsClientId=c)
             step_sim(physicsClientId=c)
-            self.steps += 1
             states = get_states(robot, ids, physicsClientId=c)
-            q = np.array([s[0] for s in states]) * direction
-            qd = np.array([s[1] for s in states]) * direction
+            q = [s[0] * d for s, d in zip(states, direction, strict=True)]
+            qd = [s[1] * d for s, d in zip(states, direction, strict=True)]
             i = (i + 1) % _HISTORY
-            self._hist_i = i
-            hist[i, :8] = q
-            hist[i, 8:] = qd
+            hist_q[i] = q
+            hist_qd[i] = qd
             if record_imu:
-                self._imu_history[i] = self.imu()
-        self.q, self.qd = q, qd
-        self.sim_time = self.steps * dt
-        self.tau_applied = tau
-        self.tau_observed = observed
-        self._update_temperature(n * dt)
+                hist_imu[i] = self.imu()
+        self._hist_i = i
+        self._i2_n += n
+        self.steps += n
+        self.sim_time = self.steps * self.config.sim_dt_s
+        self.q, self.qd = np.array(q), np.array(qd)
+        self.tau_applied = np.array(tau)
+        self.tau_observed = np.array(observed)
+        self._update_temperature(n * self.config.sim_dt_s)
 
-    def _overheat(self, tau: FloatArray, dt: float) -> FloatArray:
-        hot = np.abs(tau) > _OVERHEAT_TORQUE_NM
-        self._overheat_steps = np.where(hot, self._overheat_steps + 1.0, 0.0)
-        self._overheated |= self._overheat_steps * dt > _OVERHEAT_TIME_S
-        return np.where(self._overheated, 0.0, tau)
+    def _overheat(self, tau: list[float]) -> list[float]:
+        """Tan et al.'s protection: above 2.45 N·m for more than 1 s, a motor outputs 0 until reset."""
+        limit_steps = _OVERHEAT_TIME_S / self.config.sim_dt_s
+        counts, out = self._overheat_list, list(tau)
+        for j in range(8):
+            counts[j] = counts[j] + 1 if abs(tau[j]) > _OVERHEAT_TORQUE_NM else 0
+            if counts[j] > limit_steps:
+                self._overheated[j] = True
+            if self._overheated[j]:
+                out[j] = 0.0
+        return out
 
     def _update_temperature(self, elapsed_s: float) -> None:
         if self._i2_n == 0:
             return
-        heat_w = self._i2_sum / self._i2_n * RESISTANCE_OHM
+        heat_w = np.array(self._i2_sum) / self._i2_n * RESISTANCE_OHM
         loss_w = (self.temperature_c - self.config.ambient_temperature_c) / _THERMAL_RESISTANCE
         self.temperature_c = self.temperature_c + elapsed_s * (heat_w - loss_w) / _THERMAL_CAPACITY
-        self._i2_sum[:] = 0.0
+        self._i2_sum[:] = [0.0] * 8
         self._i2_n = 0
 
     def _read_state(self) -> None:
@@ -321,10 +361,7 @@ class MinitaurWorld:
         if k == 0 and f == 0.0:
             return self.q.copy(), self.qd.copy()
         i = self._hist_i
-        a = self._history[(i - k) % _HISTORY]
-        b = self._history[(i - k - 1) % _HISTORY]
-        row = a + f * (b - a)
-        return row[:8].copy(), row[8:].copy()
+        return np.array(_interpolate(self._hist_q, i - k, f)), np.array(_interpolate(self._hist_qd, i - k, f))
 
     def observed_imu(self) -> tuple[float, float, float, float]:
         """:meth:`imu` as the sensor reports it, ``observation_latency`` ago."""
@@ -332,10 +369,13 @@ class MinitaurWorld:
         if k == 0 and f == 0.0:
             return self.imu()
         i = self._hist_i
-        a = self._imu_history[(i - k) % _HISTORY]
-        b = self._imu_history[(i - k - 1) % _HISTORY]
-        row = a + f * (b - a)
-        return float(row[0]), float(row[1]), float(row[2]), float(row[3])
+        a, b = self._hist_imu[(i - k) % _HISTORY], self._hist_imu[(i - k - 1) % _HISTORY]
+        return (
+            a[0] + f * (b[0] - a[0]),
+            a[1] + f * (b[1] - a[1]),
+            a[2] + f * (b[2] - a[2]),
+            a[3] + f * (b[3] - a[3]),
+        )
 
     def base_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """Base position (m, world Z-up) and orientation quaternion (x, y, z, w)."""
@@ -386,3 +426,12 @@ class MinitaurWorld:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _interpolate(ring: list[list[float]], index: int, frac: float) -> list[float]:
+    """``ring[index]`` moved ``frac`` of the way to the entry before it (linear latency interpolation)."""
+    a = ring[index % _HISTORY]
+    if frac == 0.0:
+        return a
+    b = ring[(index - 1) % _HISTORY]
+    return [x + frac * (y - x) for x, y in zip(a, b, strict=True)]
