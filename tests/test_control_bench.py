@@ -1,0 +1,118 @@
+"""Bench workflow: the pre-flight table, the reset prompt (Enter / s / r), --auto-reset only in emulation."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from minitaur_hil.config import RobotConfig, parse_robot_config
+from minitaur_hil.control.bench import BenchError, ResetChoice, parse_reset_answer, reset_prompt, run_bench
+from minitaur_hil.control.loop import ControlLoop
+from minitaur_hil.control.preflight import bus_load, run_preflight, worst_case_frame_bits
+from minitaur_hil.control.session import RobotSession, open_robot
+
+pytest.importorskip("pybullet")
+
+
+def config(**sections: Any) -> RobotConfig:
+    data: dict[str, Any] = {
+        "gains": {"stand_ramp_s": 0.1},
+        "safestop": {"damping_s": 0.1},
+        "episode": {"max_steps": 5},
+    }
+    for key, value in sections.items():
+        data[key] = {**data.get(key, {}), **value}
+    return parse_robot_config(data)
+
+
+@pytest.fixture(scope="module")
+def robot() -> Iterator[RobotSession]:
+    with open_robot(config()) as session:
+        yield session
+
+
+@pytest.fixture
+def fresh(robot: RobotSession) -> RobotSession:
+    assert robot.emulator is not None
+    robot.emulator.clear_faults()
+    robot.emulator.reset()
+    return robot
+
+
+def zeros(_: np.ndarray) -> np.ndarray:
+    return np.zeros(8)
+
+
+def test_answers() -> None:
+    assert parse_reset_answer("") is ResetChoice.CONTINUE
+    assert parse_reset_answer(" S ") is ResetChoice.STOP
+    assert parse_reset_answer("r") is ResetChoice.PREFLIGHT
+    assert parse_reset_answer("x") is None
+
+
+def test_frame_budget() -> None:
+    assert worst_case_frame_bits(8) == 135 and worst_case_frame_bits(6) == 115  # can_bus_budget.md §1
+
+
+def test_preflight_passes_on_a_healthy_emulator(fresh: RobotSession) -> None:
+    report = run_preflight(fresh)
+    assert report.ok, report.failures
+    names = [row.name for row in report.rows]
+    for expected in ("motors reply", "IMU live", "mocap live", "calibration loaded", "bus load"):
+        assert expected in names
+    assert 0.05 < bus_load(fresh) < 0.3  # 16 frames × ~130 bit × 50 Hz + IMU on 1 Mbit/s
+
+
+def test_preflight_names_a_silent_motor(fresh: RobotSession) -> None:
+    assert fresh.emulator is not None
+    fresh.emulator.set_fault("silent", True, "FR-L")
+    report = run_preflight(fresh)
+    assert not report.ok
+    row = next(r for r in report.rows if r.name == "motors reply")
+    assert not row.ok and "FR-L" in row.detail
+
+
+def test_preflight_bus_load_limit(fresh: RobotSession) -> None:
+    tight = dataclasses.replace(fresh, config=config(bus={"max_load": 0.05}))
+    row = next(r for r in run_preflight(tight).rows if r.name == "bus load")
+    assert not row.ok
+
+
+def test_prompt_enter_rerun_preflight_then_stop(fresh: RobotSession) -> None:
+    loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
+    asked: list[str] = []
+    answers = iter(["", "r", "s"])
+
+    def ask(text: str) -> str:
+        asked.append(text)
+        return next(answers)
+
+    run = run_bench(fresh, loop, zeros, 5, ask=ask, say=lambda text: None)
+    assert len(run.results) == 2 and run.stopped_by_operator
+    assert len(run.preflights) == 2  # before the first episode, and on 'r'
+    assert "time limit reached" in asked[0] and "press Enter for episode 1" in asked[0]
+    assert all(not m.enabled for m in fresh.emulator.motors)  # type: ignore[union-attr]
+
+
+def test_prompt_says_what_ended_the_episode(fresh: RobotSession) -> None:
+    loop = ControlLoop(config(safety={"fall_pitch_rad": 1e-4}), fresh.io, fresh.clock)
+    result = loop.run_episode(zeros)
+    text = reset_prompt(result, 1)
+    assert "fall_tilt" in text and "terminal (fall)" in text and "Enter" in text
+
+
+def test_auto_reset_runs_all_episodes(fresh: RobotSession) -> None:
+    loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
+    run = run_bench(fresh, loop, zeros, 3, auto_reset=True, first_index=7, ask=lambda t: "s", say=lambda t: None)
+    assert [r.index for r in run.results] == [7, 8, 9]
+
+
+def test_auto_reset_refused_on_hardware(fresh: RobotSession) -> None:
+    hardware = dataclasses.replace(fresh, emulator=None)
+    loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
+    with pytest.raises(BenchError, match="emulator only"):
+        run_bench(hardware, loop, zeros, 1, auto_reset=True)
