@@ -1,6 +1,8 @@
 """`minitaur-hil log info | recover | export` through the real app."""
 
 import json
+import os
+import time
 from pathlib import Path
 
 import can
@@ -70,6 +72,11 @@ def test_info_exits_1_on_a_cut_short_log_and_recover_fixes_it(tmp_path: Path) ->
     assert result.exit_code == 1
     assert json.loads(result.output)[0]["status"].startswith("cut short")
 
+    result = runner.invoke(app, ["log", "recover", str(run)])  # just written: it may be live, so skipped
+    assert result.exit_code == 0, result.output
+    assert part.exists() and not finished.exists()
+    old = time.time() - 60
+    os.utime(part, (old, old))
     result = runner.invoke(app, ["log", "recover", str(run)])
     assert result.exit_code == 0, result.output
     assert finished.is_file() and not part.exists()

@@ -85,7 +85,8 @@ def test_sigkill_loses_at_most_the_last_second_and_log_recover_restores_it(tmp_p
     assert salvaged.counts[channels.CAN] >= 16 * len(steps) - 16  # CAN frames of every step but the last
 
     # `log recover` on the run folder: a valid indexed file under the final name, the original kept.
-    result = CliRunner().invoke(app, ["log", "recover", str(tmp_path)])
+    # --force: the .part was written to a moment ago (the kill), which normally means a live recorder.
+    result = CliRunner().invoke(app, ["log", "recover", str(tmp_path), "--force"])
     assert result.exit_code == 0, result.output
     recovered = episodes / "000007.mcap"
     assert recovered.is_file()

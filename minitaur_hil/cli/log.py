@@ -1,6 +1,7 @@
 """`minitaur-hil log`: look at, salvage and export episode logs (MCAP)."""
 
 import json
+import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any
@@ -16,6 +17,7 @@ err = Console(stderr=True)
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
+LIVE_WINDOW_S = 3.0  # a .part modified this recently may belong to a running recorder
 
 
 def _when(t_ns: int | None) -> str:
@@ -186,6 +188,14 @@ def recover(
             "folder). The damaged original is never deleted.",
         ),
     ] = False,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force",
+            help=f"Also recover .part files modified in the last {LIVE_WINDOW_S:.0f} s (normally skipped: a "
+            "running recorder flushes its .part every 0.5 s, and moving it would lose its end).",
+        ),
+    ] = False,
 ) -> None:
     """Salvage logs cut short by a crash into valid, indexed MCAP files.
 
@@ -204,6 +214,14 @@ def recover(
             raise typer.Exit(EXIT_USAGE)
         sources = _files(path, include_partial=True)
         sources = [p for p in sources if p.name.endswith(".part")]
+        if not force:
+            live = [p for p in sources if time.time() - p.stat().st_mtime < LIVE_WINDOW_S]
+            for p in live:
+                err.print(
+                    f"[yellow]skipping {p.name}: written to just now, a recorder may be running "
+                    "(--force to recover it anyway)[/yellow]"
+                )
+            sources = [p for p in sources if p not in live]
     else:
         sources = [path]
         if not path.name.endswith(".part") and output is None and _is_finished(path):
