@@ -141,3 +141,20 @@ def test_help_states_units_and_defaults() -> None:
     code, out = run("motors", "enable", "--help")
     assert code == 0
     assert "N·m/rad" in out and "default" in out
+
+
+def test_robot_file_in_emulator_mode_uses_the_device_models() -> None:
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parent.parent / "examples" / "emulator_realtime.toml"
+    if not example.is_file():
+        pytest.skip("examples/emulator_realtime.toml not in this checkout")
+    code, out = run("motors", "status", "--once", "--robot", str(example))
+    assert code == 0, out
+    assert "built-in device models" in out
+
+
+@pytest.mark.skipif(kernel_has_can()[0], reason="this kernel has AF_CAN")
+def test_unopenable_bus_is_exit_2_with_the_reason() -> None:
+    code, out = run("motors", "status", "--once", "--bus", "socketcan:vcan0")
+    assert code == 2 and "no SocketCAN support" in out

@@ -6,7 +6,8 @@ reported a fault while enabled.
 """
 
 import time
-from contextlib import AbstractContextManager
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -37,28 +38,48 @@ YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confir
 
 
 def _target(robot: Path | None, bus: str | None) -> "CanTarget":
-    """Resolve the target or exit 2 with the reason."""
+    """Resolve the target (with the robot file's calibration applied) or exit 2 with the reason."""
+    import dataclasses
+
+    from minitaur_hil.calibration.apply import apply_to_motor_configs
+    from minitaur_hil.calibration.model import CalibrationError, load_calibration
     from minitaur_hil.can.session import resolve_target
     from minitaur_hil.can.spec import BusSpecError
-    from minitaur_hil.config import RobotConfigError
+    from minitaur_hil.config import RobotConfigError, load_robot_config
 
     try:
-        return resolve_target(robot, bus)
-    except (RobotConfigError, BusSpecError) as err:
+        target = resolve_target(robot, bus)
+        if robot is not None:
+            calibration = load_robot_config(robot).calibration
+            if calibration is not None:
+                motors = apply_to_motor_configs(load_calibration(calibration), target.motors)
+                target = dataclasses.replace(target, motors=motors)
+    except (RobotConfigError, BusSpecError, CalibrationError) as err:
         typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None
+    return target
 
 
-def _connect(target: "CanTarget") -> AbstractContextManager["Connection"]:
+@contextmanager
+def _connect(target: "CanTarget") -> Iterator["Connection"]:
+    """Open the target's bus (starting the device models for the demo); a bus that cannot open is exit 2."""
     from minitaur_hil.can.session import connect
     from minitaur_hil.can.spec import BusSpecError
 
     typer.secho(target.description, fg=typer.colors.CYAN, err=True)
     try:
-        return connect(target)
-    except BusSpecError as err:
+        cm = connect(target)
+        conn = cm.__enter__()
+    except (BusSpecError, OSError) as err:
         typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None
+    try:
+        yield conn
+    except BaseException as exc:
+        if not cm.__exit__(type(exc), exc, exc.__traceback__):
+            raise
+    else:
+        cm.__exit__(None, None, None)
 
 
 def state_table(
