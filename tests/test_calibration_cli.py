@@ -135,7 +135,7 @@ def test_robot_file_on_a_bus_with_an_operator_watching(tmp_path: Path) -> None:
             rig.set_joint(motor.name, direction=flip * motor.direction, encoder_offset=hidden[motor.name])
         rig.pose(math.pi / 2)
         # Pose confirmed, motion confirmed, then what the operator sees for each motor in turn.
-        answers = ["y", "y", *("up" if m.name == "FR-L" else "down" for m in base.motors)]
+        answers = ["y", "y", *("opposite" if m.name == "FR-L" else "yes" for m in base.motors)]
         out = tmp_path / "bench.toml"
         result = runner.invoke(
             app,
@@ -154,7 +154,7 @@ def test_robot_file_on_a_bus_with_an_operator_watching(tmp_path: Path) -> None:
         )
         assert result.exit_code == 0, result.output
         assert not any(rig.enabled().values())
-    assert "Watch FR-L" in result.output and "Which way did FR-L" in result.output
+    assert "Watch FR-L" in result.output and "Did FR-L's upper link move as described" in result.output
     cal = load_calibration(out)
     assert cal.robot == base.robot
     assert cal.motor("FR-L").can_id == 20 and cal.ranges_for("FR-L").v_max == 22.5

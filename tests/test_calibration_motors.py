@@ -206,8 +206,8 @@ def test_refuses_a_jammed_leg_in_the_direction_check(rig: BenchRig) -> None:
 class _BlindObserver:
     """An operator who did not see the leg move (answers 'don't know')."""
 
-    def before(self, motor: str, expectation: str) -> None:
-        del motor, expectation
+    def before(self, motor: str, expectation: str, step_rad: float) -> None:
+        del motor, expectation, step_rad
 
     def after(self, motor: str) -> int:
         del motor
@@ -231,8 +231,8 @@ def test_refuses_when_the_motion_is_not_observed(rig: BenchRig) -> None:
 class _FaultInjectingObserver(RigObserver):
     """Watches the rig and makes a motor fault as soon as its motion starts."""
 
-    def before(self, motor: str, expectation: str) -> None:
-        super().before(motor, expectation)
+    def before(self, motor: str, expectation: str, step_rad: float) -> None:
+        super().before(motor, expectation, step_rad)
         self.rig.motor(motor).faults.fault_code = 2
 
 
@@ -263,6 +263,8 @@ def test_subset_calibration_keeps_the_other_motors(rig: BenchRig) -> None:
 def test_direction_check_settings_are_bounded() -> None:
     with pytest.raises(ValueError, match="step_rad"):
         DirectionCheckSettings(step_rad=0.5)
+    with pytest.raises(ValueError, match="step_rad"):
+        DirectionCheckSettings(step_rad=-0.001)
     with pytest.raises(ValueError, match="kp"):
         DirectionCheckSettings(kp=50.0)
     with pytest.raises(ValueError, match="duration_s"):

@@ -99,21 +99,26 @@ class RigSettings:
 class RigObserver:
     """A direction-check observer that looks at the rig's true joint angles (no operator needed)."""
 
-    def __init__(self, rig: BenchRig, min_motion_rad: float = 0.03) -> None:
+    def __init__(self, rig: BenchRig, min_fraction: float = 0.3) -> None:
         self.rig = rig
-        self.min_motion_rad = min_motion_rad
-        self._before: dict[str, float] = {}
+        self.min_fraction = min_fraction
+        self._before: dict[str, tuple[float, float]] = {}
         self.log: list[str] = []
 
-    def before(self, motor: str, expectation: str) -> None:
-        self._before[motor] = self.rig.joint_angle(motor)
+    def before(self, motor: str, expectation: str, step_rad: float) -> None:
+        self._before[motor] = (self.rig.joint_angle(motor), step_rad)
         self.log.append(expectation)
 
     def after(self, motor: str) -> int:
-        moved = self.rig.joint_angle(motor) - self._before.pop(motor)
-        if abs(moved) < self.min_motion_rad:
-            return 0
-        return 1 if moved > 0 else -1
+        start, step = self._before.pop(motor)
+        return observed_sign(self.rig.joint_angle(motor) - start, step, self.min_fraction)
+
+
+def observed_sign(moved: float, step_rad: float, min_fraction: float = 0.3) -> int:
+    """+1 when a joint moved with the step, -1 against it, 0 when it moved less than ``min_fraction`` of it."""
+    if abs(moved) < min_fraction * abs(step_rad):
+        return 0
+    return 1 if moved * step_rad > 0 else -1
 
 
 class BenchRig:

@@ -158,11 +158,11 @@ def compute_offsets(
 class MotionObserver(Protocol):
     """Whoever watches the joint during the direction check: the operator, or an emulator's ground truth."""
 
-    def before(self, motor: str, expectation: str) -> None:
-        """Called with the motion about to happen, described for a person."""
+    def before(self, motor: str, expectation: str, step_rad: float) -> None:
+        """Called with the motion about to happen: described for a person, and as a joint-angle step."""
 
     def after(self, motor: str) -> int:
-        """+1: the joint moved as described; -1: the opposite way; 0: no motion seen."""
+        """+1: the joint moved as described (by about ``step_rad``); -1: the opposite way; 0: no motion seen."""
         ...
 
 
@@ -182,8 +182,9 @@ class DirectionCheckSettings:
     max_missed_cycles: int = 3
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.step_rad <= 0.3:
-            raise ValueError(f"step_rad must be in (0, 0.3] rad (got {self.step_rad})")
+        # Negative steps close the leg (toe up): the choice when the toes rest on the ground.
+        if not 0.01 <= abs(self.step_rad) <= 0.3:
+            raise ValueError(f"|step_rad| must be in [0.01, 0.3] rad (got {self.step_rad})")
         if not 0.0 < self.kp <= 10.0:
             raise ValueError(f"kp must be in (0, 10] N·m/rad for a direction check (got {self.kp})")
         if self.duration_s < 0.2:
@@ -201,10 +202,12 @@ class DirectionResult:
 
 
 def describe_motion(name: str, step_rad: float) -> str:
-    """What the operator should see when joint ``name`` moves by +step (FORMAT.md angle sense)."""
+    """What the operator should see when joint ``name`` moves by ``step_rad`` (FORMAT.md angle sense)."""
+    way = "DOWN" if step_rad > 0 else "UP"
+    toward = "toward the toe" if step_rad > 0 else "away from the toe"
     return (
-        f"{name}: its upper link should tip DOWN by about {math.degrees(step_rad):.0f}° "
-        "(from horizontal toward the toe), then come back"
+        f"{name}: its upper link should tip {way} by about {math.degrees(abs(step_rad)):.0f}° "
+        f"(from horizontal {toward}), then come back"
     )
 
 
@@ -241,6 +244,33 @@ def _move(
     return states
 
 
+def _step_and_back(
+    bus: MotorBus,
+    hold: list[float],
+    index: int,
+    commanded: float,
+    step: float,
+    observer: MotionObserver,
+    settings: DirectionCheckSettings,
+    sleep: Callable[[float], None],
+) -> tuple[float, float, bool, int]:
+    """Move motor ``index`` by ``commanded`` (raw), ask the observer, move back.
+
+    :returns: (commanded, followed, whether it followed, what the observer saw).
+    """
+    name = bus.names[index]
+    observer.before(name, describe_motion(name, step), step)
+    start = hold[index]
+    _move(bus, hold, index, start, start + commanded, settings, settings.duration_s, sleep)
+    states = _move(bus, hold, index, start + commanded, start + commanded, settings, settings.settle_s, sleep)
+    followed = states[index].q_motor - start
+    observed = observer.after(name)
+    _move(bus, hold, index, start + commanded, start, settings, settings.duration_s, sleep)
+    _move(bus, hold, index, start, start, settings, settings.settle_s, sleep)
+    ok = followed * commanded > 0 and abs(followed) >= settings.min_follow * abs(commanded)
+    return commanded, followed, ok, observed
+
+
 def check_directions(
     bus: MotorBus,
     assumed: Mapping[str, int],
@@ -248,7 +278,8 @@ def check_directions(
     settings: DirectionCheckSettings,
     sleep: Callable[[float], None] = time.sleep,
 ) -> dict[str, DirectionResult]:
-    """Move each motor by ``settings.step_rad`` (joint side) and back; return the directions found.
+    """Move each motor by ``settings.step_rad`` (joint side) and back (then the other way if it could not
+    move); return the directions found.
 
     :raises CalibrationRefusedError: when a motor does not follow, a joint's motion is not observed, or a motor
         faults or stops answering (the motors are disabled before it propagates).
@@ -259,24 +290,23 @@ def check_directions(
         bus.enable()
         hold = [s.q_motor for s in bus.states()]
         for index, name in enumerate(bus.names):
-            commanded = assumed[name] * settings.step_rad
-            observer.before(name, describe_motion(name, settings.step_rad))
-            start = hold[index]
-            _move(bus, hold, index, start, start + commanded, settings, settings.duration_s, sleep)
-            states = _move(
-                bus, hold, index, start + commanded, start + commanded, settings, settings.settle_s, sleep
-            )
-            followed = states[index].q_motor - start
-            observed = observer.after(name)
-            _move(bus, hold, index, start + commanded, start, settings, settings.duration_s, sleep)
-            _move(bus, hold, index, start, start, settings, settings.settle_s, sleep)
-            if followed * commanded <= 0 or abs(followed) < settings.min_follow * abs(commanded):
+            # A leg resting on something (toes on the ground) moves only one way: try the other way too.
+            attempts = []
+            for step in (settings.step_rad, -settings.step_rad):
+                attempt = _step_and_back(
+                    bus, hold, index, assumed[name] * step, step, observer, settings, sleep
+                )
+                attempts.append(attempt)
+                if attempt[2]:
+                    break
+            commanded, followed, ok, observed = attempts[-1]
+            if not ok:
+                moves = "; ".join(f"commanded {c:+.3f} rad, moved {f:+.3f} rad" for c, f, _, _ in attempts)
                 problems.append(
                     Problem(
                         name,
                         "did-not-follow",
-                        f"commanded {commanded:+.3f} rad, moved {followed:+.3f} rad in its own frame "
-                        f"at kp {settings.kp} N·m/rad: leg blocked, or wrong range set",
+                        f"{moves} in its own frame at kp {settings.kp} N·m/rad: leg blocked, or wrong range set",
                     )
                 )
                 continue
@@ -344,7 +374,7 @@ def calibrate_motors(
     if direction_check is not None and observer is not None:
         message = (
             f"All {len(bus.names)} motors will be enabled and held at kp {direction_check.kp} N·m/rad; then each "
-            f"moves {math.degrees(direction_check.step_rad):.0f}° over {direction_check.duration_s:.1f} s and "
+            f"moves {math.degrees(abs(direction_check.step_rad)):.0f}° over {direction_check.duration_s:.1f} s and "
             "back. Robot on its stand, legs free, hands clear?"
         )
         if confirm_motion(message):

@@ -148,18 +148,19 @@ class _OperatorObserver:
     def __init__(self, console: "Console") -> None:
         self.console = console
 
-    def before(self, motor: str, expectation: str) -> None:
+    def before(self, motor: str, expectation: str, step_rad: float) -> None:
+        del step_rad  # the expectation says it in words
         self.console.print(f"[bold]Watch {motor}[/bold]. {expectation}.")
 
     def after(self, motor: str) -> int:
         from rich.prompt import Prompt
 
         answer = Prompt.ask(
-            f"Which way did {motor}'s upper link tip (down = as described)?",
-            choices=["down", "up", "none"],
+            f"Did {motor}'s upper link move as described (yes), the other way (opposite), or not at all (none)?",
+            choices=["yes", "opposite", "none"],
             default="none",
         )
-        return {"down": 1, "up": -1, "none": 0}[answer]
+        return {"yes": 1, "opposite": -1, "none": 0}[answer]
 
 
 def motors(
