@@ -70,6 +70,8 @@ class EpisodeRecorder:
     :param recover_leftovers: salvage ``*.mcap.part`` files left in ``episodes_dir`` by a crash, first.
     :param finish_linger_s: how long a full file stays open after its last episode ended, for the
         messages still on their way (s; 0 = finish at once).
+    :param poll_s: how often an idle writer looks at the queue (log() does not wake it: that would cost the
+        caller a lock). Short polls keep each burst of work, and so each GIL hold, small.
     :param gil_slice_s: the writer releases the GIL after at most this much work in a row, so that the
         control thread never waits longer for it (see ``scripts/bench_recorder.py``).
     """
@@ -89,6 +91,7 @@ class EpisodeRecorder:
         on_file_complete: Callable[[Path], None] | None = None,
         recover_leftovers: bool = True,
         gil_slice_s: float = 0.0005,
+        poll_s: float = 0.002,
         finish_linger_s: float = 1.0,
     ) -> None:
         if episodes_per_file < 1:
@@ -114,6 +117,7 @@ class EpisodeRecorder:
         self._fsync = fsync
         self._on_file_complete = on_file_complete
         self._gil_slice_s = gil_slice_s
+        self._poll_s = poll_s
         self._finish_linger_s = finish_linger_s
         self._finish_due: float | None = None  # monotonic time at which the full, open file is finished
 
@@ -252,7 +256,9 @@ class EpisodeRecorder:
                 item = queue.popleft()
             except IndexError:
                 self._maybe_flush()
-                wait = max(0.001, min(0.01, self._flush_interval_s - (time.monotonic() - self._last_flush)))
+                wait = min(
+                    self._poll_s, max(0.0, self._flush_interval_s - (time.monotonic() - self._last_flush))
+                )
                 self._wake.wait(wait)
                 self._wake.clear()
                 slice_start = clock()
