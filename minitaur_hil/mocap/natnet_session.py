@@ -12,10 +12,15 @@ import math
 from collections.abc import Callable
 from typing import Literal
 
-from minitaur_hil.mocap.axes import position_yup_to_zup, quat_yup_to_zup
 from minitaur_hil.mocap.clock import EchoClockOffset
 from minitaur_hil.mocap.drops import DropReason, ParseError
-from minitaur_hil.mocap.natnet_frame import FrameLayout, FrameOfData, decode_frame, layout_for_version
+from minitaur_hil.mocap.natnet_frame import (
+    RB_PARAM_TRACKED,
+    FrameLayout,
+    FrameOfData,
+    decode_frame,
+    layout_for_version,
+)
 from minitaur_hil.mocap.natnet_messages import (
     UNRECOGNIZED_REQUEST_ALT,
     MessageId,
@@ -285,50 +290,52 @@ class NatNetSession:
 
     def _samples(self, frame: FrameOfData, t_receive: float) -> list[MocapSample]:
         t_local, latency = self._timing(frame, t_receive)
+        bodies = frame.rigid_bodies
         duplicates: set[int] = set()
-        if len(frame.rigid_bodies) > 1:
-            ids = [rb.id for rb in frame.rigid_bodies]
+        if len(bodies) > 1:
+            ids = [rb.id for rb in bodies]
             if len(set(ids)) != len(ids):
                 duplicates = {i for i in ids if ids.count(i) > 1}
-        zup = self.up_axis == "y"
+        convert = self.up_axis == "y"
+        names, last_pos, threshold = self.names, self._last_pos, self.jump_threshold_m
+        number, timestamp = frame.frame_number, frame.timestamp
         out = []
-        for rb in frame.rigid_bodies:
-            if zup:
-                pos = position_yup_to_zup(rb.x, rb.y, rb.z)
-                quat = quat_yup_to_zup(rb.qx, rb.qy, rb.qz, rb.qw)
-            else:
-                pos = (rb.x, rb.y, rb.z)
-                quat = (rb.qx, rb.qy, rb.qz, rb.qw)
-            error = rb.mean_error
-            valid = pose_is_valid(pos, quat) and math.isfinite(error) and error >= 0.0
-            flags: list[str] = []
-            tracked = rb.tracked and valid
-            if not rb.tracked:
-                flags.append("untracked")
-            if not valid:
-                flags.append("invalid_pose")
-            if rb.id in duplicates:
-                flags.append("duplicate_id")
+        for body_id, x, y, z, qx, qy, qz, qw, error, params in bodies:
+            # Y-up -> Z-up inline (see axes.py): this loop runs per body per frame.
+            pos = (x, -z, y) if convert else (x, y, z)
+            quat = (qx, -qz, qy, qw) if convert else (qx, qy, qz, qw)
+            valid = pose_is_valid(pos, quat) and 0.0 <= error < math.inf
+            seen = bool(params & RB_PARAM_TRACKED)
+            tracked = seen and valid
+            flags: tuple[str, ...] = ()
+            if not tracked:
+                flags = (
+                    ("untracked",)
+                    if valid
+                    else (("invalid_pose",) if seen else ("untracked", "invalid_pose"))
+                )
+            if body_id in duplicates:
+                flags += ("duplicate_id",)
             elif tracked:
-                previous = self._last_pos.get(rb.id)
-                if previous is not None and math.dist(previous, pos) > self.jump_threshold_m:
-                    flags.append("jump")
-                self._last_pos[rb.id] = pos
+                previous = last_pos.get(body_id)
+                if previous is not None and math.dist(previous, pos) > threshold:
+                    flags = ("jump",)
+                last_pos[body_id] = pos
             out.append(
                 MocapSample(
-                    frame=frame.frame_number,
-                    body_id=rb.id,
-                    name=self.names.get(rb.id, ""),
-                    pos=pos,
-                    quat=quat,
-                    tracked=tracked,
-                    mean_error=error,
-                    t_mocap=frame.timestamp,
-                    t_local=t_local,
-                    t_receive=t_receive,
-                    latency=latency,
-                    valid=valid,
-                    flags=tuple(flags),
+                    number,
+                    body_id,
+                    names.get(body_id, ""),
+                    pos,
+                    quat,
+                    tracked,
+                    error,
+                    timestamp,
+                    t_local,
+                    t_receive,
+                    latency,
+                    valid,
+                    flags,
                 )
             )
         return out

@@ -94,18 +94,12 @@ class RigidBodyPose:
 def pose_is_valid(pos: Vec3, quat: Quat) -> bool:
     """True when every component is finite, the position is within 1 km and the quaternion has a norm."""
     x, y, z = pos
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        return False
-    if (
-        abs(x) > MAX_PLAUSIBLE_POSITION_M
-        or abs(y) > MAX_PLAUSIBLE_POSITION_M
-        or abs(z) > MAX_PLAUSIBLE_POSITION_M
-    ):
-        return False
+    m = MAX_PLAUSIBLE_POSITION_M
     qx, qy, qz, qw = quat
     norm2 = qx * qx + qy * qy + qz * qz + qw * qw
-    # A zero or non-finite norm cannot be normalised; 1e-6 is far below any float32 rounding of a unit quat.
-    return math.isfinite(norm2) and norm2 > 1e-6
+    # Chained comparisons are False for NaN and reject ±inf, so no separate isfinite calls are needed. A norm
+    # below 1e-6 cannot be normalised; it is far below any float32 rounding of a unit quaternion.
+    return -m <= x <= m and -m <= y <= m and -m <= z <= m and 1e-6 < norm2 < math.inf
 
 
 def _json_float(value: float | None) -> float | None:
