@@ -128,15 +128,15 @@ def realtime_pybullet(steps: int) -> tuple[TimingSummary, float]:
     return timing, 0.0
 
 
-def lockstep_rig(steps: int) -> tuple[float, float]:
-    """(loop rate Hz, bare MotorBus.cycle rate Hz) on the device-model stand rig."""
+def lockstep_rig(steps: int) -> tuple[float, float, TimingSummary]:
+    """(loop rate Hz, bare MotorBus.cycle rate Hz, timing) on the device-model stand rig."""
     from minitaur_hil.can.motor_bus import MotorCommand
 
     cfg = config(500.0)
     rig = StandRig(1.0 / cfg.rates.bus_hz)
     io = rig.robot_io()
     try:
-        _, wall, cycles = run_loop(cfg, io, rig.clock(), steps)
+        timing, wall, cycles = run_loop(cfg, io, rig.clock(), steps)
         assert rig.motor_bus is not None
         commands = [MotorCommand.limp()] * 8
         t0 = time.perf_counter()
@@ -146,23 +146,23 @@ def lockstep_rig(steps: int) -> tuple[float, float]:
     finally:
         io.close()
         rig.close()
-    return cycles / wall, bare
+    return cycles / wall, bare, timing
 
 
-def lockstep_pybullet(steps: int) -> tuple[float, float]:
+def lockstep_pybullet(steps: int) -> tuple[float, float, TimingSummary]:
     from minitaur_hil.can.motor_bus import MotorCommand
     from minitaur_hil.control.session import open_robot
 
     cfg = config(1000.0)  # control period 1 ms = one physics step per bus cycle
     with open_robot(cfg) as robot:
         robot.reset_robot()
-        _, wall, cycles = run_loop(cfg, robot.io, robot.clock, steps)
+        timing, wall, cycles = run_loop(cfg, robot.io, robot.clock, steps)
         commands = [MotorCommand.limp()] * 8
         t0 = time.perf_counter()
         for _ in range(steps):
             robot.motor_bus.cycle(commands)
         bare = steps / (time.perf_counter() - t0)
-    return cycles / wall, bare
+    return cycles / wall, bare, timing
 
 
 def main() -> None:
@@ -174,10 +174,10 @@ def main() -> None:
     parser.add_argument("--lockstep-steps", type=int, default=3000, help="steps per lockstep run")
     parser.add_argument("--skip-pybullet", action="store_true")
     args = parser.parse_args()
-    console = Console()
+    console = Console(width=160)
 
     realtime: list[tuple[str, Callable[[int], tuple[TimingSummary, float]]]] = [("rig", realtime_rig)]
-    lockstep: list[tuple[str, Callable[[int], tuple[float, float]]]] = [("rig", lockstep_rig)]
+    lockstep: list[tuple[str, Callable[[int], tuple[float, float, TimingSummary]]]] = [("rig", lockstep_rig)]
     if not args.skip_pybullet:
         realtime.append(("pybullet", realtime_pybullet))
         lockstep.append(("pybullet", lockstep_pybullet))
@@ -216,13 +216,31 @@ def main() -> None:
     console.print(table)
 
     rates = Table(title=f"lockstep, highest sustained rate (median of {args.repeats}; Hz)")
-    for column in ("robot", "loop rate", "bare MotorBus.cycle rate", "loop / bare", "aim"):
+    for column in (
+        "robot",
+        "loop rate",
+        "bare MotorBus.cycle rate",
+        "loop / bare",
+        "aim",
+        "compute p50 ms",
+        "compute p99 ms",
+    ):
         rates.add_column(column, justify="right")
     for name, bench in lockstep:
         results = [bench(args.lockstep_steps) for _ in range(args.repeats)]
         loop_rate = statistics.median(r[0] for r in results)
         bare = statistics.median(r[1] for r in results)
-        rates.add_row(name, f"{loop_rate:.0f}", f"{bare:.0f}", f"{loop_rate / bare:.2f}", "> 500")
+        c50 = statistics.median(r[2].compute_p50 for r in results) * 1e3
+        c99 = statistics.median(r[2].compute_p99 for r in results) * 1e3
+        rates.add_row(
+            name,
+            f"{loop_rate:.0f}",
+            f"{bare:.0f}",
+            f"{loop_rate / bare:.2f}",
+            "> 500",
+            f"{c50:.3f}",
+            f"{c99:.3f}",
+        )
     console.print(rates)
 
 

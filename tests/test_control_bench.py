@@ -107,7 +107,9 @@ def test_prompt_says_what_ended_the_episode(fresh: RobotSession) -> None:
 
 def test_auto_reset_runs_all_episodes(fresh: RobotSession) -> None:
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
-    run = run_bench(fresh, loop, zeros, 3, auto_reset=True, first_index=7, ask=lambda t: "s", say=lambda t: None)
+    run = run_bench(
+        fresh, loop, zeros, 3, auto_reset=True, first_index=7, ask=lambda t: "s", say=lambda t: None
+    )
     assert [r.index for r in run.results] == [7, 8, 9]
 
 
@@ -116,3 +118,13 @@ def test_auto_reset_refused_on_hardware(fresh: RobotSession) -> None:
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
     with pytest.raises(BenchError, match="emulator only"):
         run_bench(hardware, loop, zeros, 1, auto_reset=True)
+
+
+def test_watchdog_margin_on_hardware(fresh: RobotSession) -> None:
+    # Treated as hardware (no emulator): a 50 Hz bus leaves no margin to the motors' 25 ms watchdog.
+    slow = dataclasses.replace(fresh, emulator=None)
+    row = next(r for r in run_preflight(slow).rows if r.name == "command rate vs motor watchdog")
+    assert not row.ok and "bus_multiple >= 2" in row.detail
+    fast = dataclasses.replace(fresh, emulator=None, config=config(rates={"bus_multiple": 4}))
+    row = next(r for r in run_preflight(fast).rows if r.name == "command rate vs motor watchdog")
+    assert row.ok

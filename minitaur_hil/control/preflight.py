@@ -9,6 +9,7 @@ estimated bus load below ``bus.max_load`` (worst-case stuffed frame lengths, can
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,8 @@ from minitaur_hil.control.session import RobotSession
 
 __all__ = ["CheckRow", "PreflightReport", "bus_load", "run_preflight", "worst_case_frame_bits"]
 
+#: The MIT firmware's command watchdog (STM32 default), ms.
+MOTOR_WATCHDOG_MS = 25.0
 #: IMU frames per sample on the bus (Euler, rate of turn, sample time, status) and their payload bytes.
 _IMU_FRAME_BYTES = (6, 6, 4, 4)
 
@@ -136,7 +139,24 @@ def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
             f"(limit {cfg.bus.max_load * 100:.0f} %)",
         )
     )
+    rows.append(_watchdog_row(session))
     return PreflightReport(tuple(rows))
+
+
+def _watchdog_row(session: RobotSession) -> CheckRow:
+    """The STM32 firmware goes limp after 25 ms without a command (mit_motor_can.md §9): on hardware the bus must
+    repeat set-points at least twice per watchdog period, so one late cycle does not drop the robot."""
+    cfg = session.config
+    period_ms = 1e3 / cfg.rates.bus_hz
+    margin_ok = period_ms <= MOTOR_WATCHDOG_MS / 2
+    lockstep = session.is_emulated and cfg.emulator.clock == "lockstep"
+    detail = f"a command every {period_ms:.1f} ms; motor watchdog {MOTOR_WATCHDOG_MS:.0f} ms"
+    if lockstep:
+        return CheckRow("command rate vs motor watchdog", True, detail + " (lockstep: sim time, no deadline)")
+    if not margin_ok:
+        needed = math.ceil(2e3 / MOTOR_WATCHDOG_MS / cfg.rates.policy_hz - 1e-9)
+        detail += f": set rates.bus_multiple >= {needed}"
+    return CheckRow("command rate vs motor watchdog", margin_ok or session.is_emulated, detail)
 
 
 def _mocap_rows(session: RobotSession) -> list[CheckRow]:
