@@ -184,8 +184,11 @@ def test_cross_process_socketcand() -> None:
         try:
             motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.2, imu=Imu())
             motors.enable()
-            for _ in range(100):
+            # the served demo runs its physics on the wall clock: hold for a second of it to settle
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:
                 states = motors.cycle([MotorCommand.hold(0.1, 5.0, 0.2)] * 8)
+                time.sleep(0.002)
             assert all(s.fresh for s in states)
             assert [round(s.q, 1) for s in states] == [0.1] * 8
             assert motors.imu is not None and motors.imu.latest().fresh
