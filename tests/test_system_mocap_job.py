@@ -13,8 +13,8 @@ import pytest
 from minitaur_hil.mocap.natnet_server import NatNetServer
 from minitaur_hil.mocap.sample import RigidBodyPose
 from minitaur_hil.system.learner_job import fill_mocap_from_stream
-from minitaur_hil.system.pose_store import PoseStore
 from minitaur_hil.system.mocap_job import stream_mocap
+from minitaur_hil.system.pose_store import PoseStore
 from minitaur_hil.system.zmq_link import LearnerEndpoints, LearnerServer
 
 

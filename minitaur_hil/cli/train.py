@@ -133,11 +133,23 @@ def _train_gymnasium(env: str, run_dir: Path | None, config: Path | None, steps:
     except TrainConfigError as exc:
         console.print(f"[red]configuration error:[/red] {exc}")
         raise typer.Exit(2) from exc
-    result = train_gymnasium(
-        env.removeprefix("gymnasium:"), total_steps=cfg.total_steps, seed=cfg.seed, cfg=cfg.sac_config(),
-        run_dir=run_dir, progress=True,
-    )  # fmt: skip
-    console.print(f"final mean return over 5 deterministic episodes: {result.final_mean_return:.1f}")
+    from rich.progress import Progress
+
+    with Progress(console=console) as bar:
+        task = bar.add_task(env, total=cfg.total_steps)
+
+        def on_metrics(kind: str, metrics: Any) -> None:
+            if kind == "episode":
+                bar.update(task, completed=int(metrics.get("env_steps", 0)),
+                           description=f"{env} return {metrics.get('return', float('nan')):.1f}")  # fmt: skip
+
+        result = train_gymnasium(
+            env.removeprefix("gymnasium:"), total_steps=cfg.total_steps, seed=cfg.seed, cfg=cfg.sac_config(),
+            eval_every=max(cfg.total_steps // 10, 1000), device=cfg.device, torch_threads=cfg.torch_threads,
+            run_dir=run_dir, on_metrics=on_metrics,
+        )  # fmt: skip
+    for ev in result.evals:
+        console.print(f"steps {ev.env_steps:>7d}: mean return {ev.mean_return:9.1f} ± {ev.std_return:.1f}")
 
 
 def learn(

@@ -71,10 +71,14 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
     return cfg
 
 
+# Settings that may change between a run and its resume without changing what is learned.
+NOT_HASHED = frozenset({"total_steps", "torch_threads", "device"})
+
+
 def run_config_hash(robot: RobotConfig, train: TrainConfig) -> str:
-    """The hash every record and handshake carries: robot and training settings, canonical JSON."""
+    """The run's identity: robot and training settings as canonical JSON, less :data:`NOT_HASHED`."""
     blob = json.dumps(
-        {"robot": robot.model_dump(mode="json"), "train": train.model_dump(mode="json")},
+        {"robot": robot.model_dump(mode="json"), "train": train.model_dump(mode="json", exclude=set(NOT_HASHED))},
         sort_keys=True,
         separators=(",", ":"),
     )

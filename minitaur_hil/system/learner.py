@@ -190,7 +190,7 @@ class Learner:
         """Gradient steps owed by the schedule: UTD x collected steps, once past learning_starts."""
         if self.counters["env_steps"] < self.sac_cfg.learning_starts or len(self.replay) < self.sac_cfg.batch_size:
             return 0
-        owed = self.sac_cfg.utd_ratio * (self.counters["env_steps"] - self.sac_cfg.learning_starts)
+        owed = int(self.sac_cfg.utd_ratio) * (self.counters["env_steps"] - int(self.sac_cfg.learning_starts))
         return max(0, owed - self.counters["updates"])
 
     def update(self, max_updates: int | None = None) -> int:

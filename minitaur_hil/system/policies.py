@@ -74,7 +74,9 @@ class GaussianNumpyPolicy:
             x = np.maximum(x @ w + b, 0.0)
         mean = x @ self._mean[0] + self._mean[1]
         if self.deterministic:
-            return np.tanh(mean).astype(np.float32)
+            out: F32 = np.tanh(mean).astype(np.float32)
+            return out
         log_std = np.clip(x @ self._log_std[0] + self._log_std[1], *self.log_std_range)
         noise = self.rng.standard_normal(self.act_dim)
-        return np.tanh(mean + np.exp(log_std) * noise).astype(np.float32)
+        sampled: F32 = np.tanh(mean + np.exp(log_std) * noise).astype(np.float32)
+        return sampled

@@ -1,0 +1,167 @@
+"""The collector: the control loop plus what turns its episodes into records for the learner and the log.
+
+One :meth:`Collector.run_episode` = reset (automatic in the emulator, the operator's on the robot) → the
+control loop's episode (enable, stand up, policy steps, SafeStop) → an :class:`Episode` carrying the steps
+and every mocap sample of the robot's body that arrived meanwhile, all on the common clock. The MCAP
+recorder gets every step (through the loop's non-blocking sink) and, from a passive second connection to
+the bus, every raw CAN frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from minitaur_hil.config import RobotConfig
+from minitaur_hil.control.loop import ControlLoop, Policy
+from minitaur_hil.control.records import BoundedSink, EpisodeResult, StepRecord
+from minitaur_hil.mocap.sample import MocapSample
+from minitaur_hil.safety.operator import OperatorStop
+from minitaur_hil.safety.reasons import ReasonCode
+from minitaur_hil.system.clock import monotonic_to_common
+from minitaur_hil.system.episode import Episode, MocapTrack
+from minitaur_hil.system.session import RobotSession
+
+
+@dataclass
+class CollectedEpisode:
+    episode: Episode
+    result: EpisodeResult
+    wall_s: float
+
+
+class Collector:
+    """Runs episodes on one robot session. One caller thread (the loop is not thread-safe).
+
+    :param recorder: an :class:`~minitaur_hil.logs.recorder.EpisodeRecorder`, or None for no MCAP logs.
+    """
+
+    def __init__(
+        self,
+        session: RobotSession,
+        robot: RobotConfig,
+        collector_id: str,
+        recorder: Any | None = None,
+        operator: OperatorStop | None = None,
+    ) -> None:
+        self.session = session
+        self.robot = robot
+        self.collector_id = collector_id
+        self.recorder = recorder
+        self._sink: BoundedSink | None = BoundedSink(self._record_step) if recorder is not None else None
+        # Lockstep has no deadline to overrun: a cycle waits for physics by design.
+        disabled = frozenset({ReasonCode.OVERRUN_STREAK}) if session.lockstep else frozenset()
+        self.loop = ControlLoop(
+            robot, session.io, session.clock, sink=self._sink, operator=operator, disabled_watchdogs=disabled
+        )
+        body = robot.mocap.body
+        self._body: str | int = int(body) if body.isdigit() else body
+        self._can_tap: Any = None
+        if recorder is not None:
+            self._can_tap = _open_can_tap(session, recorder)
+
+    def _to_common(self, t: float) -> float:
+        return t if self.session.lockstep else monotonic_to_common(t)
+
+    def _record_step(self, record: StepRecord) -> None:
+        # Log times are wall-clock ns in every mode, so the steps line up with the raw CAN frames; the
+        # step's own time (sim time in lockstep) is inside the messages.
+        t_ns = int(monotonic_to_common(record.t_monotonic) * 1e9)
+        assert self.recorder is not None  # the sink exists only with a recorder
+        for channel, message in record.to_messages().items():
+            self.recorder.log(channel, t_ns, message)
+
+    def _body_samples(self, samples: list[MocapSample]) -> MocapTrack:
+        mine = [s for s in samples if self._body in (s.body_id, s.name)]
+        if not mine:
+            return MocapTrack.empty()
+        if self.session.lockstep:  # NatNet timestamps are sim time, the lockstep step clock
+            t = np.array([np.nan if s.t_mocap is None else s.t_mocap for s in mine], dtype=np.float64)
+        else:
+            t = np.array([monotonic_to_common(s.t_local) for s in mine], dtype=np.float64)
+        return MocapTrack(
+            t=t,
+            pos=np.array([s.pos for s in mine], dtype=np.float64),
+            tracked=np.array([s.tracked and s.valid for s in mine], dtype=bool),
+        )
+
+    def reset_robot(self, prompt: Callable[[], None] | None = None) -> None:
+        """Put the robot back at the start: the emulator resets itself; a person resets the real one."""
+        if self.session.emulator is not None:
+            self.session.emulator.reset()
+        elif prompt is not None:
+            prompt()
+
+    def run_episode(
+        self, policy: Policy, *, episode_index: int, seq: int, policy_version: int, policy_age_s: float
+    ) -> CollectedEpisode:
+        mocap = self.session.mocap
+        if mocap is not None:
+            mocap.drain()  # poses from the reset phase belong to no episode
+        if self.recorder is not None:
+            self.recorder.start_episode(episode_index)
+        t0 = time.monotonic()
+        result = self.loop.run_episode(policy, episode_index=episode_index)
+        wall = time.monotonic() - t0
+        track = self._body_samples(mocap.drain()) if mocap is not None else MocapTrack.empty()
+        if self.recorder is not None:
+            self.recorder.end_episode(result.summary())
+        stats = {
+            "wall_s": wall,
+            "overruns": float(result.timing.overruns),
+            "software_p99_s": float(result.timing.software_p99),
+            "sink_drops": float(result.sink_drops),
+            "smoothing_weight": float(result.smoothing_weight),
+            "safe_stop_confirmed": float(bool(result.safe_stop and result.safe_stop.confirmed)),
+        }
+        episode = Episode(
+            collector_id=self.collector_id,
+            seq=seq,
+            index=episode_index,
+            policy_version=policy_version,
+            policy_age_s=policy_age_s,
+            t=np.array([self._to_common(v) for v in result.t], dtype=np.float64),
+            policy_input=result.policy_inputs.astype(np.float32),
+            observation=result.observations.astype(np.float32),
+            action=result.actions.astype(np.float32),
+            terminated=result.terminated,
+            truncated=result.truncated,
+            end_reason=result.reason.value,
+            mocap=track,
+            safety_events=[
+                {"reason": e.reason.value, "message": e.message, "t": float(e.t)} for e in result.events
+            ],
+            stats=stats,
+        )
+        episode.validate()
+        return CollectedEpisode(episode, result, wall)
+
+    def close(self) -> None:
+        if self._can_tap is not None:
+            notifier, bus = self._can_tap
+            notifier.stop()
+            bus.shutdown()
+            self._can_tap = None
+        if self._sink is not None:
+            self._sink.close()
+            self._sink = None
+
+
+def _open_can_tap(session: RobotSession, recorder: Any) -> tuple[Any, Any] | None:
+    """A second, passive connection to the bus that logs every frame to ``/can`` off the control thread."""
+    import can
+
+    from minitaur_hil.can.spec import open_bus
+    from minitaur_hil.logs.can_tap import RecorderListener
+
+    spec = session.bus_spec
+    try:
+        bus = open_bus(spec)
+    except Exception:  # a tap that cannot open costs the raw-frame channel, never the episode
+        return None
+    notifier = can.Notifier(bus, [RecorderListener(recorder)], timeout=0.1)
+    return notifier, bus

@@ -1,0 +1,54 @@
+"""The live view of a training run: a rich progress bar with the last episode's figures."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+
+class TrainProgress:
+    """Episode, steps, return, forward speed, alpha, entropy, time per episode and ETA; a no-op without a console."""
+
+    def __init__(self, console: Console | None, total_steps: int, done_steps: int) -> None:
+        self.console = console
+        self._progress: Progress | None = None
+        self._task: Any = None
+        self._total = total_steps
+        self._done = done_steps
+        self._t_last = time.monotonic()
+        if console is not None:
+            self._progress = Progress(
+                TextColumn("[bold]train"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeRemainingColumn(),
+                console=console,
+                transient=False,
+            )
+            self._task = self._progress.add_task("train", total=total_steps, completed=done_steps, info="")
+
+    def __enter__(self) -> TrainProgress:
+        if self._progress is not None:
+            self._progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+    def episode(self, row: dict[str, Any], counters: dict[str, int]) -> None:
+        now = time.monotonic()
+        per_episode = now - self._t_last
+        self._t_last = now
+        if self._progress is None:
+            return
+        info = (
+            f"ep {counters['episodes']} | R {float(row.get('return', 0.0)):+.3f} | "
+            f"v {float(row.get('speed_m_s', 0.0)):+.3f} m/s | alpha {float(row.get('alpha', float('nan'))):.3g} | "
+            f"H {float(row.get('entropy', float('nan'))):+.2f} | {per_episode:.1f} s/ep | {row.get('end_reason', '')}"
+        )
+        self._progress.update(self._task, completed=min(counters["env_steps"], self._total), info=info)

@@ -1,0 +1,187 @@
+"""`minitaur-hil train` in one process: the paper's Algorithm 1 on the robot or the built-in emulator.
+
+Per iteration: collect one episode with the current stochastic policy (uniform random until
+``learning_starts``), park the robot safely (the loop's SafeStop), hand the episode to the learner (durable
+replay, rewards from mocap), run as many gradient steps as steps were collected (times the UTD ratio),
+checkpoint, and repeat until ``total_steps``. Ctrl-C or SIGTERM ends the current episode through SafeStop
+and stops after its checkpoint; ``--resume`` continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from minitaur_hil.config import RobotConfig, config_hash
+from minitaur_hil.safety.operator import OperatorStop
+from minitaur_hil.system.config import TrainConfig, run_config_hash
+from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.timing_split import TimeSplit
+
+COLLECTOR_ID = "local"
+
+
+class TrainerError(RuntimeError):
+    def __init__(self, message: str, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+@dataclass
+class TrainSummary:
+    run_dir: Path
+    episodes: int
+    env_steps: int
+    updates: int
+    wall_s: float
+    last_speed_m_s: float
+    stopped_by_operator: bool
+    split: dict[str, float] = field(default_factory=dict)
+
+    def text(self) -> str:
+        status = "stopped by the operator" if self.stopped_by_operator else "done"
+        return (
+            f"{status}: {self.episodes} episodes, {self.env_steps} steps, {self.updates} updates in "
+            f"{self.wall_s:.0f} s; last episode {self.last_speed_m_s:.3f} m/s; run in {self.run_dir}"
+        )
+
+
+def exploration_rng(seed: int, episode_index: int) -> np.random.Generator:
+    """One generator per episode, derived from the seed: a resumed run explores as an uninterrupted one."""
+    return np.random.default_rng([seed, episode_index, 0x5AC])
+
+
+def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool) -> str:
+    """Write config.toml (or, when resuming, check it is the same run); returns the run's config hash."""
+    import tomli_w
+
+    run_hash = run_config_hash(robot, train)
+    doc = {
+        "run_config_hash": run_hash,
+        "link_config_hash": config_hash(robot),
+        "robot": robot.model_dump(mode="json", exclude_none=True),
+        "train": train.model_dump(mode="json", exclude_none=True),
+    }
+    if run.config.exists():
+        import tomllib
+
+        found = tomllib.loads(run.config.read_text()).get("run_config_hash")
+        if found != run_hash:
+            raise TrainerError(
+                f"{run.config} belongs to a run with config hash {found}, this one has {run_hash}: "
+                "use the same robot and training config to resume, or another --run-dir",
+                exit_code=2,
+            )
+        if not resume:
+            raise TrainerError(f"{run.root} already holds a run: pass --resume or choose another --run-dir", 2)
+        run.config.write_text(tomli_w.dumps(doc))  # e.g. a longer total_steps
+    else:
+        if resume:
+            raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", 2)
+        run.config.write_text(tomli_w.dumps(doc))
+    return run_hash
+
+
+def _attachments(run: RunDir, robot: RobotConfig) -> dict[str, bytes]:
+    from minitaur_hil.resources import data_dir
+
+    files: dict[str, bytes] = {"config.toml": run.config.read_bytes()}
+    for name in ("mit_motor.dbc", "imu.dbc"):
+        entry = data_dir("drivers").joinpath(name)
+        if entry.is_file():
+            files[name] = entry.read_bytes()
+    calibration = robot.calibration or Path(str(data_dir("calibration").joinpath("emulated.toml")))
+    if Path(calibration).is_file():
+        files["calibration.toml"] = Path(calibration).read_bytes()
+        if not run.calibration.exists():
+            run.calibration.write_bytes(files["calibration.toml"])
+    return files
+
+
+def train_in_process(
+    robot: RobotConfig,
+    train: TrainConfig,
+    run_root: Path,
+    *,
+    resume: bool = False,
+    auto_reset: bool = True,
+    console: Any | None = None,
+    max_episodes: int | None = None,
+) -> TrainSummary:
+    """Train until ``train.total_steps`` control steps were collected (or ``max_episodes`` more episodes)."""
+    from minitaur_hil.logs.recorder import EpisodeRecorder
+    from minitaur_hil.robot.observation import ACT_DIM
+    from minitaur_hil.system.collector import Collector
+    from minitaur_hil.system.learner import Learner
+    from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
+    from minitaur_hil.system.progress import TrainProgress
+    from minitaur_hil.system.session import SessionError, open_session
+
+    if auto_reset and not robot.is_emulated:
+        raise TrainerError("--auto-reset is for the emulator only: on the robot a person resets it", 2)
+    run = RunDir(run_root).create()
+    run_hash = write_run_config(run, robot, train, resume)
+    link_hash = config_hash(robot)
+    learner = Learner(run, robot, train, resume=resume)
+    sac = learner.sac_cfg
+    recorder = EpisodeRecorder(run.episodes, _attachments(run, robot), {"config_hash": run_hash, "robot": robot.name})
+    operator = OperatorStop()
+    split = TimeSplit()
+    started = time.monotonic()
+    episodes_this_run = 0
+    policy_blob: tuple[int, bytes] | None = None
+    progress = TrainProgress(console, train.total_steps, learner.counters["env_steps"])
+    try:
+        with operator.signals(), open_session(robot, seed=train.seed) as session, progress:
+            collector = Collector(session, robot, COLLECTOR_ID, recorder, operator=operator)
+            try:
+                while learner.counters["env_steps"] < train.total_steps and not operator.requested:
+                    if max_episodes is not None and episodes_this_run >= max_episodes:
+                        break
+                    index = learner.counters["episodes"]
+                    rng = exploration_rng(train.seed, index)
+                    policy: Any
+                    if learner.counters["env_steps"] < sac.learning_starts:
+                        policy = UniformRandomPolicy(ACT_DIM, rng)
+                    else:
+                        if policy_blob is None or policy_blob[0] != learner.counters["policy_version"]:
+                            policy_blob = learner.export_weights(link_hash)
+                        policy = GaussianNumpyPolicy(policy_blob[1], rng, policy_blob[0])
+                    with split.measure("reset"):
+                        collector.reset_robot(None if auto_reset else _prompt_reset)
+                    collected = collector.run_episode(
+                        policy, episode_index=index, seq=index, policy_version=policy.version, policy_age_s=0.0
+                    )
+                    split.add_collect(collected.result, collected.wall_s)
+                    with split.measure("learner_ingest"):
+                        learner.accept(COLLECTOR_ID, index, collected.episode.to_envelope(link_hash))
+                    t_update = time.monotonic()
+                    with split.measure("learner_update"):
+                        learner.update()
+                    update_s = time.monotonic() - t_update
+                    rows = learner.finish_episode_rows(wall_s=collected.wall_s, update_s=update_s)
+                    with split.measure("checkpoint"):
+                        learner.checkpoint({"trainer": "in_process"})
+                    episodes_this_run += 1
+                    progress.episode(rows[-1] if rows else {}, learner.counters)
+            finally:
+                collector.close()
+    except SessionError as exc:
+        raise TrainerError(str(exc)) from exc
+    finally:
+        recorder.close()
+        learner.close()
+    last = learner.counters
+    speed = float(rows[-1]["speed_m_s"]) if episodes_this_run and rows else 0.0
+    return TrainSummary(
+        run.root, last["episodes"], last["env_steps"], last["updates"], time.monotonic() - started, speed,
+        operator.requested, split.totals(),
+    )  # fmt: skip
+
+
+def _prompt_reset() -> None:
+    input("Reset the robot to its start pose, then press Enter to start the next episode: ")

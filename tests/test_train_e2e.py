@@ -1,0 +1,70 @@
+"""End to end: `minitaur-hil train` in the emulator over CAN and NatNet, then `--resume` continues the counters."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from minitaur_hil.cli.main import app
+from minitaur_hil.system.metrics import read_csv
+from minitaur_hil.system.spool import Inbox
+
+ROBOT_TOML = """
+name = "e2e-emulated"
+mode = "emulator"
+[episode]
+max_steps = 40
+[gains]
+stand_ramp_s = 0.2
+[safestop]
+damping_s = 0.1
+"""
+TRAIN_TOML = """
+torch_threads = 1
+reward_scale = 10.0
+[sac]
+hidden_sizes = [64, 64]
+batch_size = 32
+learning_starts = 60
+replay_capacity = 20000
+"""
+
+
+@pytest.mark.slow
+def test_train_resume_in_emulator(tmp_path: Path) -> None:
+    robot = tmp_path / "robot.toml"
+    robot.write_text(ROBOT_TOML)
+    train = tmp_path / "train.toml"
+    train.write_text(TRAIN_TOML)
+    run = tmp_path / "run"
+    args = ["train", "--robot", str(robot), "--config", str(train), "--run-dir", str(run)]
+    runner = CliRunner()
+    first = runner.invoke(app, [*args, "--steps", "100"])
+    assert first.exit_code == 0, first.output
+    rows = read_csv(run / "metrics.csv")
+    assert len(rows) >= 3 and int(rows[-1]["total_steps"]) >= 100
+    steps_after_first = int(rows[-1]["total_steps"])
+    updates_after_first = int(rows[-1]["updates"])
+    assert updates_after_first == steps_after_first - 60  # UTD 1 after learning_starts
+    assert all(int(r["stale_steps"]) == 0 for r in rows)  # every step had a fresh NatNet pose
+    for name in ("config.toml", "calibration.toml", "checkpoints/latest.pt", "policy/latest.npz"):
+        assert (run / name).is_file(), name
+    assert len(list((run / "episodes").glob("[0-9][0-9][0-9][0-9][0-9][0-9].mcap"))) == len(rows)
+    assert not list((run / "episodes").glob("*.part"))
+    assert tomllib.loads((run / "config.toml").read_text())["robot"]["name"] == "e2e-emulated"
+
+    again = runner.invoke(app, [*args, "--steps", "100"])
+    assert again.exit_code == 2 and "--resume" in again.output
+
+    resumed = runner.invoke(app, [*args, "--steps", "180", "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    rows = read_csv(run / "metrics.csv")
+    episodes = [int(r["episode"]) for r in rows]
+    assert episodes == list(range(1, len(rows) + 1))  # the counters continue, none repeated
+    assert int(rows[-1]["total_steps"]) >= 180
+    assert int(rows[-1]["updates"]) == int(rows[-1]["total_steps"]) - 60
+    assert int(rows[-1]["policy_version"]) > 0  # later episodes ran the learned policy
+    assert len(Inbox(run / "replay")) == len(rows)
