@@ -5,9 +5,10 @@ variants are interleaved in each round so that machine noise hits them alike, an
 over rounds. Variants:
 
 * ``bare physics``    — ``MinitaurWorld.step(20)`` with the commands written straight into the world.
-* ``CAN+NatNet, 1 thread`` — ``MotorBus(after_send=emulator.poll)`` + ``Imu`` on a virtual bus, a NatNet
-  client connected and receiving: the in-process path ``train`` uses (no thread hand-offs).
-* ``CAN+NatNet, host thread`` — the same with the DeviceHost serving from its own thread.
+* ``CAN+NatNet, 1 thread`` — ``MotorBus(after_send=emulator.poll)`` + ``Imu``, a NatNet client connected and
+  receiving: the in-process path for training (no thread hand-offs), on the drivers' ``inproc`` bus (no
+  per-frame deep copy) and on python-can's ``virtual`` bus.
+* ``CAN+NatNet, host thread`` — the DeviceHost serving from its own thread (python-can ``virtual``).
 * ``socketcand`` (``--socketcand``) — the cross-process transport (client and server in this process).
 
 Real-time factor = control steps per second x 0.02 s. Run: ``.venv/bin/python scripts/bench_emulator.py``
@@ -116,8 +117,9 @@ def main() -> None:
 
     makers: list[Callable[[], Bare | FullPath]] = [
         Bare,
-        lambda: FullPath("CAN+NatNet, 1 thread", f"virtual:{uuid.uuid4().hex}", threaded=False),
-        lambda: FullPath("CAN+NatNet, host thread", f"virtual:{uuid.uuid4().hex}", threaded=True),
+        lambda: FullPath("CAN+NatNet, 1 thread, inproc", f"inproc:{uuid.uuid4().hex}", threaded=False),
+        lambda: FullPath("CAN+NatNet, 1 thread, virtual", f"virtual:{uuid.uuid4().hex}", threaded=False),
+        lambda: FullPath("CAN+NatNet, host thread, virtual", f"virtual:{uuid.uuid4().hex}", threaded=True),
     ]
     if args.socketcand:
         makers.append(lambda: FullPath("socketcand (TCP loopback)", "socketcand:127.0.0.1:0", threaded=True))

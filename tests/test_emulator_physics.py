@@ -219,3 +219,29 @@ def test_terrain_spec_errors_name_the_allowed_values() -> None:
     with pytest.raises(ValueError, match="±30"):
         TerrainSpec.parse("slope:45")
     assert str(TerrainSpec.parse("steps")) == "steps:0.03"
+
+
+def test_overheat_protection_cuts_a_motor_held_above_2_45_nm_for_1_s() -> None:
+    with MinitaurWorld(WorldConfig(overheat_protection=True)) as w:
+        hot = [3.0, 2.0, 3.0, 2.0, 3.0, 2.0, 3.0, 2.0]
+        out = hot
+        for _ in range(1000):  # 1.0 s at 1 kHz: not yet "more than" 1 s
+            out = w._overheat(hot)
+        assert out == hot
+        out = w._overheat(hot)
+        assert out == [0.0, 2.0] * 4  # cut until the next reset
+        assert w._overheat([0.5] * 8) == [0.0, 0.5] * 4
+
+
+def test_no_artefact_self_contacts_at_rest(world: MinitaurWorld) -> None:
+    import pybullet as pb
+
+    world.reset()
+    hold(world, np.full(8, math.pi / 2))
+    world.step(200)
+    contacts = pb.getContactPoints(world.robot, world.robot, physicsClientId=world._client)
+    # motor housings on the chassis and the two lower legs pinned at each toe touch by construction
+    pairs = {(min(c[3], c[4]), max(c[3], c[4])) for c in contacts}
+    assert not pairs & {(-1, m) for m in world._motor_ids}
+    toes = [sorted((world._knee_ids[2 * k], world._knee_ids[2 * k + 1])) for k in range(4)]
+    assert not pairs & {(a, b) for a, b in toes}

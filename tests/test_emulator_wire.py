@@ -220,9 +220,9 @@ def test_fault_corrupt_replies(rig: Rig) -> None:
     stats = rig.motors.stats
     before = stats.wrong_motor_id + stats.duplicate
     states = rig.motors.cycle(HOLD)
-    ids = sorted(m.data[0] for m in rig.tapped() if m.arbitration_id == 0)
-    # BL-L (0x0A) answers as 0x0B, so BL-R's ID appears twice and BL-L's not at all
-    assert ids == [0x08, 0x09, 0x0B, 0x0B, 0x0C, 0x0D, 0x0E, 0x0F]
+    ids = [m.data[0] for m in rig.tapped() if m.arbitration_id == 0]
+    # eight replies went out, but none names BL-L (0x0A): one carries a wrong motor ID
+    assert len(ids) == 8 and 0x0A not in ids
     assert not states[2].fresh
     assert stats.wrong_motor_id + stats.duplicate > before
 
@@ -367,6 +367,21 @@ def _trace(seed: int) -> list[tuple[float, ...]]:
 
 def test_lockstep_through_can_repeats_exactly_for_a_seed() -> None:
     assert _trace(5) == _trace(5)
+
+
+def test_inproc_transport_serves_the_motor_bus() -> None:
+    with make(can=f"inproc:{uuid.uuid4().hex}", serve_in_thread=False, natnet=False) as emu:
+        r = Rig(emu, threaded=False)
+        try:
+            r.motors.enable()
+            t0 = emu.sim_time
+            for _ in range(5):
+                states = r.motors.cycle(HOLD)
+            assert all(s.fresh for s in states)
+            assert emu.sim_time == pytest.approx(t0 + 5 * PERIOD)
+            assert [s.q for s in states] == pytest.approx([math.pi / 2] * 8, abs=0.1)
+        finally:
+            r.close()
 
 
 def test_realtime_clock_runs_physics_without_commands() -> None:

@@ -348,6 +348,8 @@ class Emulator:
         if self.natnet is None or self.faults.mocap_loss or not self._started:
             return
         pos, quat = self.world.base_pose()
+        if self.config.gui:
+            self.world.follow_camera()
         body = RigidBodyPose(self.config.natnet_body_id, self.config.natnet_body_name, pos, quat)
         try:
             self.natnet.send_frame([body], timestamp=self.sim_time)

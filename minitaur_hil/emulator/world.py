@@ -394,6 +394,12 @@ class MinitaurWorld:
         wy = r[1] * w[0] + r[4] * w[1] + r[7] * w[2]
         return roll, pitch, wx, wy
 
+    def follow_camera(self) -> None:
+        """GUI only: keep the debug camera on the robot."""
+        if self.config.gui:
+            pos, _ = self.base_pose()
+            pb.resetDebugVisualizerCamera(1.0, 40.0, -25.0, pos, physicsClientId=self._client)
+
     def base_velocity(self) -> tuple[float, float, float]:
         lin, _ = pb.getBaseVelocity(self.robot, physicsClientId=self._client)
         return (float(lin[0]), float(lin[1]), float(lin[2]))
