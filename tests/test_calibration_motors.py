@@ -113,6 +113,23 @@ def test_direction_check_detects_a_flipped_motor_and_recovers_its_offset(rig: Be
     assert rig.joint_angle("BR-L") == pytest.approx(math.pi / 2, abs=0.02)
 
 
+def test_a_leg_that_can_only_close_is_checked_the_other_way(rig: BenchRig) -> None:
+    # Toes on the ground: no joint opens beyond the pose. FL-L is flipped, so its "open" step is "close".
+    for motor in BASE.motors:
+        rig.set_joint(motor.name, stop_above=math.pi / 2 + 0.005)
+    rig.set_joint("FL-L", direction=1)
+    observer = RigObserver(rig)
+    with _bus(rig, ["FL-L", "FL-R"]) as bus:
+        result = calibrate_motors(
+            bus, BASE, limits=LIMITS, direction_check=FAST_CHECK, observer=observer, confirm_motion=_yes
+        )
+    assert result.flipped() == ["FL-L"]
+    # FL-R (not flipped) opened into its stop first, then closed; FL-L's first attempt already closed it.
+    assert result.directions["FL-R"].commanded_raw == pytest.approx(-BASE.motor("FL-R").direction * 0.1)
+    assert result.directions["FL-L"].commanded_raw == pytest.approx(BASE.motor("FL-L").direction * 0.1)
+    assert sum("tip UP" in line for line in observer.log) == 1
+
+
 def test_calibration_applied_to_the_bus_reads_true_joint_angles(rig: BenchRig) -> None:
     rig.set_joint("FL-L", encoder_offset=1.1)
     rig.set_joint("FR-L", direction=-1, encoder_offset=-0.8)

@@ -52,6 +52,8 @@ class JointTruth:
     hand_rate: float = 0.0
     #: The leg is jammed: it does not move at all.
     blocked: bool = False
+    #: A hard stop (rad): the joint cannot open beyond this angle (a toe resting on the ground).
+    stop_above: float = math.inf
 
 
 @dataclass
@@ -170,6 +172,7 @@ class BenchRig:
         noise_std: float | None = None,
         hand_rate: float | None = None,
         blocked: bool | None = None,
+        stop_above: float | None = None,
     ) -> None:
         """Hide a mounting direction, encoder offset or encoder noise in motor ``name``; move or jam its leg."""
         with self._lock:
@@ -178,6 +181,8 @@ class BenchRig:
                 truth.hand_rate = hand_rate
             if blocked is not None:
                 truth.blocked = blocked
+            if stop_above is not None:
+                truth.stop_above = stop_above
             if direction is not None:
                 if direction not in (1, -1):
                     raise ValueError("direction must be +1 or -1")
@@ -251,6 +256,8 @@ class BenchRig:
                 else:
                     truth.rate += (tau - joint.friction * truth.rate) / joint.inertia * _SUBSTEP_S
                 truth.angle += truth.rate * _SUBSTEP_S
+                if truth.angle > truth.stop_above:
+                    truth.angle, truth.rate = truth.stop_above, min(truth.rate, 0.0)
         self._t_physics = start + steps * _SUBSTEP_S
 
     def _publish(self) -> None:
