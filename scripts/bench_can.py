@@ -2,10 +2,11 @@
 
     .venv/bin/python scripts/bench_can.py [--cycles 3000] [--repeats 5]
 
-Transports: the in-process virtual bus (device models in their own thread, and in the caller's thread as a
-lockstep emulator runs them), and socketcand across processes (``minitaur-hil bus serve`` in a child
-process). Each is compared with a baseline measured in the same run: bare python-can sends and receives of
-the same 8 commands + 8 replies (+ 4 IMU frames) against a trivial echo responder. Medians of repeated runs;
+Transports: python-can's virtual bus and the project's inproc bus (device models in their own thread, and
+in the caller's thread as a lockstep emulator runs them), and socketcand across processes (``minitaur-hil
+bus serve`` in a child process). Each is compared with a baseline measured in the same run: bare python-can
+sends of the same 8 commands and receives of the 8 replies, against a trivial echo responder (which also
+sends the 4 IMU frames per cycle) or against the same served devices. Medians of repeated runs;
 timings are wall clock on a shared machine, so read the ratios more than the absolute values.
 """
 
@@ -89,8 +90,8 @@ def time_cycles(motors: MotorBus, cycles: int) -> tuple[list[float], int]:
 
 
 def echo_baseline(client: can.BusABC, cycles: int, serve: Callable[[], None] | None) -> list[float]:
-    """8 commands out, 8 replies + 4 IMU frames back, python-can only (no codec, no MotorBus)."""
-    data = bytes(8)
+    """8 limp commands out, 8 replies (ID 0) back, python-can only: no codec, no MotorBus bookkeeping."""
+    data = MitCodec(MitRanges()).pack_command(0.0, 0.0, 0.0, 0.0, 0.0)
     msgs = [can.Message(arbitration_id=8 + i, data=data, is_extended_id=False) for i in range(8)]
     out = []
     for k in range(cycles + 200):
@@ -100,10 +101,11 @@ def echo_baseline(client: can.BusABC, cycles: int, serve: Callable[[], None] | N
         if serve is not None:
             serve()
         got = 0
-        while got < 12:
-            if client.recv(timeout=0.5) is None:
+        while got < 8:
+            msg = client.recv(timeout=0.5)
+            if msg is None:
                 break
-            got += 1
+            got += msg.arbitration_id == 0
         if k >= 200:
             out.append(time.perf_counter() - t)
     return out
@@ -131,10 +133,11 @@ class EchoResponder:
             self.poll(0.05)
 
 
-def bench_virtual(cycles: int, threaded: bool) -> tuple[tuple[float, float], tuple[float, float], int, float]:
+def bench_in_process(cycles: int, transport: str, threaded: bool) -> tuple[tuple[float, float], tuple[float, float],
+                                                                         int, float]:
     channel = f"bench-{uuid.uuid4().hex[:8]}"
     dev_time: list[float] = []
-    with DemoRobot(channel=channel, threaded=threaded) as robot:
+    with DemoRobot(channel=channel, threaded=threaded, transport=transport) as robot:  # type: ignore[arg-type]
         bus = open_bus(robot.spec)
 
         def pump() -> None:
@@ -146,13 +149,13 @@ def bench_virtual(cycles: int, threaded: bool) -> tuple[tuple[float, float], tup
                           after_send=None if threaded else pump)
         motors.enable()
         samples, missing = time_cycles(motors, cycles)
-        imu_ok = motors.imu is not None and motors.imu.latest().fresh
+        assert motors.imu is not None and motors.imu.latest().fresh, "IMU sample not fresh after the run"
         motors.close()
         bus.shutdown()
     # host-side software time (lockstep only): the cycle minus the devices' and physics' share
     host_only = (statistics.median(samples) - statistics.median(dev_time[-cycles:])) * 1e6 if dev_time else 0.0
-    base_bus = can.Bus(interface="virtual", channel=channel + "-echo", ignore_config=True)
-    far = can.Bus(interface="virtual", channel=channel + "-echo", ignore_config=True)
+    base_bus = open_bus(f"{transport}:{channel}-echo")
+    far = open_bus(f"{transport}:{channel}-echo")
     echo = EchoResponder(far)
     if threaded:
         th = threading.Thread(target=echo.run, daemon=True)
@@ -164,29 +167,29 @@ def bench_virtual(cycles: int, threaded: bool) -> tuple[tuple[float, float], tup
         base = echo_baseline(base_bus, cycles, lambda: echo.poll(0.0))
     base_bus.shutdown()
     far.shutdown()
-    assert imu_ok, "the IMU sample was not fresh after the benchmark"
     return stats_us(samples), stats_us(base), missing, host_only
 
 
-def bench_socketcand(cycles: int) -> tuple[tuple[float, float], int]:
+def bench_socketcand(cycles: int) -> tuple[tuple[float, float], tuple[float, float], int]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "minitaur_hil", "bus", "serve", "--port", "0", "--duration-s", "600"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )
     try:
         assert proc.stdout is not None
-        line = proc.stdout.readline()
-        spec = line.strip().rsplit(" as ", 1)[-1]
+        spec = proc.stdout.readline().strip().rsplit(" as ", 1)[-1]
         bus = open_bus(spec)
         motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.05, imu=Imu())
         motors.enable()
         samples, missing = time_cycles(motors, cycles)
+        motors.disable()
+        base = echo_baseline(bus, cycles, None)  # same server and devices, bare python-can client
         motors.close()
         bus.shutdown()
     finally:
         proc.terminate()
         proc.wait(timeout=10)
-    return stats_us(samples), missing
+    return stats_us(samples), stats_us(base), missing
 
 
 def main() -> None:
@@ -195,7 +198,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     sys.setswitchinterval(2e-4)  # the reader and the device thread hand the GIL back and forth per frame
-    console = Console()
+    console = Console(width=150)  # readable when piped to a log file
 
     t = Table(title="MIT codec, µs per frame (median of repeats)")
     t.add_column("operation")
@@ -208,16 +211,21 @@ def main() -> None:
     for col in ("transport", "median", "p99", "baseline median", "baseline p99", "ratio", "missing",
                 "host software"):
         t.add_column(col, justify="right" if col != "transport" else "left")
-    (m, p), (bm, bp), miss, _ = bench_virtual(args.cycles, threaded=True)
-    t.add_row("virtual, device thread", f"{m:.0f}", f"{p:.0f}", f"{bm:.0f}", f"{bp:.0f}", f"{m / bm:.2f}",
+    for label, transport, threaded in (
+        ("virtual, device thread", "virtual", True),
+        ("virtual, lockstep (one thread)", "virtual", False),
+        ("inproc, device thread", "inproc", True),
+        ("inproc, lockstep (one thread)", "inproc", False),
+    ):
+        (m, p), (bm, bp), miss, host = bench_in_process(args.cycles, transport, threaded)
+        t.add_row(label, f"{m:.0f}", f"{p:.0f}", f"{bm:.0f}", f"{bp:.0f}", f"{m / bm:.2f}", str(miss),
+                  f"{host:.0f}" if not threaded else "-")
+    (m, p), (bm, bp), miss = bench_socketcand(args.cycles)
+    t.add_row("socketcand, cross-process", f"{m:.0f}", f"{p:.0f}", f"{bm:.0f}", f"{bp:.0f}", f"{m / bm:.2f}",
               str(miss), "-")
-    (m, p), (bm, bp), miss, host = bench_virtual(args.cycles, threaded=False)
-    t.add_row("virtual, lockstep (one thread)", f"{m:.0f}", f"{p:.0f}", f"{bm:.0f}", f"{bp:.0f}",
-              f"{m / bm:.2f}", str(miss), f"{host:.0f}")
-    (m, p), miss = bench_socketcand(args.cycles)
-    t.add_row("socketcand, cross-process", f"{m:.0f}", f"{p:.0f}", "-", "-", "-", str(miss), "-")
-    t.caption = ("baseline: bare python-can send/recv of the same frames against an echo responder; "
-                 "host software = lockstep cycle minus the device models' and physics' time")
+    t.caption = ("baseline: bare python-can, 8 commands out and 8 replies back, against an echo responder "
+                 "(in process) or the same served device models (socketcand); host software = lockstep cycle "
+                 "minus the device models' and physics' time")
     console.print(t)
 
 
