@@ -1,1 +1,10 @@
+"""Calibration: the file format and the procedures that fill it.
 
+- ``model``: ``Calibration`` (TOML, versioned, validated), ``load_calibration``, ``save_calibration``,
+  ``default_calibration``; the shipped files live in the top-level ``calibration/`` folder (FORMAT.md).
+- ``apply``: onto the drivers' ``MotorConfig`` (``apply_to_motor_configs``) and raw configs for procedures.
+- ``motors``: ``calibrate_motors`` (reference pose, then the direction check); ``imu``: ``calibrate_imu``;
+  ``zeroing``: ``safe_zero`` (the firmware zero with its warnings and verification).
+- ``bench_rig``: the device models with leg physics and hidden offsets/directions/IMU bias (tests, the CLI
+  without a robot); ``emulator_stand``: the pybullet emulator on a stand, for the same procedures.
+"""
