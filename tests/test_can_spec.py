@@ -198,3 +198,17 @@ def test_cross_process_socketcand() -> None:
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+@pytest.mark.hardware
+def test_real_motors_answer_a_limp_command() -> None:
+    """On the bench (MINITAUR_HW=1): every default-configured motor on MINITAUR_HIL_BUS answers."""
+    import os
+
+    bus = open_bus(os.environ.get("MINITAUR_HIL_BUS", "socketcan:can0"))
+    try:
+        motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.01, imu=Imu())
+        states = motors.cycle([MotorCommand.limp()] * 8)
+        assert [s.name for s in states if not s.fresh] == []
+    finally:
+        bus.shutdown()

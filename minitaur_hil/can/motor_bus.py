@@ -315,7 +315,13 @@ class MotorBus:
 
     def enable(self, timeout_s: float = 0.05) -> None:
         """Enter motor mode safely: limp command first (so a stale stored command cannot kick), a fresh
-        reply from every motor, a limp command at the measured position, then ``FF..FC``, confirmed."""
+        reply from every motor, a limp command at the measured position, then ``FF..FC``, confirmed.
+
+        The motors are then limp; hold them by commanding ``states()[i].q`` before raising kp.
+
+        :raises MotorBusError: a motor did not reply (nothing was enabled) or did not confirm motor mode
+            (every motor was sent back to rest).
+        """
         idx = self._indices(None)
         replied = self._transact(self._limp_frames(idx, at_measured=False), timeout_s)
         silent = [self.names[i] for i in idx if i not in replied]
