@@ -104,6 +104,24 @@ def test_yes_on_a_real_bus_needs_no_direction_check(tmp_path: Path) -> None:
     assert "--no-direction-check" in result.output
 
 
+def test_a_bus_that_cannot_be_opened_is_a_usage_error(tmp_path: Path) -> None:
+    out = tmp_path / "x.toml"
+    args = [
+        "calibrate",
+        "motors",
+        "-o",
+        str(out),
+        "--bus",
+        "socketcan:nosuchcan7",
+        "--yes",
+        "--no-direction-check",
+    ]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    assert "cannot open the bus" in result.output
+    assert not out.exists()
+
+
 def test_bad_inputs_are_usage_errors(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('format = "minitaur-hil-calibration"\nversion = 9\n', encoding="utf-8")

@@ -11,13 +11,14 @@ direction check (a fault or a silent motor stopped the motion; the motors were d
 
 import math
 import random
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping
+    from collections.abc import Callable, Mapping
 
     from rich.console import Console
 
@@ -25,6 +26,7 @@ if TYPE_CHECKING:
     from minitaur_hil.calibration.model import Calibration
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
     from minitaur_hil.calibration.target import CalibrationTarget
+    from minitaur_hil.can.motor_bus import MotorBus
 
 RobotOpt = Annotated[
     Path | None,
@@ -105,6 +107,26 @@ def _target(robot: Path | None, bus: str | None, start_from: Path | None) -> "Ca
         return resolve_calibration_target(robot, bus, start_from)
     except (RobotConfigError, BusSpecError, CalibrationError) as err:
         _fail(str(err), 2)
+
+
+def _open(
+    stack: ExitStack,
+    target: "CalibrationTarget",
+    reply_timeout_ms: float,
+    prepare: "Callable[[BenchRig], None]",
+) -> "tuple[MotorBus, BenchRig | None]":
+    """Open the calibration bus inside ``stack``; exit 2 with the reason when it cannot be opened."""
+    import can
+
+    from minitaur_hil.calibration.target import open_calibration_bus
+    from minitaur_hil.can.spec import BusSpecError
+
+    try:
+        return stack.enter_context(
+            open_calibration_bus(target, reply_timeout_s=reply_timeout_ms / 1e3, prepare_rig=prepare)
+        )
+    except (BusSpecError, OSError, can.CanError) as err:
+        _fail(f"cannot open the bus: {err}", 2)
 
 
 def _ask(question: str, yes: bool) -> bool:
@@ -227,7 +249,6 @@ def motors(
         calibrate_motors,
     )
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
-    from minitaur_hil.calibration.target import open_calibration_bus
     from minitaur_hil.can.motor_bus import MotorBusError
 
     _check_output(output, force)
@@ -268,10 +289,8 @@ def motors(
         if direction_check
         else None
     )
-    with open_calibration_bus(target, reply_timeout_s=reply_timeout_ms / 1e3, prepare_rig=prepare) as (
-        motor_bus,
-        rig,
-    ):
+    with ExitStack() as stack:
+        motor_bus, rig = _open(stack, target, reply_timeout_ms, prepare)
         observer: MotionObserver = RigObserver(rig) if rig is not None else _OperatorObserver(console)
         try:
             result = calibrate_motors(
@@ -365,7 +384,6 @@ def imu(
     from minitaur_hil.calibration.bench_rig import ImuTruth
     from minitaur_hil.calibration.imu import RestLimits, calibrate_imu, pump_through_motor_bus
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
-    from minitaur_hil.calibration.target import open_calibration_bus
 
     _check_output(output, force)
     target = _target(robot, bus, start_from)
@@ -391,10 +409,8 @@ def imu(
             truth.roll_rate_bias, truth.pitch_rate_bias = rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02)
         rig.set_imu(truth)
 
-    with open_calibration_bus(target, reply_timeout_s=reply_timeout_ms / 1e3, prepare_rig=prepare) as (
-        motor_bus,
-        rig,
-    ):
+    with ExitStack() as stack:
+        motor_bus, rig = _open(stack, target, reply_timeout_ms, prepare)
         try:
             result = calibrate_imu(
                 pump_through_motor_bus(motor_bus), target.base, limits=RestLimits(duration_s=duration_s)
