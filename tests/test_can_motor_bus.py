@@ -201,3 +201,19 @@ def test_context_manager_leaves_motors_disabled(rig: Rig) -> None:
         m.enable()
         m.cycle(hold(0.1))
     assert not any(m.enabled for m in rig.robot.motors)
+
+
+def test_frame_tap_sees_every_frame_and_cannot_break_the_cycle(bare: Rig) -> None:
+    seen: list[tuple[int, bool]] = []
+    bare.motors.frame_tap = lambda msg, rx: seen.append((msg.arbitration_id, rx))
+    bare.motors.cycle([MotorCommand.limp()] * 8)
+    sent = [ident for ident, rx in seen if not rx]
+    received = [ident for ident, rx in seen if rx]
+    assert sent == [m.can_id for m in bare.robot.motor_configs] and received.count(0) == 8
+
+    def broken(msg: can.Message, rx: bool) -> None:
+        raise RuntimeError("disk full")
+
+    bare.motors.frame_tap = broken
+    states = bare.motors.cycle([MotorCommand.limp()] * 8)
+    assert all(s.fresh for s in states) and bare.motors.stats.tap_errors == 16

@@ -96,6 +96,7 @@ class MotorBus:
         clock: Callable[[], float] = time.monotonic,
         after_send: Callable[[], object] | None = None,
         owns_bus: bool = False,
+        frame_tap: Callable[[can.Message, bool], object] | None = None,
     ) -> None:
         """
         :param reply_timeout_s: deadline for all replies, from the last command sent (s).
@@ -103,6 +104,9 @@ class MotorBus:
         :param after_send: called after the commands were sent and before replies are read, e.g. a
             ``DeviceHost.poll`` for single-thread lockstep emulation.
         :param owns_bus: shut the bus down in ``close()``.
+        :param frame_tap: called with ``(frame, is_rx)`` for every frame sent and read, in this thread (e.g.
+            ``lambda m, rx: recorder.log_can(...)``): a log of the bus without a second reader. It must not
+            block; its exceptions are counted in ``stats.tap_errors`` and never propagate.
         """
         check_unique_ids(list(motors), imu.config if imu is not None else None)
         self.bus = bus
@@ -113,6 +117,7 @@ class MotorBus:
         self.clock = clock
         self.after_send = after_send
         self.owns_bus = owns_bus
+        self.frame_tap = frame_tap
         self.stats = MotorBusStats(missing_by_motor=dict.fromkeys(self.names, 0))
         self._slots = [_Slot(m) for m in self.configs]
         self._by_id = {m.can_id: i for i, m in enumerate(self.configs)}
@@ -185,6 +190,8 @@ class MotorBus:
                 continue
             stats.sent += 1
             pending.add(i)
+            if self.frame_tap is not None:
+                self._tap(out, False)
         if self.after_send is not None:
             self.after_send()
         deadline = self.clock() + (self.reply_timeout_s if timeout_s is None else timeout_s)
@@ -225,8 +232,17 @@ class MotorBus:
                 return
             self._dispatch(msg, self.clock())
 
+    def _tap(self, msg: can.Message, is_rx: bool) -> None:
+        try:
+            self.frame_tap(msg, is_rx)  # type: ignore[misc]  # set: checked by the caller
+        except Exception as exc:  # noqa: BLE001 -- a logging problem must never stop the control path
+            self.stats.tap_errors += 1
+            self._warn.warn("tap", "motor bus: frame tap failed: %r", exc)
+
     def _dispatch(self, msg: can.Message, now: float) -> None:
         stats = self.stats
+        if self.frame_tap is not None:
+            self._tap(msg, True)
         if msg.is_error_frame:
             stats.error_frames += 1
             self._warn.warn("error-frame", "motor bus: error frame on the bus (id %#x)", msg.arbitration_id)
