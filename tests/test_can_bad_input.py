@@ -176,3 +176,15 @@ def test_socketcand_server_survives_malformed_clients() -> None:
         finally:
             bus.shutdown()
     robot.close()
+
+
+def test_a_failing_after_send_hook_is_counted(rig: Any) -> None:
+    _, motors, _ = rig
+
+    def broken() -> None:
+        raise RuntimeError("physics exploded")
+
+    motors.after_send = broken
+    states = motors.cycle(LIMP)
+    assert motors.stats.after_send_errors == 1
+    assert all(s.fresh for s in states)  # the threaded devices still answered

@@ -193,7 +193,11 @@ class MotorBus:
             if self.frame_tap is not None:
                 self._tap(out, False)
         if self.after_send is not None:
-            self.after_send()
+            try:
+                self.after_send()
+            except Exception as exc:  # noqa: BLE001 -- an emulator bug must not raise out of the control path
+                stats.after_send_errors += 1
+                self._warn.warn("after-send", "motor bus: after_send hook failed: %r", exc)
         deadline = self.clock() + (self.reply_timeout_s if timeout_s is None else timeout_s)
         recv = bus.recv
         while pending:

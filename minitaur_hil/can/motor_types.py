@@ -88,6 +88,7 @@ class MotorBusStats:
     recv_errors: int = 0
     invalid_commands: int = 0
     tap_errors: int = 0
+    after_send_errors: int = 0
     missing_by_motor: dict[str, int] = field(default_factory=dict)
     #: Seconds from the first send to the last reply (or the deadline) of the latest cycle.
     last_round_trip_s: float = 0.0
