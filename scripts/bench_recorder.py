@@ -177,10 +177,12 @@ def main() -> None:
         tmp = Path(name)
         costs = [bench_call_cost(tmp / f"c{r}", args.calls) for r in range(args.repeats)]
         rates = [bench_throughput(tmp / f"t{r}", args.cycles) for r in range(args.repeats)]
-        wake_off = [bench_wakeups(tmp, args.seconds, record=False) for _ in range(args.repeats)]
-        wake_on = [bench_wakeups(tmp, args.seconds, record=True) for _ in range(args.repeats)]
         backlog = int(args.seconds * 40_000)  # more than the writer drains in the run
-        wake_busy = [bench_wakeups(tmp, args.seconds, True, backlog) for _ in range(args.repeats)]
+        wake_off, wake_on, wake_busy = [], [], []
+        for _ in range(args.repeats):  # interleaved, so that a noisy neighbour hits all three alike
+            wake_off.append(bench_wakeups(tmp, args.seconds, record=False))
+            wake_on.append(bench_wakeups(tmp, args.seconds, record=True))
+            wake_busy.append(bench_wakeups(tmp, args.seconds, True, backlog))
 
     def med(values: list[float]) -> float:
         return statistics.median(values)
@@ -217,17 +219,19 @@ def main() -> None:
     table = Table(
         title=f"{BUS_HZ} Hz loop wake-up lateness (µs, median of {args.repeats} × {args.seconds:.0f} s)"
     )
-    for column in ("recorder", "median", "p99", "max", "p99 / off"):
+    for column in ("recorder", "median", "p99", "max", "median / off", "p99 / off"):
         table.add_column(column, justify="right")
-    p99_off = med([w[1] for w in wake_off])
     for label, runs in (("off", wake_off), ("on", wake_on), ("on, writer saturated", wake_busy)):
-        p99 = med([w[1] for w in runs])
+        # Ratios per repeat against the "off" run right before it, then the median of those ratios.
+        median_ratio = med([w[0] / off[0] for w, off in zip(runs, wake_off, strict=True)])
+        p99_ratio = med([w[1] / off[1] for w, off in zip(runs, wake_off, strict=True)])
         table.add_row(
             label,
             f"{med([w[0] for w in runs]):.0f}",
-            f"{p99:.0f}",
+            f"{med([w[1] for w in runs]):.0f}",
             f"{med([w[2] for w in runs]):.0f}",
-            f"{p99 / p99_off:.2f}×",
+            f"{median_ratio:.2f}×",
+            f"{p99_ratio:.2f}×",
         )
     console.print(table)
 
