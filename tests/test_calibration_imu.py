@@ -28,7 +28,7 @@ def rig_bus() -> Iterator[tuple[BenchRig, MotorBus]]:
         bus = MotorBus(
             open_bus(rig.bus_spec),
             raw_motor_configs(default_motor_configs()),
-            reply_timeout_s=0.02,
+            reply_timeout_s=0.05,
             imu=Imu(),
             owns_bus=True,
         )

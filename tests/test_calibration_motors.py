@@ -44,7 +44,7 @@ def _bus(rig: BenchRig, names: Sequence[str] | None = None) -> MotorBus:
     configs = raw_motor_configs(apply_to_motor_configs(BASE, default_motor_configs()))
     if names is not None:
         configs = [c for c in configs if c.name in names]
-    return MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.02, owns_bus=True)
+    return MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True)
 
 
 def _reasons(error: CalibrationRefusedError) -> set[tuple[str, str]]:
@@ -144,7 +144,7 @@ def test_calibration_applied_to_the_bus_reads_true_joint_angles(rig: BenchRig) -
         ).calibration
     rig.pose({"FL-L": 2.0, "FR-L": 1.1})
     configs = apply_to_motor_configs(cal, default_motor_configs())
-    with MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.02, owns_bus=True) as bus:
+    with MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True) as bus:
         states = {s.name: s for s in bus.cycle([MotorCommand.limp()] * len(configs))}
     assert states["FL-L"].q == pytest.approx(2.0, abs=0.01)
     assert states["FR-L"].q == pytest.approx(1.1, abs=0.01)

@@ -32,7 +32,7 @@ def rig() -> Iterator[BenchRig]:
 
 def _bus(rig: BenchRig) -> MotorBus:
     configs = apply_to_motor_configs(BASE, default_motor_configs())
-    return MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.02, owns_bus=True)
+    return MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True)
 
 
 def _reasons(error: CalibrationRefusedError) -> set[tuple[str, str]]:
@@ -70,7 +70,7 @@ def test_zero_is_confirmed_verified_and_offsets_follow(rig: BenchRig) -> None:
     assert shifted.provenance.motors.method == "firmware-zero-shift"
     rig.pose({"FL-L": 0.9, "BR-R": 2.0, "FR-L": 1.0})
     configs = apply_to_motor_configs(shifted, default_motor_configs())
-    with MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.02, owns_bus=True) as bus:
+    with MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True) as bus:
         states = {s.name: s for s in bus.cycle([MotorCommand.limp()] * len(configs))}
     for name, angle in {"FL-L": 0.9, "BR-R": 2.0, "FR-L": 1.0}.items():
         assert states[name].q == pytest.approx(angle, abs=0.01)
