@@ -60,14 +60,14 @@ class Bare:
         self.world.reset()
         self.k = 0
 
-    def run(self, steps: int) -> float:
+    def run(self, steps: int) -> tuple[float, float]:
         w, ones, zeros = self.world, np.ones(8), np.zeros(8)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(steps):
             w.command(trot(self.k), zeros, np.full(8, KP), np.full(8, KD), zeros, ones)
             w.step(20)
             self.k += 1
-        return steps / (time.perf_counter() - t)
+        return steps / (time.perf_counter() - t), steps / (time.process_time() - c)
 
     def close(self) -> None:
         self.world.close()
@@ -81,8 +81,13 @@ class FullPath:
         self.emu = Emulator(EmulatorConfig(can=can, serve_in_thread=threaded)).start()
         self.bus = open_bus(self.emu.can_spec)
         self.imu = Imu()
-        self.motors = MotorBus(self.bus, default_motor_configs(), reply_timeout_s=1.0, imu=self.imu,
-                               after_send=None if threaded else self.emu.poll)
+        self.motors = MotorBus(
+            self.bus,
+            default_motor_configs(),
+            reply_timeout_s=1.0,
+            imu=self.imu,
+            after_send=None if threaded else self.emu.poll,
+        )
         self.motors.enable(timeout_s=1.0)
         url = self.emu.natnet_url
         assert url is not None
@@ -91,15 +96,15 @@ class FullPath:
         self.k = 0
         self.samples = 0
 
-    def run(self, steps: int) -> float:
-        t = time.perf_counter()
+    def run(self, steps: int) -> tuple[float, float]:
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(steps):
             q = trot(self.k)
             self.motors.cycle([MotorCommand.hold(float(q[i]), KP, KD) for i in range(8)])
             self.imu.latest()
             self.samples += len(self.mocap.drain())
             self.k += 1
-        return steps / (time.perf_counter() - t)
+        return steps / (time.perf_counter() - t), steps / (time.process_time() - c)
 
     def close(self) -> None:
         self.mocap.close()
@@ -109,7 +114,9 @@ class FullPath:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=200, help="control steps per round (default 200)")
     parser.add_argument("--rounds", type=int, default=5, help="rounds; the median is reported (default 5)")
     parser.add_argument("--socketcand", action="store_true", help="also measure the socketcand transport")
@@ -124,26 +131,50 @@ def main() -> None:
     if args.socketcand:
         makers.append(lambda: FullPath("socketcand (TCP loopback)", "socketcand:127.0.0.1:0", threaded=True))
     variants = [make() for make in makers]
-    rates: dict[str, list[float]] = {v.name: [] for v in variants}
+    wall: dict[str, list[float]] = {v.name: [] for v in variants}
+    cpu: dict[str, list[float]] = {v.name: [] for v in variants}
     try:
         for v in variants:
             v.run(20)  # warm-up
         for _ in range(args.rounds):
             for v in variants:
-                rates[v.name].append(v.run(args.steps))
+                w, c = v.run(args.steps)
+                wall[v.name].append(w)
+                cpu[v.name].append(c)
     finally:
         for v in variants:
             v.close()
 
-    bare = statistics.median(rates[Bare.name])
-    table = Table(title=f"emulator lockstep speed ({args.rounds} rounds x {args.steps} control steps, median)")
-    for column in ("path", "control steps/s", "min..max", "vs bare", "real-time factor", "sim steps/s"):
+    bare_wall, bare_cpu = statistics.median(wall[Bare.name]), statistics.median(cpu[Bare.name])
+    table = Table(
+        title=f"emulator lockstep speed ({args.rounds} rounds x {args.steps} control steps, median)"
+    )
+    for column in (
+        "path",
+        "steps/s wall",
+        "min..max",
+        "vs bare",
+        "real-time factor",
+        "steps/s CPU",
+        "vs bare (CPU)",
+    ):
         table.add_column(column, justify="right" if column != "path" else "left")
-    for name, values in rates.items():
-        med = statistics.median(values)
-        table.add_row(name, f"{med:.1f}", f"{min(values):.0f}..{max(values):.0f}", f"{med / bare:.0%}",
-                      f"{med * PERIOD:.2f}x", f"{med * 20:.0f}")
-    Console().print(table)
+    for name, values in wall.items():
+        w, c = statistics.median(values), statistics.median(cpu[name])
+        table.add_row(
+            name,
+            f"{w:.1f}",
+            f"{min(values):.0f}..{max(values):.0f}",
+            f"{w / bare_wall:.0%}",
+            f"{w * PERIOD:.2f}x",
+            f"{c:.1f}",
+            f"{c / bare_cpu:.0%}",
+        )
+    Console(width=140).print(table)
+    Console().print(
+        "wall = elapsed time (what a run takes on this machine now); CPU = this process's CPU time, all its "
+        "threads (robust against other load on a shared machine). Real-time factor = wall steps/s x 0.02 s."
+    )
     mocap = [v for v in variants if isinstance(v, FullPath)]
     Console().print(f"NatNet samples received by the clients: {[v.samples for v in mocap]}")
 

@@ -369,6 +369,20 @@ def test_lockstep_through_can_repeats_exactly_for_a_seed() -> None:
     assert _trace(5) == _trace(5)
 
 
+@pytest.mark.parametrize(("period", "trips"), [(0.02, False), (0.05, True)])
+def test_firmware_watchdog_runs_on_sim_time_in_lockstep(period: float, trips: bool) -> None:
+    """A bus cycle slower than the 25 ms watchdog leaves the motors limp for the rest of each period."""
+    with make(control_period_s=period, serve_in_thread=False, natnet=False) as emu:
+        r = Rig(emu, threaded=False)
+        try:
+            r.motors.enable()
+            for _ in range(3):
+                r.motors.cycle(HOLD)
+            assert (emu.motors[0].counters.watchdog_trips > 0) == trips
+        finally:
+            r.close()
+
+
 def test_inproc_transport_serves_the_motor_bus() -> None:
     with make(can=f"inproc:{uuid.uuid4().hex}", serve_in_thread=False, natnet=False) as emu:
         r = Rig(emu, threaded=False)

@@ -308,8 +308,15 @@ class Emulator:
     def _advance(self, n: int) -> None:
         """Step physics ``n`` sim steps, re-reading the firmware commands at least every NatNet frame."""
         world, dt = self.world, self.config.sim_dt_s
+        # The firmware watchdog can only change a command mid-period when a period outlasts it; otherwise
+        # one read per period is exact (and saves eight property calls per NatNet chunk).
+        reread = self.config.watchdog_s > 0.0 and n * dt > self.config.watchdog_s
+        self._apply_commands()
+        first = True
         while n > 0:
-            self._apply_commands()
+            if reread and not first:
+                self._apply_commands()
+            first = False
             until_frame = max(1, math.ceil((self._next_frame_t - self.sim_time) / dt - 1e-9))
             k = min(n, until_frame)
             world.step(k)
