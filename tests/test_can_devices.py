@@ -170,3 +170,25 @@ def test_host_full_set_event_and_callback_errors_do_not_kill_it() -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_wire_model_serialises_replies_at_the_bit_rate() -> None:
+    a = can.Bus(interface="virtual", channel="devices-test-wire", ignore_config=True)
+    b = can.Bus(interface="virtual", channel="devices-test-wire", ignore_config=True)
+    try:
+        motors = [EmulatedMotor(MotorConfig(name=f"m{i}", can_id=8 + i)) for i in range(8)]
+        # 10 kbit/s: each 8-byte frame takes 13.5 ms, so 8 commands + 8 replies need >= 216 ms of wire
+        host = DeviceHost(b, motors, bitrate=10_000).start()
+        import time
+
+        t0 = time.monotonic()
+        for i in range(8):
+            a.send(can.Message(arbitration_id=8 + i, data=CODEC.pack_command(0, 0, 0, 0, 0), is_extended_id=False))
+        got = [a.recv(2.0) for _ in range(8)]
+        elapsed = time.monotonic() - t0
+        host.close()
+        assert all(g is not None for g in got)
+        assert elapsed >= 16 * 135 / 10_000 * 0.99
+    finally:
+        a.shutdown()
+        b.shutdown()

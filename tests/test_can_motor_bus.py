@@ -217,3 +217,11 @@ def test_frame_tap_sees_every_frame_and_cannot_break_the_cycle(bare: Rig) -> Non
     bare.motors.frame_tap = broken
     states = bare.motors.cycle([MotorCommand.limp()] * 8)
     assert all(s.fresh for s in states) and bare.motors.stats.tap_errors == 16
+
+
+def test_motor_bus_is_a_motor_backend(bare: Rig) -> None:
+    from minitaur_hil.can.backend import MotorBackend
+
+    assert isinstance(bare.motors, MotorBackend)
+    backend: MotorBackend = bare.motors  # and statically: mypy checks this assignment
+    assert len(backend.states()) == 8

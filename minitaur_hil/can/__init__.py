@@ -13,6 +13,7 @@ module                 what it is
 ``socketcand``         ``SocketcandServer``: a bus for other processes, on 127.0.0.1
 ``inproc``             ``InProcessBus``: python-can virtual semantics without per-frame deep copies
 ``dbc``                DBC text for the configuration in use; the shipped ``drivers/*.dbc``
+``backend``            ``MotorBackend``: the boundary a moteus or ODrive backend would implement
 ``budget``             frame bits, bus load, highest cycle rate
 ``session``            which bus/devices a CLI command talks to (robot file, bus spec or the demo)
 =====================  ==========================================================================

@@ -37,6 +37,7 @@ from typing import Literal, NamedTuple, Self
 
 import can
 
+from minitaur_hil.can.budget import frame_bits
 from minitaur_hil.can.config import MotorConfig
 from minitaur_hil.can.emulated_imu import EmulatedImu
 from minitaur_hil.can.mit import MitCodec, Special, special_kind
@@ -273,8 +274,18 @@ class DeviceHost:
         bus: can.BusABC,
         motors: Sequence[EmulatedMotor],
         imu: EmulatedImu | None = None,
+        *,
+        bitrate: int | None = None,
     ) -> None:
+        """
+        :param bitrate: model the wire (bit/s, e.g. 1_000_000): each frame received and each reply takes its
+            worst-case frame time, serialised, so replies leave when a real bus would have carried them. Use
+            it with ``start()`` (real time); a lockstep ``poll`` would only send them on its next call.
+            None (default): replies leave at once.
+        """
         self.bus = bus
+        self.bitrate = bitrate
+        self._wire_free_at = 0.0
         self.motors = list(motors)
         self.imu = imu
         self.counters = HostCounters()
@@ -378,8 +389,15 @@ class DeviceHost:
             data = bytes(motor.rng.getrandbits(8) for _ in range(len(data)))
         msg = _std(motor.config.reply_id, data)
         k.replies += 1
-        if f.extra_latency_s > 0:
-            heapq.heappush(self._delayed, (time.monotonic() + f.extra_latency_s, next(self._seq), msg))
+        delay = f.extra_latency_s
+        if self.bitrate:
+            # the command that caused this reply, then the reply, each occupy the wire in turn
+            now = time.monotonic()
+            start = max(now, self._wire_free_at) + frame_bits(8) / self.bitrate
+            self._wire_free_at = start + frame_bits(len(data)) / self.bitrate
+            delay += self._wire_free_at - now
+        if delay > 0:
+            heapq.heappush(self._delayed, (time.monotonic() + delay, next(self._seq), msg))
         else:
             self._send(msg)
         return True
