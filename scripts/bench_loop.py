@@ -66,7 +66,7 @@ def config(policy_hz: float, clock: str = "lockstep", **extra: Any) -> RobotConf
         "safestop": {"damping_s": 0.05},
         "emulator": {"clock": clock},
         # Benchmarks measure overruns, they must not end the run on them.
-        "safety": {"overrun_streak": 10_000, "imu_timeout_s": 1.0},
+        "safety": {"overrun_streak": 10_000, "imu_timeout_s": 1.0, "can_timeout_cycles": 1000},
     }
     data.update(extra)
     return parse_robot_config(data)
@@ -109,7 +109,7 @@ def bare_clock_jitter(period_s: float, cycles: int) -> float:
 def realtime_rig(steps: int) -> tuple[TimingSummary, float]:
     cfg = config(50.0)
     rig = StandRig(1.0 / cfg.rates.bus_hz, realtime=True)
-    io = rig.robot_io(reply_timeout_s=0.004)
+    io = rig.robot_io(reply_timeout_s=0.01)
     try:
         timing, _, _ = run_loop(cfg, io, rig.clock(), steps)
     finally:
