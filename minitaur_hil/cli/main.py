@@ -30,7 +30,7 @@ app = typer.Typer(
     name="minitaur-hil",
     help="Teach a quadruped to walk with deep RL, on the robot or in the built-in emulator.",
     no_args_is_help=True,
-    rich_markup_mode="rich",
+    rich_markup_mode="markdown",
     pretty_exceptions_show_locals=False,
 )
 

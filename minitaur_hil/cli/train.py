@@ -15,7 +15,7 @@ RobotOpt = Annotated[
     typer.Option("--robot", help="Robot TOML file. Without it: the built-in emulator (lockstep, in-process).",
                  exists=True, dir_okay=False),
 ]  # fmt: skip
-RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Run directory [default: runs/<timestamp>].")]
+RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Run directory [default: runs/TIMESTAMP].")]
 ConfigOpt = Annotated[
     Path | None,
     typer.Option("--config", help="Training TOML (seed, total_steps, reward_scale, [sac] overrides).",
@@ -230,7 +230,36 @@ def collect(
         raise typer.Exit(exc.exit_code) from exc
 
 
+def mocap_stream(
+    source: Annotated[str, typer.Option("--source", help="natnet://HOST, natnet+multicast://GROUP?... or vicon://.")],
+    body: Annotated[str, typer.Option("--body", help="Rigid body name or streaming id of the robot's base.")] = "minitaur",
+    learner: BaseOpt = "127.0.0.1",
+    port: PortOpt = 5555,
+    key: KeyOpt = None,
+    server_key: ServerKeyOpt = None,
+    count: Annotated[int | None, typer.Option("--count", help="Stop after N poses [default: run on].")] = None,
+) -> None:
+    """Run the mocap job: read the mocap system, put every pose of BODY on the common clock and push it to
+    the learner (port + 2), which uses them for episodes recorded without mocap of their own."""
+    from minitaur_hil.mocap.urls import SourceURLError
+    from minitaur_hil.system.keys import CurveKeyError
+    from minitaur_hil.system.mocap_job import stream_mocap
+    from minitaur_hil.system.zmq_link import LearnerEndpoints
+
+    endpoint = LearnerEndpoints.on_host(learner, port).poses
+    try:
+        sent = stream_mocap(source, body, endpoint, keys=_client_keys(key, server_key), stop=_stop_on_signals(),
+                            max_poses=count)  # fmt: skip
+    except (SourceURLError, CurveKeyError) as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
+    console.print(f"sent {sent} poses to {endpoint}")
+
+
 def register(app: typer.Typer) -> None:
+    from minitaur_hil.cli.mocap import mocap_app
+
+    mocap_app.command("stream")(mocap_stream)
     app.command("train")(train)
     app.command("learn")(learn)
     app.command("collect")(collect)
