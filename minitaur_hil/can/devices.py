@@ -372,7 +372,8 @@ class DeviceHost:
                 except Exception as exc:  # a physics bug must not kill the bus thread
                     c.callback_errors += 1
                     self.last_callback_error = exc
-                    log.exception("device host: after-frame callback failed")
+                    if c.callback_errors <= 3 or c.callback_errors % 1000 == 0:  # no log flood at 500 Hz
+                        log.exception("device host: after-frame callback failed (%d so far)", c.callback_errors)
 
     def _reply(self, motor: EmulatedMotor, data: bytes) -> bool:
         f, k = motor.faults, motor.counters
