@@ -38,12 +38,12 @@ from numpy.typing import NDArray
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.clock import LoopClock
 from minitaur_hil.control.devices import RobotIO
-from minitaur_hil.control.records import EpisodeResult, StepRecord
+from minitaur_hil.control.records import EpisodeBuilder, EpisodeResult, StepRecord
 from minitaur_hil.control.timing import CycleTiming, TimingStats, TimingSummary
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
 from minitaur_hil.robot.legs import CommandShaper, LegModel
 from minitaur_hil.robot.mdp import RewardTerms, episode_outcome, step_reward
-from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM, ObservationHistory, make_observation
+from minitaur_hil.robot.observation import ACT_DIM, ObservationHistory, make_observation
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.safety.reasons import ReasonCode
 from minitaur_hil.safety.safestop import SafeStop, SafeStopReport
@@ -145,7 +145,7 @@ class ControlLoop:
             self.io.motors.enable()
             self.clock.start(self.bus_period_s)
             event = self._stand_up("walk", episode_index)
-            arrays = _EpisodeArrays()
+            arrays = EpisodeBuilder()
             if event is None:
                 event = self._steps(policy, steps_limit, episode_index, arrays)
             reason = event.reason if event is not None else ReasonCode.TIME_LIMIT
@@ -265,7 +265,7 @@ class ControlLoop:
         return None
 
     def _steps(
-        self, policy: Policy, max_steps: int, episode: int, arrays: _EpisodeArrays
+        self, policy: Policy, max_steps: int, episode: int, arrays: EpisodeBuilder
     ) -> SafetyEvent | None:
         gains = self.config.gains
         self.shaper.reset(episode, self.nominal)
@@ -410,75 +410,3 @@ class ControlLoop:
 
     def _sink_drops(self) -> int:
         return int(getattr(self.sink, "drops", 0))
-
-
-class _EpisodeArrays:
-    """Growing per-step lists, turned into the EpisodeResult arrays at the end."""
-
-    def __init__(self) -> None:
-        self.t: list[float] = []
-        self.t_mono: list[float] = []
-        self.observations: list[FloatArray] = []
-        self.inputs: list[FloatArray] = []
-        self.actions: list[FloatArray] = []
-        self.rewards: list[float] = []
-        self.x: list[float] = []
-
-    @property
-    def steps(self) -> int:
-        return len(self.observations)
-
-    def add_state(
-        self,
-        t: float,
-        t_mono: float,
-        obs: FloatArray,
-        policy_input: FloatArray,
-        x: float | None,
-        reward: RewardTerms | None,
-    ) -> None:
-        self.t.append(t)
-        self.t_mono.append(t_mono)
-        self.observations.append(obs)
-        self.inputs.append(policy_input)
-        self.x.append(math.nan if x is None else x)
-        if reward is not None:
-            self.rewards.append(reward.total)
-
-    def result(
-        self,
-        index: int,
-        reason: ReasonCode,
-        terminated: bool,
-        truncated: bool,
-        event: SafetyEvent | None,
-        report: SafeStopReport | None,
-        timing: TimingSummary,
-        shaper: CommandShaper,
-        sink_drops: int,
-        events: list[SafetyEvent],
-    ) -> EpisodeResult:
-        # T actions for T+1 states: an action computed at the last state was never applied.
-        n_states = len(self.observations)
-        actions = self.actions[: max(n_states - 1, 0)]
-        return EpisodeResult(
-            index=index,
-            reason=reason,
-            terminated=terminated,
-            truncated=truncated,
-            t=np.array(self.t),
-            t_monotonic=np.array(self.t_mono),
-            observations=np.array(self.observations).reshape(n_states, OBS_DIM),
-            policy_inputs=np.array(self.inputs).reshape(n_states, INPUT_DIM),
-            actions=np.array(actions).reshape(len(actions), ACT_DIM),
-            rewards=np.array(self.rewards[: len(actions)]),
-            x=np.array(self.x),
-            event=event,
-            safe_stop=report,
-            timing=timing,
-            smoothing_weight=shaper.weight,
-            rate_limited_steps=shaper.rate_limited_steps,
-            joint_limited_steps=shaper.joint_limited_steps,
-            sink_drops=sink_drops,
-            events=events,
-        )

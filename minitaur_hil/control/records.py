@@ -10,6 +10,7 @@ of the final step T has no action. :meth:`StepRecord.to_messages` gives the log 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -21,12 +22,14 @@ from numpy.typing import NDArray
 
 from minitaur_hil.control.timing import CycleTiming, TimingSummary
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
+from minitaur_hil.robot.legs import CommandShaper
 from minitaur_hil.robot.mdp import RewardTerms
+from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM
 from minitaur_hil.safety.reasons import ReasonCode
 from minitaur_hil.safety.safestop import SafeStopReport
 from minitaur_hil.safety.supervisor import SafetyEvent
 
-__all__ = ["BoundedSink", "EpisodeResult", "StepRecord"]
+__all__ = ["BoundedSink", "EpisodeBuilder", "EpisodeResult", "StepRecord"]
 
 LOG = logging.getLogger(__name__)
 
@@ -185,6 +188,78 @@ class EpisodeResult:
             "smoothing_weight": self.smoothing_weight,
             "sink_drops": self.sink_drops,
         }
+
+
+class EpisodeBuilder:
+    """Growing per-step lists of one episode, turned into the EpisodeResult arrays at the end."""
+
+    def __init__(self) -> None:
+        self.t: list[float] = []
+        self.t_mono: list[float] = []
+        self.observations: list[FloatArray] = []
+        self.inputs: list[FloatArray] = []
+        self.actions: list[FloatArray] = []
+        self.rewards: list[float] = []
+        self.x: list[float] = []
+
+    @property
+    def steps(self) -> int:
+        return len(self.observations)
+
+    def add_state(
+        self,
+        t: float,
+        t_mono: float,
+        obs: FloatArray,
+        policy_input: FloatArray,
+        x: float | None,
+        reward: RewardTerms | None,
+    ) -> None:
+        self.t.append(t)
+        self.t_mono.append(t_mono)
+        self.observations.append(obs)
+        self.inputs.append(policy_input)
+        self.x.append(math.nan if x is None else x)
+        if reward is not None:
+            self.rewards.append(reward.total)
+
+    def result(
+        self,
+        index: int,
+        reason: ReasonCode,
+        terminated: bool,
+        truncated: bool,
+        event: SafetyEvent | None,
+        report: SafeStopReport | None,
+        timing: TimingSummary,
+        shaper: CommandShaper,
+        sink_drops: int,
+        events: list[SafetyEvent],
+    ) -> EpisodeResult:
+        # T actions for T+1 states: an action computed at the last state was never applied.
+        n_states = len(self.observations)
+        actions = self.actions[: max(n_states - 1, 0)]
+        return EpisodeResult(
+            index=index,
+            reason=reason,
+            terminated=terminated,
+            truncated=truncated,
+            t=np.array(self.t),
+            t_monotonic=np.array(self.t_mono),
+            observations=np.array(self.observations).reshape(n_states, OBS_DIM),
+            policy_inputs=np.array(self.inputs).reshape(n_states, INPUT_DIM),
+            actions=np.array(actions).reshape(len(actions), ACT_DIM),
+            rewards=np.array(self.rewards[: len(actions)]),
+            x=np.array(self.x),
+            event=event,
+            safe_stop=report,
+            timing=timing,
+            smoothing_weight=shaper.weight,
+            rate_limited_steps=shaper.rate_limited_steps,
+            joint_limited_steps=shaper.joint_limited_steps,
+            sink_drops=sink_drops,
+            events=events,
+        )
 
 
 class BoundedSink:
