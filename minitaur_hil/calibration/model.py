@@ -20,7 +20,7 @@ import math
 import os
 import tempfile
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any, Final, Literal, Self
@@ -28,8 +28,6 @@ from typing import Annotated, Any, Final, Literal, Self
 import tomli_w
 from pydantic import (
     AfterValidator,
-    BaseModel,
-    ConfigDict,
     Field,
     ValidationError,
     field_validator,
@@ -37,6 +35,30 @@ from pydantic import (
 )
 
 from minitaur_hil import __version__
+from minitaur_hil.calibration.range_sets import BUILTIN_RANGE_SETS, FiniteFloat, Frozen, RangeSet
+
+__all__ = [
+    "BUILTIN_RANGE_SETS",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "Calibration",
+    "CalibrationError",
+    "ImuCalibration",
+    "MotorCalibration",
+    "Provenance",
+    "ProvenanceRecord",
+    "RangeSet",
+    "default_calibration",
+    "dump_calibration",
+    "load_calibration",
+    "parse_calibration",
+    "provenance_now",
+    "save_calibration",
+    "shipped_calibration",
+    "shipped_calibration_dir",
+    "with_imu",
+    "with_motors",
+]
 
 FORMAT_NAME: Final = "minitaur-hil-calibration"
 FORMAT_VERSION = 1
@@ -54,59 +76,13 @@ class CalibrationError(ValueError):
     """A calibration file that cannot be read, parsed or validated; the message names file and field."""
 
 
-def _finite(value: float) -> float:
-    if not math.isfinite(value):
-        raise ValueError(f"must be a finite number (got {value})")
-    return value
-
-
-FiniteFloat = Annotated[float, AfterValidator(_finite)]
-
-
-class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", strict=False)
-
-
-class RangeSet(_Frozen):
-    """MIT-protocol value ranges of one firmware: what a raw 0..2^n-1 field spans, in SI units."""
-
-    p_min: FiniteFloat = Field(description="position range lower end, rad")
-    p_max: FiniteFloat = Field(description="position range upper end, rad")
-    v_min: FiniteFloat = Field(description="velocity range lower end, rad/s")
-    v_max: FiniteFloat = Field(description="velocity range upper end, rad/s")
-    t_min: FiniteFloat = Field(description="torque range lower end, N·m")
-    t_max: FiniteFloat = Field(description="torque range upper end, N·m")
-    kp_max: FiniteFloat = Field(default=500.0, gt=0.0, description="kp range upper end (lower is 0), N·m/rad")
-    kd_max: FiniteFloat = Field(default=5.0, gt=0.0, description="kd range upper end (lower is 0), N·m·s/rad")
-
-    @model_validator(mode="after")
-    def _ordered(self) -> Self:
-        for low, high in (("p_min", "p_max"), ("v_min", "v_max"), ("t_min", "t_max")):
-            if getattr(self, low) >= getattr(self, high):
-                raise ValueError(f"{low} ({getattr(self, low)}) must be below {high} ({getattr(self, high)})")
-        return self
-
-
-# Vendor ranges (mit_motor_can.md §6, CubeMars manual V1.0.8). Firmware versions differ: a motor whose
-# firmware uses other ranges gets its own named set in the file's [range_sets] table.
-BUILTIN_RANGE_SETS: Mapping[str, RangeSet] = {
-    "mit-default": RangeSet(p_min=-12.5, p_max=12.5, v_min=-50.0, v_max=50.0, t_min=-18.0, t_max=18.0),
-    "ak10-9": RangeSet(p_min=-12.5, p_max=12.5, v_min=-50.0, v_max=50.0, t_min=-65.0, t_max=65.0),
-    "ak60-6": RangeSet(p_min=-12.5, p_max=12.5, v_min=-45.0, v_max=45.0, t_min=-15.0, t_max=15.0),
-    "ak70-10": RangeSet(p_min=-12.5, p_max=12.5, v_min=-50.0, v_max=50.0, t_min=-25.0, t_max=25.0),
-    "ak80-6": RangeSet(p_min=-12.5, p_max=12.5, v_min=-76.0, v_max=76.0, t_min=-12.0, t_max=12.0),
-    "ak80-9": RangeSet(p_min=-12.5, p_max=12.5, v_min=-50.0, v_max=50.0, t_min=-18.0, t_max=18.0),
-    "ben-katz": RangeSet(p_min=-12.5, p_max=12.5, v_min=-65.0, v_max=65.0, t_min=-18.0, t_max=18.0),
-}
-
-
 def _utc(value: datetime) -> datetime:
     if value.tzinfo is None:
         raise ValueError("must carry a time zone, e.g. 2026-12-13T19:30:00Z")
     return value.astimezone(UTC)
 
 
-class ProvenanceRecord(_Frozen):
+class ProvenanceRecord(Frozen):
     """When and how a calibration (or one section of it) was obtained."""
 
     created: Annotated[datetime, AfterValidator(_utc)] = Field(description="UTC time of the measurement")
@@ -128,7 +104,7 @@ def _direction(value: int) -> int:
     return value
 
 
-class MotorCalibration(_Frozen):
+class MotorCalibration(Frozen):
     """One motor: which CAN ID it answers on, which way it turns and where its joint zero lies."""
 
     name: str = Field(min_length=1, description="motor name, e.g. FL-L")
@@ -162,7 +138,7 @@ class MotorCalibration(_Frozen):
         return self.offset + self.direction * q_joint
 
 
-class ImuCalibration(_Frozen):
+class ImuCalibration(Frozen):
     """Axis mapping of the IMU onto the robot body, then the level-surface offsets and gyro bias."""
 
     swap_roll_pitch: bool = Field(default=False, description="IMU mounted at 90° about z")
@@ -209,7 +185,7 @@ class ImuCalibration(_Frozen):
         )
 
 
-class Calibration(_Frozen):
+class Calibration(Frozen):
     """A whole calibration file."""
 
     format: Literal["minitaur-hil-calibration"] = FORMAT_NAME

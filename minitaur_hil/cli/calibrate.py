@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Annotated, NoReturn
 import typer
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Mapping
+    from collections.abc import Callable
 
     from rich.console import Console
 
@@ -139,14 +139,9 @@ def _ask(question: str, yes: bool) -> bool:
 
 
 def _refused(err: "CalibrationRefusedError") -> NoReturn:
-    from rich.table import Table
+    from minitaur_hil.calibration.report import refusal_table
 
-    table = Table(title="refused", title_style="bold red")
-    for column in ("motor", "reason", "detail"):
-        table.add_column(column)
-    for problem in err.problems:
-        table.add_row(problem.motor, problem.reason, problem.detail)
-    _console().print(table)
+    _console().print(refusal_table(err.problems))
     stopped = any(p.reason == "aborted" for p in err.problems)
     _fail(
         "calibration refused; nothing was written" + ("; motors disabled" if stopped else ""),
@@ -249,6 +244,7 @@ def motors(
         calibrate_motors,
     )
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
+    from minitaur_hil.calibration.report import motor_table
     from minitaur_hil.can.motor_bus import MotorBusError
 
     _check_output(output, force)
@@ -307,54 +303,8 @@ def motors(
         except MotorBusError as err:
             _fail(str(err), 1)
         hidden = {n: rig.joints[n].truth for n in rig.joints} if rig is not None else None
-    _motor_table(console, target.base, result.calibration, result.readings, result.flipped(), hidden)
+    console.print(motor_table(target.base, result.calibration, result.readings, result.flipped(), hidden))
     _save(result.calibration, output, force)
-
-
-def _motor_table(
-    console: "Console",
-    base: "Calibration",
-    new: "Calibration",
-    readings: "Mapping[str, object]",
-    flipped: list[str],
-    hidden: "Mapping[str, object] | None",
-) -> None:
-    from rich import box
-    from rich.table import Table
-
-    from minitaur_hil.calibration.motors import MotorReading
-
-    table = Table(title="motor calibration", box=box.SIMPLE_HEAD)
-    columns = ["motor", "ID", "raw", "σ mrad", "offset", "was", "direction"]
-    if hidden is not None:
-        columns.append("truth")
-    for column in columns:
-        table.add_column(
-            column, justify="left" if column in ("motor", "direction") else "right", no_wrap=True
-        )
-    table.caption = "angles in rad; raw = motor reading at the reference pose"
-    for motor in new.motors:
-        reading = readings.get(motor.name)
-        raw = f"{reading.mean:+.4f}" if isinstance(reading, MotorReading) else "-"
-        std = f"{reading.std * 1e3:.2f}" if isinstance(reading, MotorReading) else "-"
-        state = (
-            "[red]flipped[/red]"
-            if motor.name in flipped
-            else ("checked" if motor.direction_verified else "assumed")
-        )
-        row = [
-            motor.name,
-            f"{motor.can_id:#04x}",
-            raw,
-            std,
-            f"{motor.offset:+.4f}",
-            f"{base.motor(motor.name).offset:+.4f}",
-            f"{motor.direction:+d} {state}",
-        ]
-        if hidden is not None:
-            row.append(f"{getattr(hidden[motor.name], 'encoder_offset', 0.0):+.4f}")
-        table.add_row(*row)
-    console.print(table)
 
 
 def imu(
@@ -384,6 +334,7 @@ def imu(
     from minitaur_hil.calibration.bench_rig import ImuTruth
     from minitaur_hil.calibration.imu import RestLimits, calibrate_imu, pump_through_motor_bus
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
+    from minitaur_hil.calibration.report import imu_table
 
     _check_output(output, force)
     target = _target(robot, bus, start_from)
@@ -418,29 +369,8 @@ def imu(
         except CalibrationRefusedError as err:
             _refused(err)
         truth = rig.imu_truth if rig is not None else None
-    _imu_table(console, result.calibration, result.statistics, truth)
+    console.print(imu_table(result.calibration, result.statistics, truth))
     _save(result.calibration, output, force)
-
-
-def _imu_table(console: "Console", cal: "Calibration", stats: object, truth: object | None) -> None:
-    from rich.table import Table
-
-    table = Table(title=f"IMU calibration ({getattr(stats, 'samples', 0)} samples)")
-    for column in ("quantity", "value", "unit", "std at rest", *(["rig truth"] if truth is not None else [])):
-        table.add_column(column, justify="left" if column in ("quantity", "unit") else "right")
-    imu = cal.imu
-    rows = [
-        ("roll offset", imu.roll_offset, "rad", "roll_std", "roll_offset"),
-        ("pitch offset", imu.pitch_offset, "rad", "pitch_std", "pitch_offset"),
-        ("roll rate bias", imu.roll_rate_bias, "rad/s", "roll_rate_std", "roll_rate_bias"),
-        ("pitch rate bias", imu.pitch_rate_bias, "rad/s", "pitch_rate_std", "pitch_rate_bias"),
-    ]
-    for name, value, unit, std_field, truth_field in rows:
-        row = [name, f"{value:+.5f}", unit, f"{getattr(stats, std_field):.5f}"]
-        if truth is not None:
-            row.append(f"{getattr(truth, truth_field):+.5f}")
-        table.add_row(*row)
-    console.print(table)
 
 
 def show(
@@ -449,39 +379,14 @@ def show(
     ],
 ) -> None:
     """Validate a calibration file and print it as tables. Exit 2 with the offending field if it is invalid."""
-    from rich.table import Table
-
     from minitaur_hil.calibration.model import CalibrationError, load_calibration
+    from minitaur_hil.calibration.report import calibration_view
 
     try:
         cal = load_calibration(path)
     except CalibrationError as err:
         _fail(str(err), 2)
-    console = _console()
-    table = Table(title=f"{path}: robot {cal.robot!r}, format version {cal.version}")
-    for column in ("motor", "CAN ID", "direction", "offset (rad)", "range set", "checked"):
-        table.add_column(column)
-    for m in cal.motors:
-        table.add_row(
-            m.name,
-            f"{m.can_id:#04x}",
-            f"{m.direction:+d}",
-            f"{m.offset:+.4f}",
-            m.range_set,
-            "yes" if m.direction_verified else "no",
-        )
-    console.print(table)
-    imu = cal.imu
-    console.print(
-        f"IMU: roll offset {imu.roll_offset:+.5f} rad, pitch offset {imu.pitch_offset:+.5f} rad, gyro bias "
-        f"{imu.roll_rate_bias:+.5f} / {imu.pitch_rate_bias:+.5f} rad/s, swap roll/pitch {imu.swap_roll_pitch}, "
-        f"signs {imu.roll_sign:+d} / {imu.pitch_sign:+d}"
-    )
-    p = cal.provenance
-    for label, record in (("file", p), ("motors", p.motors), ("imu", p.imu)):
-        console.print(
-            f"{label}: {record.method} at {record.created.isoformat()} by {record.tool_version} {record.notes}"
-        )
+    _console().print(calibration_view(cal, str(path)))
 
 
 def register(app: typer.Typer) -> None:
