@@ -42,3 +42,19 @@ def test_sim_clock_uses_time_source() -> None:
     free.wait_next()
     free.wait_next()
     assert free.now() == 1.0
+
+
+def test_realtime_clock_reanchors_after_a_stall() -> None:
+    import time
+
+    from minitaur_hil.control.clock import RealTimeClock
+
+    clock = RealTimeClock()
+    clock.start(0.001)
+    clock.wait_next()
+    time.sleep(0.01)  # a stall of ~10 periods
+    scheduled, actual = clock.wait_next()
+    assert actual - scheduled >= 0.009  # reported as lateness against the original deadline
+    assert clock.missed >= 5
+    next_scheduled, _ = clock.wait_next()
+    assert next_scheduled > actual  # re-anchored: no burst through the missed ticks

@@ -65,15 +65,16 @@ class RealTimeClock:
         deadline = self._next
         now = time.monotonic()
         if now - deadline > self._period:
-            # Far behind (a stall): re-anchor rather than burst through the missed ticks.
+            # Far behind (a stall): re-anchor rather than burst through the missed ticks; the lateness is still
+            # reported against the original deadline, so the stall shows up as jitter.
             self.missed += int((now - deadline) / self._period)
-            deadline = now
-        else:
-            remaining = deadline - now - self.spin_s
-            if remaining > 0:
-                time.sleep(remaining)
-            while (now := time.monotonic()) < deadline:
-                pass
+            self._next = now + self._period
+            return deadline, now
+        remaining = deadline - now - self.spin_s
+        if remaining > 0:
+            time.sleep(remaining)
+        while (now := time.monotonic()) < deadline:
+            pass
         self._next = deadline + self._period
         return deadline, now
 
