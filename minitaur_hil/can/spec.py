@@ -17,6 +17,7 @@ Every bus is created with ``ignore_config=True``: nothing is read from ``~/.canr
 from __future__ import annotations
 
 import errno
+import logging
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,6 +28,19 @@ from minitaur_hil.can.socketcand import SocketcandServer
 __all__ = ["BusSpec", "BusSpecError", "SocketcandServer", "kernel_has_can", "open_bus", "parse_bus_spec"]
 
 DEFAULT_SOCKETCAND_CHANNEL = "can0"
+
+
+class _QuietPartialReads(logging.Filter):
+    """python-can's socketcand client warns whenever a TCP read ends inside a frame: normal on a stream,
+    and at 500 Hz a flood. Keep its other warnings."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Got incomplete message")
+
+
+_SOCKETCAND_LOG = logging.getLogger("can.interfaces.socketcand.socketcand")
+if not any(isinstance(f, _QuietPartialReads) for f in _SOCKETCAND_LOG.filters):
+    _SOCKETCAND_LOG.addFilter(_QuietPartialReads())
 
 
 class BusSpecError(ValueError):
