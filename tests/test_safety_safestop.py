@@ -1,0 +1,96 @@
+"""SafeStop against the drivers' device models (StandRig): damping with kp = 0, kd > 0 for the set time, then a
+disable confirmed by the replies; retries and an honest report when a motor or the bus is gone."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from minitaur_hil.can.devices import FrameEvent
+from minitaur_hil.config import SafeStopConfig
+from minitaur_hil.control.devices import RobotIO
+from minitaur_hil.control.stand_rig import StandRig
+from minitaur_hil.safety.reasons import ReasonCode
+from minitaur_hil.safety.safestop import SafeStop
+
+PERIOD = 0.02
+
+
+@pytest.fixture
+def rig() -> Iterator[tuple[StandRig, RobotIO]]:
+    stand = StandRig(PERIOD)
+    io = stand.robot_io()
+    yield stand, io
+    io.close()
+    stand.close()
+
+
+def enabled_rig(rig: tuple[StandRig, RobotIO]) -> tuple[StandRig, RobotIO]:
+    stand, io = rig
+    io.motors.enable()
+    io.motors.cycle(np.full(8, 2.0), 2.58, 0.03)
+    assert all(m.enabled for m in stand.motors)
+    return stand, io
+
+
+def test_damps_for_the_set_time_then_disables(rig: tuple[StandRig, RobotIO]) -> None:
+    stand, io = enabled_rig(rig)
+    gains: list[tuple[float, float, bool]] = []
+
+    def watch(event: FrameEvent) -> None:
+        if event.full_set:
+            c = stand.motors[0].command
+            gains.append((c.kp, c.kd, c.enabled))
+
+    stand.host.on_after_frame(watch)
+    stop = SafeStop(io.motors, SafeStopConfig(damping_kd=0.4, damping_s=0.5), stand.clock(), PERIOD)
+    t0 = stand.t
+    report = stop.run(ReasonCode.FALL_TILT, "test")
+    assert report.confirmed and report.damping_cycles == 25 and report.attempts == 1
+    damping = [g for g in gains if g[2]][:25]
+    assert len(damping) == 25 and all(kp == 0.0 and abs(kd - 0.4) < 0.01 for kp, kd, _ in damping)
+    assert stand.t - t0 >= 0.5  # 0.5 s of (sim) time damped before the disable
+    assert not stand.any_enabled()
+    assert stop.last_report is report and report.to_message()["confirmed"] is True
+
+
+def test_silent_motor_is_retried_and_reported(rig: tuple[StandRig, RobotIO]) -> None:
+    stand, io = enabled_rig(rig)
+    stand.motors[3].faults.silent = True
+    stop = SafeStop(io.motors, SafeStopConfig(damping_s=0.1, disable_attempts=2), stand.clock(), PERIOD)
+    report = stop.run(ReasonCode.CAN_TIMEOUT)
+    assert not report.confirmed and report.attempts == 2
+    assert report.disabled == (True, True, True, False, True, True, True, True)
+    assert not stand.any_enabled()  # the exit frame still reached the silent motor
+
+
+def test_dead_bus_does_not_raise(rig: tuple[StandRig, RobotIO]) -> None:
+    stand, io = enabled_rig(rig)
+    stand.bus.shutdown()  # the devices are gone: nobody answers any more
+    stop = SafeStop(io.motors, SafeStopConfig(damping_s=0.1), stand.clock(), PERIOD)
+    report = stop.run(ReasonCode.EXCEPTION, "bus gone")
+    assert not report.confirmed and not any(report.disabled)
+
+
+def test_armed_runs_on_an_exception(rig: tuple[StandRig, RobotIO]) -> None:
+    stand, io = enabled_rig(rig)
+    stop = SafeStop(io.motors, SafeStopConfig(damping_s=0.1), stand.clock(), PERIOD)
+    with pytest.raises(ZeroDivisionError), stop.armed():
+        _ = 1 / 0
+    assert stop.last_report is not None and stop.last_report.reason is ReasonCode.EXCEPTION
+    assert "ZeroDivisionError" in stop.last_report.detail
+    assert not stand.any_enabled()
+
+
+def test_armed_runs_when_left_without_a_stop(rig: tuple[StandRig, RobotIO]) -> None:
+    stand, io = enabled_rig(rig)
+    stop = SafeStop(io.motors, SafeStopConfig(damping_s=0.0), stand.clock(), PERIOD)
+    with stop.armed():
+        pass
+    assert stop.last_report is not None and stop.last_report.damping_cycles == 0
+    assert not stand.any_enabled()
+    with stop.armed():
+        stop.run(ReasonCode.TIME_LIMIT)
+    assert len(stop.reports) == 2  # an explicit stop is not repeated on exit
