@@ -277,6 +277,16 @@ def test_subset_calibration_keeps_the_other_motors(rig: BenchRig) -> None:
     assert cal.motor("FL-L") == BASE.motor("FL-L")
 
 
+def test_large_offset_change_against_a_measured_calibration_is_flagged(rig: BenchRig) -> None:
+    with _bus(rig) as bus:
+        first = calibrate_motors(bus, BASE, limits=LIMITS)
+        assert first.warnings == []  # the shipped file is not a measurement: nothing to compare with
+        rig.set_joint("BL-R", encoder_offset=0.8)  # as if the motor had been swapped
+        second = calibrate_motors(bus, first.calibration, limits=LIMITS)
+    assert len(second.warnings) == 1 and second.warnings[0].startswith("BL-R: offset moved +0.8")
+    assert second.calibration.motor("BL-R").offset == pytest.approx(0.8, abs=0.01)
+
+
 def test_direction_check_settings_are_bounded() -> None:
     with pytest.raises(ValueError, match="step_rad"):
         DirectionCheckSettings(step_rad=0.5)

@@ -304,6 +304,8 @@ def motors(
             _fail(str(err), 1)
         hidden = {n: rig.joints[n].truth for n in rig.joints} if rig is not None else None
     console.print(motor_table(target.base, result.calibration, result.readings, result.flipped(), hidden))
+    for warning in result.warnings:
+        console.print(f"[yellow]warning:[/yellow] {warning}")
     _save(result.calibration, output, force)
 
 
