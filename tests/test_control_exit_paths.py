@@ -103,6 +103,17 @@ RETURNING: list[ReturnCase] = [
         {},
         lambda r, loop: after_calls(2, lambda: r.emulator and r.emulator.set_fault("fault_code", 2, 5)),
     ),
+    (
+        "imu_timeout",
+        {},
+        lambda r, loop: after_calls(2, lambda: r.emulator and r.emulator.set_fault("imu_dropout", True)),
+    ),
+    ("workspace", {"safety": {"workspace_x_m": [0.5, 1.0]}}, lambda r, loop: zeros),
+    (
+        "joint_limit",
+        {"legs": {"joint_min_rad": 2.6}, "safety": {"joint_margin_rad": 0.0}},
+        lambda r, loop: zeros,
+    ),
 ]
 
 

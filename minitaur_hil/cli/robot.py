@@ -207,6 +207,7 @@ def stand(
         with loop.operator.signals(), _live(loop):
             result = loop.stand(duration_s=duration)
     reason = result.reason
+    console.print()
     console.print(f"stand ended: {reason.value}" + (f" — {result.event.message}" if result.event else ""))
     if result.safe_stop is None or not result.safe_stop.confirmed:
         console.print("[red]SafeStop did not confirm every motor disabled: cut motor power.[/red]")
