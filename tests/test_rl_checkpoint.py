@@ -104,7 +104,7 @@ def test_exact_resume_in_fresh_process(tmp_path: Path) -> None:
     full = flatten(torch.load(tmp_path / "full.pt", weights_only=True))
     resumed = flatten(torch.load(tmp_path / "resumed.pt", weights_only=True))
     assert full.keys() == resumed.keys()
-    assert any("optimizer/state" in k for k in full)
+    assert any("optimizer/segments/alpha/exp_avg" in k for k in full)
     for key, value in full.items():
         other = resumed[key]
         if isinstance(value, torch.Tensor):
@@ -134,10 +134,12 @@ def test_checkpoint_is_complete_and_weights_only(tmp_path: Path) -> None:
         "generator",
         "num_updates",
     }
-    groups = [g["name"] for g in payload["agent"]["optimizer"]["param_groups"]]
-    assert groups == ["actor", "critic", "alpha"]
-    alpha_param_id = payload["agent"]["optimizer"]["param_groups"][2]["params"][0]
-    assert "exp_avg" in payload["agent"]["optimizer"]["state"][alpha_param_id]  # temperature's Adam state
+    segments = payload["agent"]["optimizer"]["segments"]
+    assert list(segments) == ["actor", "critic", "alpha"]
+    assert (
+        segments["alpha"]["step"] == 3 and segments["alpha"]["exp_avg_sq"].numel() == 1
+    )  # temperature's Adam
+    assert segments["alpha"]["exp_avg_sq"].item() > 0
     assert set(payload["rng"]) >= {"torch", "numpy", "python"}
     assert payload["replay"]["transitions_added"] == 10
     assert not any(p.name.startswith(".tmp") for p in tmp_path.iterdir())

@@ -126,9 +126,14 @@ def train_gymnasium(
         torch.set_num_threads(torch_threads)
     env = gym.make(_env_id(env_id), **dict(env_kwargs or {}))
     eval_env = gym.make(_env_id(env_id), **dict(env_kwargs or {}))
-    obs_dim = int(np.prod(env.observation_space.shape))
-    act_dim = int(np.prod(env.action_space.shape))
-    scale = _ActionScaler(env.action_space.low.reshape(-1), env.action_space.high.reshape(-1))
+    obs_space, act_space = env.observation_space, env.action_space
+    if not isinstance(obs_space, gym.spaces.Box) or not isinstance(act_space, gym.spaces.Box):
+        raise TypeError(
+            f"{env_id}: SAC needs Box observation and action spaces, got {obs_space}, {act_space}"
+        )
+    obs_dim = int(np.prod(obs_space.shape))
+    act_dim = int(np.prod(act_space.shape))
+    scale = _ActionScaler(act_space.low.reshape(-1), act_space.high.reshape(-1))
     agent = SACAgent(obs_dim, act_dim, cfg, device=device, seed=seed)
     root = Path(run_dir) if run_dir is not None else None
     replay = ReplayBuffer(

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from minitaur_hil.rl.config import SACConfig
+from minitaur_hil.rl.flat_adam import FlatAdam, bind_to_flat, flatten_parameters
 from minitaur_hil.rl.networks import GaussianActor, TwinCritic
 from minitaur_hil.rl.replay import Batch
 
@@ -79,21 +80,24 @@ class SACAgent:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.tensor(self.cfg.init_log_alpha, device=self.device, requires_grad=True)
-        # One Adam with a parameter group per objective: the state of every optimiser (policy, critics,
-        # temperature) lives in one state_dict, and each group is one foreach kernel sequence.
-        self.optimizer = torch.optim.Adam(
+        # All trainable tensors live in one flat buffer and one Adam with a segment per objective (policy,
+        # critics, temperature): a few large kernels per step instead of ~15 per tensor (see flat_adam.py).
+        flat, grad, segments = flatten_parameters(
             [
-                {"params": list(self.actor.parameters()), "lr": self.cfg.actor_lr, "name": "actor"},
-                {"params": list(self.critic.parameters()), "lr": self.cfg.critic_lr, "name": "critic"},
-                {"params": [self.log_alpha], "lr": self.cfg.alpha_lr, "name": "alpha"},
-            ],
-            eps=self.cfg.adam_eps,
-            foreach=True,
+                ("actor", list(self.actor.parameters())),
+                ("critic", list(self.critic.parameters())),
+                ("alpha", [self.log_alpha]),
+            ]
         )
+        lrs = {"actor": self.cfg.actor_lr, "critic": self.cfg.critic_lr, "alpha": self.cfg.alpha_lr}
+        for seg in segments:
+            seg.lr = lrs[seg.name]
+        self.optimizer = FlatAdam(flat, grad, segments, eps=self.cfg.adam_eps)
+        critic_seg = next(s for s in segments if s.name == "critic")
+        self._critic_flat = flat[critic_seg.start : critic_seg.end]
+        self._target_flat = bind_to_flat(list(self.critic_target.parameters()))
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed if seed is not None else int(np.random.default_rng().integers(2**62)))
-        self._critic_params: list[torch.Tensor] = list(self.critic.parameters())
-        self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
         self.num_updates = 0
 
     @property
@@ -158,11 +162,11 @@ class SACAgent:
             nan = torch.full((), float("nan"), device=self.device)
             actor_loss = alpha_loss = entropy = q_pi_mean = nan
 
-        self.optimizer.zero_grad(set_to_none=True)
+        self.optimizer.zero_grad()
         total.backward()
-        self.optimizer.step()
+        self.optimizer.step(None if do_actor else ("critic",))
         with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, self._critic_params, cfg.tau)
+            self._target_flat.lerp_(self._critic_flat, cfg.tau)
         self.num_updates += 1
 
         qd = q.detach()
