@@ -92,13 +92,18 @@ def test_burst_of_random_frames_never_crashes_or_corrupts_state(rig: Any) -> Non
     for _ in range(40):
         for _ in range(25):
             dlc = rng.randint(0, 8)
+            data = bytes(rng.getrandbits(8) for _ in range(dlc))
+            if dlc == 8 and data[0] in range(8, 16):
+                # A frame with a motor's ID in byte 0 and the right length is indistinguishable from a
+                # reply on a wire without CRC errors; a real bus's CRC rejects random corruption before it
+                # reaches the host. Those are covered by test_random_reply_bytes_rejected.
+                data = bytes((0x55,)) + data[1:]
             injector.send(can.Message(
                 arbitration_id=rng.choice([0, 0, 5, 8, 9, 0x11, 0x22, 0x32, rng.randint(0, 0x7FF)]),
-                data=bytes(rng.getrandbits(8) for _ in range(dlc)), is_extended_id=False))
+                data=data, is_extended_id=False))
         states = motors.cycle(LIMP)
-        # a random frame can only be taken for a reply if it is no further than a motor could move
-        assert [st.q for st in states] == pytest.approx(truth(robot), abs=0.25)
-    assert motors.stats.bad_input() > 0
+        assert [st.q for st in states] == pytest.approx(truth(robot), abs=1e-3)
+    assert motors.stats.bad_input() > 0 and motors.stats.implausible == 0
     imu = motors.imu
     assert imu is not None and imu.counters.bad_dlc > 0
     for _ in range(3):
@@ -107,13 +112,19 @@ def test_burst_of_random_frames_never_crashes_or_corrupts_state(rig: Any) -> Non
 
 
 def test_random_reply_bytes_rejected(rig: Any) -> None:
+    """Random reply bytes: counted; a frame that happens to look valid is only taken if the motor could
+    have moved there (2 x v_max x time since its last reply); the true state returns with the next reply."""
     robot, motors, _ = rig
     motors.cycle(LIMP)
     robot.motors[4].faults.corrupt = "random"
     for _ in range(30):
-        states = motors.cycle(LIMP)
-        assert states[4].q == pytest.approx(truth(robot)[4], abs=0.25)
+        motors.cycle(LIMP)  # never raises
     assert motors.stats.bad_input() > 0
+    robot.motors[4].faults.corrupt = None
+    for _ in range(3):
+        states = motors.cycle(LIMP)
+    assert all(st.fresh for st in states)
+    assert [st.q for st in states] == pytest.approx(truth(robot), abs=1e-3)
 
 
 def test_device_host_counts_bad_frames_on_motor_ids(rig: Any) -> None:
@@ -188,3 +199,22 @@ def test_a_failing_after_send_hook_is_counted(rig: Any) -> None:
     states = motors.cycle(LIMP)
     assert motors.stats.after_send_errors == 1
     assert all(s.fresh for s in states)  # the threaded devices still answered
+
+
+def test_one_outlier_is_rejected_and_a_confirmed_jump_is_taken(rig: Any) -> None:
+    robot, _, _ = rig
+    clock = [100.0]  # the host clock stands still: the plausibility bound is exactly its 0.2 rad margin
+    bus = open_bus(robot.spec)
+    try:
+        motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=TIMEOUT, clock=lambda: clock[0])
+        motors.cycle(LIMP)
+        dev = robot.motors[6]
+        q0 = dev.measured[0]
+        dev.set_measured(q0 + 5.0, 0.0, 0.0)  # 5 rad at once: no motor gets there between two replies
+        states = motors.cycle(LIMP)
+        assert motors.stats.implausible == 1 and not states[6].fresh
+        assert states[6].q_motor == pytest.approx(q0, abs=1e-3)
+        states = motors.cycle(LIMP)  # the same position again: the motor really is there
+        assert states[6].fresh and states[6].q_motor == pytest.approx(q0 + 5.0, abs=1e-3)
+    finally:
+        bus.shutdown()

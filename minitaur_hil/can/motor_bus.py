@@ -68,7 +68,7 @@ class _Throttle:
 class _Slot:
     """Per-motor bookkeeping: codec, unwrap state, latest accepted reply."""
 
-    __slots__ = ("cfg", "codec", "fault", "p_motor", "qd_motor", "raw_last", "t_rx", "tau_motor",
+    __slots__ = ("cfg", "codec", "fault", "p_motor", "qd_motor", "raw_last", "rejects", "t_rx", "tau_motor",
                  "temperature", "turns", "v_limit")
 
     def __init__(self, cfg: MotorConfig) -> None:
@@ -76,6 +76,7 @@ class _Slot:
         self.codec = MitCodec(cfg.ranges)
         self.raw_last: int | None = None
         self.turns = 0
+        self.rejects = 0
         self.p_motor = self.qd_motor = self.tau_motor = 0.0
         self.temperature: float | None = None
         self.fault = 0
@@ -289,12 +290,15 @@ class MotorBus:
             elif step < -0x8000:
                 turns += 1
         p = s.codec.position(p_raw + turns * 0x10000)
-        if s.raw_last is not None and not self._plausible(s, p, now):
+        if s.raw_last is not None and not self._plausible(s, p, now) and s.rejects < 1:
+            # One outlier is rejected; a second reply in a row far from the held value means the held value
+            # was the outlier (or the motor really moved during a gap): take it.
+            s.rejects += 1
             stats.implausible += 1
             self._warn.warn("jump", "motor bus: %s reply rejected: position %.3f rad is out of reach of %.3f",
                             s.cfg.name, p, s.p_motor)
             return
-        s.raw_last, s.turns = p_raw, turns
+        s.raw_last, s.turns, s.rejects = p_raw, turns, 0
         s.p_motor = p
         s.qd_motor = s.codec.velocity((b3 << 4) | (b4 >> 4))
         s.tau_motor = s.codec.torque(((b4 & 0xF) << 8) | b5)
