@@ -23,7 +23,10 @@ from rich.console import Console
 from rich.table import Table
 
 from minitaur_hil.logs import channels
+from minitaur_hil.logs.process_recorder import ProcessEpisodeRecorder
 from minitaur_hil.logs.recorder import EpisodeRecorder
+
+WRITERS: dict[str, Callable[..., Any]] = {"thread": EpisodeRecorder, "process": ProcessEpisodeRecorder}
 
 BUS_HZ = 200  # bus cycle: 8 commands + 8 replies per cycle
 POLICY_HZ = 50
@@ -85,9 +88,9 @@ def bench_call_cost(tmp: Path, n: int) -> dict[str, tuple[float, float]]:
     return results
 
 
-def bench_throughput(tmp: Path, cycles: int) -> tuple[float, float, float]:
+def bench_throughput(tmp: Path, cycles: int, factory: Callable[..., Any]) -> tuple[float, float, float]:
     """Queue ``cycles`` bus cycles' worth of messages at once, then time the writer draining them."""
-    rec = EpisodeRecorder(tmp / "throughput", fsync=True, max_queue=cycles * (CAN_PER_CYCLE + 4))
+    rec = factory(tmp / "throughput", fsync=True, max_queue=cycles * (CAN_PER_CYCLE + 4))
     rec.start_episode(0)
     rec.flush()
     t0 = time.perf_counter()
@@ -118,7 +121,9 @@ def bench_throughput(tmp: Path, cycles: int) -> tuple[float, float, float]:
     return count / seconds, size / seconds / 1e6, size / count
 
 
-def bench_wakeups(tmp: Path, seconds: float, record: bool, backlog: int = 0) -> tuple[float, float, float]:
+def bench_wakeups(
+    tmp: Path, seconds: float, factory: Callable[..., Any] | None, backlog: int = 0
+) -> tuple[float, float, float]:
     """A 200 Hz loop that sleeps to each deadline and logs one bus cycle's records; lateness in µs.
 
     ``backlog`` messages queued before the loop keep the writer thread busy (encoding, compressing) for the
@@ -126,10 +131,8 @@ def bench_wakeups(tmp: Path, seconds: float, record: bool, backlog: int = 0) -> 
     """
     period = 1.0 / BUS_HZ
     rec = None
-    if record:
-        rec = EpisodeRecorder(
-            tmp / f"wake-{backlog}-{time.time_ns()}", fsync=True, max_queue=backlog + 100_000
-        )
+    if factory is not None:
+        rec = factory(tmp / f"wake-{backlog}-{time.time_ns()}", fsync=True, max_queue=backlog + 100_000)
         rec.start_episode(0)
         for k in range(backlog):
             rec.log(channels.MOTORS, k, _motors(k))
@@ -176,13 +179,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as name:
         tmp = Path(name)
         costs = [bench_call_cost(tmp / f"c{r}", args.calls) for r in range(args.repeats)]
-        rates = [bench_throughput(tmp / f"t{r}", args.cycles) for r in range(args.repeats)]
+        rates = {
+            label: [bench_throughput(tmp / f"t{label}{r}", args.cycles, factory) for r in range(args.repeats)]
+            for label, factory in WRITERS.items()
+        }
         backlog = int(args.seconds * 40_000)  # more than the writer drains in the run
-        wake_off, wake_on, wake_busy = [], [], []
-        for _ in range(args.repeats):  # interleaved, so that a noisy neighbour hits all three alike
-            wake_off.append(bench_wakeups(tmp, args.seconds, record=False))
-            wake_on.append(bench_wakeups(tmp, args.seconds, record=True))
-            wake_busy.append(bench_wakeups(tmp, args.seconds, True, backlog))
+        wakes: dict[str, list[tuple[float, float, float]]] = {"off": []}
+        for _ in range(args.repeats):  # interleaved, so that a noisy neighbour hits every variant alike
+            wakes["off"].append(bench_wakeups(tmp, args.seconds, None))
+            for label, factory in WRITERS.items():
+                wakes.setdefault(f"{label}", []).append(bench_wakeups(tmp, args.seconds, factory))
+                wakes.setdefault(f"{label}, saturated", []).append(
+                    bench_wakeups(tmp, args.seconds, factory, backlog)
+                )
 
     def med(values: list[float]) -> float:
         return statistics.median(values)
@@ -201,27 +210,37 @@ def main() -> None:
     console.print(table)
 
     need = BUS_HZ * (3 + CAN_PER_CYCLE) + POLICY_HZ * 2
-    msgs = med([r[0] for r in rates])
     table = Table(
         title=f"writer throughput (median of {args.repeats}, fsync on, zstd, {args.cycles} cycles queued)"
     )
-    for column in ("messages/s", "MB/s on disk", "bytes/message", f"needed at {BUS_HZ} Hz bus", "headroom"):
+    for column in (
+        "writer",
+        "messages/s",
+        "MB/s on disk",
+        "bytes/message",
+        f"needed at {BUS_HZ} Hz bus",
+        "headroom",
+    ):
         table.add_column(column, justify="right")
-    table.add_row(
-        f"{msgs:,.0f}",
-        f"{med([r[1] for r in rates]):.2f}",
-        f"{med([r[2] for r in rates]):.0f}",
-        f"{need:,}",
-        f"{msgs / need:.1f}×",
-    )
+    for label, runs in rates.items():
+        msgs = med([r[0] for r in runs])
+        table.add_row(
+            label,
+            f"{msgs:,.0f}",
+            f"{med([r[1] for r in runs]):.2f}",
+            f"{med([r[2] for r in runs]):.0f}",
+            f"{need:,}",
+            f"{msgs / need:.1f}×",
+        )
     console.print(table)
 
     table = Table(
-        title=f"{BUS_HZ} Hz loop wake-up lateness (µs, median of {args.repeats} × {args.seconds:.0f} s)"
+        title=f"{BUS_HZ} Hz loop wake-up lateness (µs, median of {args.repeats} × {args.seconds:g} s)"
     )
-    for column in ("recorder", "median", "p99", "max", "median / off", "p99 / off"):
+    for column in ("writer", "median", "p99", "max", "median / off", "p99 / off"):
         table.add_column(column, justify="right")
-    for label, runs in (("off", wake_off), ("on", wake_on), ("on, writer saturated", wake_busy)):
+    wake_off = wakes["off"]
+    for label, runs in wakes.items():
         # Ratios per repeat against the "off" run right before it, then the median of those ratios.
         median_ratio = med([w[0] / off[0] for w, off in zip(runs, wake_off, strict=True)])
         p99_ratio = med([w[1] / off[1] for w, off in zip(runs, wake_off, strict=True)])
