@@ -24,7 +24,7 @@ from minitaur_hil.system.zmq_link import (
     CollectorClient,
     LearnerEndpoints,
     LearnerServer,
-    LinkRefused,
+    LinkRefusedError,
     PosePublisher,
 )
 from tests.test_system_wire import make_episode
@@ -97,7 +97,7 @@ def test_config_hash_mismatch_refused_with_both_hashes(tmp_path: Path) -> None:
         eps, "robot-9", "robot-hash", Spool(tmp_path / "spool")
     ) as client:
         client.send_episode(0, make_episode().to_envelope("robot-hash"))
-        with pytest.raises(LinkRefused) as err:
+        with pytest.raises(LinkRefusedError) as err:
             pump(server, client, lambda: False)
         assert "learner-hash" in str(err.value) and "robot-hash" in str(err.value)
         assert server.stats.refused_peers >= 1

@@ -209,7 +209,7 @@ def collect(
     from minitaur_hil.system.collector_job import run_collector
     from minitaur_hil.system.keys import CurveKeyError
     from minitaur_hil.system.trainer import TrainerError
-    from minitaur_hil.system.zmq_link import LearnerEndpoints, LinkRefused
+    from minitaur_hil.system.zmq_link import LearnerEndpoints, LinkRefusedError
 
     robot_cfg, _ = _load(robot, None)
     try:
@@ -219,7 +219,7 @@ def collect(
             keys=keys, max_episodes=episodes, seed=seed or 0, auto_reset=auto_reset and robot_cfg.is_emulated,
             stop=_stop_on_signals(), console=console,
         )  # fmt: skip
-    except LinkRefused as exc:
+    except LinkRefusedError as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from exc
     except CurveKeyError as exc:

@@ -19,12 +19,12 @@ import numpy as np
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.loop import ControlLoop, Policy
 from minitaur_hil.control.records import BoundedSink, EpisodeResult, StepRecord
+from minitaur_hil.control.session import RobotSession
 from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.safety.reasons import ReasonCode
 from minitaur_hil.system.clock import monotonic_to_common
 from minitaur_hil.system.episode import Episode, MocapTrack
-from minitaur_hil.system.session import RobotSession
 
 
 @dataclass
@@ -50,11 +50,12 @@ class Collector:
     ) -> None:
         self.session = session
         self.robot = robot
+        self.lockstep = session.emulator is not None and robot.emulator.clock == "lockstep"
         self.collector_id = collector_id
         self.recorder = recorder
         self._sink: BoundedSink | None = BoundedSink(self._record_step) if recorder is not None else None
         # Lockstep has no deadline to overrun: a cycle waits for physics by design.
-        disabled = frozenset({ReasonCode.OVERRUN_STREAK}) if session.lockstep else frozenset()
+        disabled = frozenset({ReasonCode.OVERRUN_STREAK}) if self.lockstep else frozenset()
         self.loop = ControlLoop(
             robot, session.io, session.clock, sink=self._sink, operator=operator, disabled_watchdogs=disabled
         )
@@ -65,7 +66,7 @@ class Collector:
             self._can_tap = _open_can_tap(session, recorder)
 
     def _to_common(self, t: float) -> float:
-        return t if self.session.lockstep else monotonic_to_common(t)
+        return t if self.lockstep else monotonic_to_common(t)
 
     def _record_step(self, record: StepRecord) -> None:
         # Log times are wall-clock ns in every mode, so the steps line up with the raw CAN frames; the
@@ -79,7 +80,7 @@ class Collector:
         mine = [s for s in samples if self._body in (s.body_id, s.name)]
         if not mine:
             return MocapTrack.empty()
-        if self.session.lockstep:  # NatNet timestamps are sim time, the lockstep step clock
+        if self.lockstep:  # NatNet timestamps are sim time, the lockstep step clock
             t = np.array([np.nan if s.t_mocap is None else s.t_mocap for s in mine], dtype=np.float64)
         else:
             t = np.array([monotonic_to_common(s.t_local) for s in mine], dtype=np.float64)
@@ -158,10 +159,10 @@ def _open_can_tap(session: RobotSession, recorder: Any) -> tuple[Any, Any] | Non
     from minitaur_hil.can.spec import open_bus
     from minitaur_hil.logs.can_tap import RecorderListener
 
-    spec = session.bus_spec
+    spec = session.emulator.can_spec if session.emulator is not None else session.config.bus.spec
     try:
         bus = open_bus(spec)
-    except Exception:  # a tap that cannot open costs the raw-frame channel, never the episode
+    except (OSError, ValueError, can.CanError):  # a failed tap costs the raw-frame channel, not the episode
         return None
     notifier = can.Notifier(bus, [RecorderListener(recorder)], timeout=0.1)
     return notifier, bus

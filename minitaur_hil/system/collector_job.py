@@ -20,7 +20,7 @@ from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Spool, check_collector_id, write_atomic
-from minitaur_hil.system.trainer import TrainerError, exploration_rng
+from minitaur_hil.system.trainer import TrainerError, exploration_rng, open_robot_seeded
 from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
 
 
@@ -59,7 +59,6 @@ def run_collector(
     from minitaur_hil.robot.observation import ACT_DIM
     from minitaur_hil.system.collector import Collector
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
-    from minitaur_hil.system.session import SessionError, open_session
 
     check_collector_id(collector_id)
     if auto_reset and not robot.is_emulated:
@@ -81,7 +80,7 @@ def run_collector(
         deadline = time.monotonic() + handshake_wait_s
         while not client.connected and time.monotonic() < deadline:
             client.service(timeout_s=0.05)
-        with operator.signals(), open_session(robot, seed=seed + seq) as session:
+        with operator.signals(), open_robot_seeded(robot, seed + seq) as session:
             collector = Collector(session, robot, collector_id, recorder, operator=operator)
             try:
                 while not (stop.is_set() or operator.requested):
@@ -114,8 +113,6 @@ def run_collector(
             finally:
                 collector.close()
         client.flush(flush_timeout_s)
-    except SessionError as exc:
-        raise TrainerError(str(exc)) from exc
     finally:
         client.close()
         recorder.close()

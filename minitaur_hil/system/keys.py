@@ -7,7 +7,6 @@ only clients whose public key sits in its allow-list directory. Secret key files
 from __future__ import annotations
 
 import ipaddress
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +36,7 @@ def generate_keypair(directory: Path, name: str) -> tuple[Path, Path]:
         if (directory / f"{name}{suffix}").exists():
             raise CurveKeyError(f"{directory / (name + suffix)} exists; refusing to overwrite a key")
     public, secret = zmq.auth.create_certificates(str(directory), name)
-    os.chmod(secret, 0o600)
+    Path(secret).chmod(0o600)
     return Path(public), Path(secret)
 
 

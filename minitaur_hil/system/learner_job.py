@@ -98,7 +98,7 @@ def serve_learner(
                     LearnerJobStatus(
                         learner.counters["episodes"], learner.counters["env_steps"], learner.counters["updates"],
                         learner.counters["policy_version"], learner.updates_owed(), vars(server.stats),
-                    )  # fmt: skip
+                    )
                 )
     finally:
         server.close()

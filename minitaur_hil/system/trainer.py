@@ -119,7 +119,6 @@ def train_in_process(
     from minitaur_hil.system.learner import Learner
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
     from minitaur_hil.system.progress import TrainProgress
-    from minitaur_hil.system.session import SessionError, open_session
 
     if auto_reset and not robot.is_emulated:
         raise TrainerError("--auto-reset is for the emulator only: on the robot a person resets it", 2)
@@ -136,7 +135,7 @@ def train_in_process(
     policy_blob: tuple[int, bytes] | None = None
     progress = TrainProgress(console, train.total_steps, learner.counters["env_steps"])
     try:
-        with operator.signals(), open_session(robot, seed=train.seed) as session, progress:
+        with operator.signals(), open_robot_seeded(robot, train.seed) as session, progress:
             collector = Collector(session, robot, COLLECTOR_ID, recorder, operator=operator)
             try:
                 while learner.counters["env_steps"] < train.total_steps and not operator.requested:
@@ -170,8 +169,6 @@ def train_in_process(
                     progress.episode(rows[-1] if rows else {}, learner.counters)
             finally:
                 collector.close()
-    except SessionError as exc:
-        raise TrainerError(str(exc)) from exc
     finally:
         recorder.close()
         learner.close()
@@ -181,6 +178,18 @@ def train_in_process(
         run.root, last["episodes"], last["env_steps"], last["updates"], time.monotonic() - started, speed,
         operator.requested, split.totals(),
     )  # fmt: skip
+
+
+def open_robot_seeded(robot: RobotConfig, seed: int) -> Any:
+    """Open the robot (the emulator seeded by the run's seed); a failure to open is a TrainerError."""
+    from minitaur_hil.control.session import open_robot
+
+    if robot.is_emulated:
+        robot = robot.model_copy(update={"emulator": robot.emulator.model_copy(update={"seed": seed})})
+    try:
+        return open_robot(robot)
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise TrainerError(f"cannot open the robot {robot.name!r}: {exc}") from exc
 
 
 def _prompt_reset() -> None:

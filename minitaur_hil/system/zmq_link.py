@@ -16,7 +16,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 import zmq
 
@@ -27,7 +27,7 @@ from minitaur_hil.system.wire import PROTOCOL_VERSION, WireError, pack, unpack
 log = logging.getLogger(__name__)
 
 
-class LinkRefused(RuntimeError):
+class LinkRefusedError(RuntimeError):
     """The learner refused this peer (another protocol version or config hash)."""
 
 
@@ -251,7 +251,7 @@ class LearnerServer:
             self._auth.stop()
         self._ctx.term()
 
-    def __enter__(self) -> LearnerServer:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -333,7 +333,7 @@ class CollectorClient:
             if kind == "welcome":
                 self.connected = True
             elif kind == "refused":
-                raise LinkRefused(
+                raise LinkRefusedError(
                     f"learner refused collector {self.collector_id!r}: {msg.get('reason')} "
                     f"(learner config hash {msg.get('learner_cfg_hash')!r}, ours {self.cfg_hash!r})"
                 )
@@ -407,7 +407,7 @@ class CollectorClient:
         self._sub.close(linger=0)
         self._ctx.term()
 
-    def __enter__(self) -> CollectorClient:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
