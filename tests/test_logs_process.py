@@ -160,3 +160,18 @@ def test_kill_9_of_the_writer_process_is_reported_and_never_blocks_the_caller(tm
     report = recover_file(part)
     assert report.output is not None
     assert read_episode(report.output).counts[channels.TIMING] == 50  # everything flushed before the kill
+
+
+def test_open_recorder_picks_the_writer_and_a_bad_setting_fails_at_start(tmp_path: Path) -> None:
+    from minitaur_hil.logs.recorder import EpisodeRecorder, open_recorder
+
+    thread = open_recorder(tmp_path / "a", writer="thread", fsync=False)
+    assert isinstance(thread, EpisodeRecorder)
+    thread.close()
+    process = open_recorder(tmp_path / "b", writer="process", fsync=False)
+    assert isinstance(process, ProcessEpisodeRecorder)
+    process.close()
+    with pytest.raises(RuntimeError, match="did not start"):
+        ProcessEpisodeRecorder(tmp_path / "c", flush_interval_s=5.0)  # refused by the writer process
+    with pytest.raises(ValueError, match="writer"):
+        open_recorder(tmp_path / "d", writer="fork")  # type: ignore[arg-type]

@@ -25,7 +25,7 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, Literal, Protocol, Self
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.codec import can_frame_message, encode_message
@@ -39,6 +39,30 @@ DROP_BETWEEN = "<between-episodes overflow>"
 DROP_WRITER_ERROR = "<writer error>"
 
 _Item = tuple[Any, ...]
+
+
+class Recorder(Protocol):
+    """What the control side uses of a recorder: :class:`EpisodeRecorder` or ``ProcessEpisodeRecorder``."""
+
+    def log(self, channel: str, t_ns: int, message: dict[str, Any]) -> bool: ...
+
+    def log_can(
+        self, t_ns: int, arbitration_id: int, data: bytes, is_extended: bool = False, is_rx: bool = True
+    ) -> bool: ...
+
+    def start_episode(self, index: int, *, t_ns: int | None = None) -> None: ...
+
+    def end_episode(self, summary: Mapping[str, Any] | None = None, *, t_ns: int | None = None) -> None: ...
+
+    def flush(self, timeout: float | None = 10.0) -> bool: ...
+
+    def close(self, timeout: float | None = 30.0) -> None: ...
+
+    @property
+    def drops(self) -> int: ...
+
+    @property
+    def stats(self) -> RecorderStats: ...
 
 
 @dataclass
@@ -429,3 +453,22 @@ class EpisodeRecorder:
                     file.abandon()
                 except OSError:
                     pass
+
+
+def open_recorder(
+    episodes_dir: Path | str,
+    attachments: Mapping[str, bytes] | None = None,
+    metadata: Mapping[str, str] | None = None,
+    *,
+    writer: Literal["thread", "process"] = "thread",
+    **settings: Any,
+) -> Recorder:
+    """An :class:`EpisodeRecorder` (``writer="thread"``) or a ``ProcessEpisodeRecorder`` (``"process"``:
+    encoding and disk writes in their own process, for a real-time loop that must not share the GIL)."""
+    if writer == "thread":
+        return EpisodeRecorder(episodes_dir, attachments, metadata, **settings)
+    if writer == "process":
+        from minitaur_hil.logs.process_recorder import ProcessEpisodeRecorder
+
+        return ProcessEpisodeRecorder(episodes_dir, attachments, metadata, **settings)
+    raise ValueError(f"writer must be 'thread' or 'process', got {writer!r}")
