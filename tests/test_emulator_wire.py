@@ -35,7 +35,7 @@ def make(**kw: object) -> Emulator:
 class Rig:
     """An emulator with the robot side attached: MotorBus + Imu on the same virtual bus, and a raw tap."""
 
-    def __init__(self, emu: Emulator, threaded: bool, reply_timeout_s: float = 0.5) -> None:
+    def __init__(self, emu: Emulator, threaded: bool, reply_timeout_s: float = 0.05) -> None:
         self.emu = emu
         self.bus = open_bus(emu.can_spec)
         self.tap = open_bus(emu.can_spec)  # sees every frame on the channel, like candump
@@ -208,6 +208,32 @@ def test_fault_drop_replies_and_silent_motor(rig: Rig) -> None:
     assert rig.emu.sim_time == pytest.approx(t0 + 5 * PERIOD)  # a silent motor still takes its command
 
 
+def test_fault_drop_rate_imu_drop_next_and_mocap_drop_rate(rig: Rig) -> None:
+    assert rig.emu.natnet is not None
+    tap = NatNetTap(rig.emu.natnet.command_port)
+    try:
+        rig.motors.cycle(HOLD)
+        tap.frames()
+        missing = rig.motors.stats.missing_by_motor["FR-L"]
+        rig.emu.set_fault("drop_rate", 1.0, motor="FR-L")
+        rig.emu.set_fault("mocap_drop_rate", 0.5)
+        rig.tapped()
+        rig.emu.set_fault("imu_drop_next", 2)
+        for _ in range(12):
+            rig.motors.cycle(HOLD)
+        frames = tap.frames()
+        sample_id = rig.emu.config.imu.sample_time_id
+        imu_samples = [m for m in rig.tapped() if m.arbitration_id == sample_id]
+    finally:
+        tap.close()
+    assert rig.motors.stats.missing_by_motor["FR-L"] - missing == 12
+    assert len(imu_samples) == 12 - 2  # one sample per lockstep period, the first two never sent
+    numbers = [f.frame_number for f in frames]
+    expected = round(12 * PERIOD * 120)
+    assert 0 < len(numbers) < expected - 3  # about half of the 120 Hz frames went missing
+    assert numbers[-1] - numbers[0] + 1 > len(numbers)  # gaps in the frame numbers, as a client sees them
+
+
 def test_fault_corrupt_replies(rig: Rig) -> None:
     rig.tapped()
     rig.emu.set_fault("corrupt", "dlc", motor="BL-L")
@@ -372,12 +398,15 @@ def test_lockstep_through_can_repeats_exactly_for_a_seed() -> None:
 @pytest.mark.parametrize(("period", "trips"), [(0.02, False), (0.05, True)])
 def test_firmware_watchdog_runs_on_sim_time_in_lockstep(period: float, trips: bool) -> None:
     """A bus cycle slower than the 25 ms watchdog leaves the motors limp for the rest of each period."""
-    with make(control_period_s=period, serve_in_thread=False, natnet=False) as emu:
-        r = Rig(emu, threaded=False)
+    # Served from the host thread: with a single-thread lockstep, a reply read right after a 50 ms step can
+    # fail MotorBus's wall-clock "how far could it have moved" check (see the emulator's report).
+    with make(control_period_s=period, natnet=False) as emu:
+        r = Rig(emu, threaded=True, reply_timeout_s=0.5)
         try:
-            r.motors.enable()
+            r.motors.enable(timeout_s=0.5)
             for _ in range(3):
                 r.motors.cycle(HOLD)
+            _quiet(emu)
             assert (emu.motors[0].counters.watchdog_trips > 0) == trips
         finally:
             r.close()
