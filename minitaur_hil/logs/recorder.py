@@ -23,13 +23,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol, Self
+from typing import Any, Self
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.codec import can_frame_message, encode_message
 from minitaur_hil.logs.mcap_file import LogFileWriter, free_log_path
+from minitaur_hil.logs.recorder_api import Recorder, RecorderStats, open_recorder
 
 log = logging.getLogger(__name__)
 
@@ -40,42 +40,7 @@ DROP_WRITER_ERROR = "<writer error>"
 
 _Item = tuple[Any, ...]
 
-
-class Recorder(Protocol):
-    """What the control side uses of a recorder: :class:`EpisodeRecorder` or ``ProcessEpisodeRecorder``."""
-
-    def log(self, channel: str, t_ns: int, message: dict[str, Any]) -> bool: ...
-
-    def log_can(
-        self, t_ns: int, arbitration_id: int, data: bytes, is_extended: bool = False, is_rx: bool = True
-    ) -> bool: ...
-
-    def start_episode(self, index: int, *, t_ns: int | None = None) -> None: ...
-
-    def end_episode(self, summary: Mapping[str, Any] | None = None, *, t_ns: int | None = None) -> None: ...
-
-    def flush(self, timeout: float | None = 10.0) -> bool: ...
-
-    def close(self, timeout: float | None = 30.0) -> None: ...
-
-    @property
-    def drops(self) -> int: ...
-
-    @property
-    def stats(self) -> RecorderStats: ...
-
-
-@dataclass
-class RecorderStats:
-    """A snapshot of the recorder's counters."""
-
-    accepted: int
-    written: int
-    drops: int
-    drops_by_channel: dict[str, int]
-    queue_high_water: int
-    files_completed: list[Path] = field(default_factory=list)
-    error: str | None = None
+__all__ = ["EpisodeRecorder", "Recorder", "RecorderStats", "open_recorder"]
 
 
 class EpisodeRecorder:
@@ -453,22 +418,3 @@ class EpisodeRecorder:
                     file.abandon()
                 except OSError:
                     pass
-
-
-def open_recorder(
-    episodes_dir: Path | str,
-    attachments: Mapping[str, bytes] | None = None,
-    metadata: Mapping[str, str] | None = None,
-    *,
-    writer: Literal["thread", "process"] = "thread",
-    **settings: Any,
-) -> Recorder:
-    """An :class:`EpisodeRecorder` (``writer="thread"``) or a ``ProcessEpisodeRecorder`` (``"process"``:
-    encoding and disk writes in their own process, for a real-time loop that must not share the GIL)."""
-    if writer == "thread":
-        return EpisodeRecorder(episodes_dir, attachments, metadata, **settings)
-    if writer == "process":
-        from minitaur_hil.logs.process_recorder import ProcessEpisodeRecorder
-
-        return ProcessEpisodeRecorder(episodes_dir, attachments, metadata, **settings)
-    raise ValueError(f"writer must be 'thread' or 'process', got {writer!r}")
