@@ -263,6 +263,7 @@ class HostCounters:
     extended_or_remote: int = 0
     callback_errors: int = 0
     imu_frames: int = 0
+    recv_errors: int = 0
     by_motor: dict[int, int] = field(default_factory=dict)
 
 
@@ -297,6 +298,7 @@ class DeviceHost:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
+        self._recv_failed = False
         self.last_callback_error: BaseException | None = None
 
     def on_after_frame(self, callback: Callable[[FrameEvent], None]) -> None:
@@ -321,7 +323,10 @@ class DeviceHost:
             try:
                 msg = self.bus.recv(timeout=wait)
             except (can.CanError, OSError, ValueError) as exc:
-                log.warning("device host: receive failed: %s", exc)
+                self.counters.recv_errors += 1
+                if self.counters.recv_errors <= 3 or self.counters.recv_errors % 1000 == 0:
+                    log.warning("device host: receive failed (%d so far): %s", self.counters.recv_errors, exc)
+                self._recv_failed = True
                 break
             if msg is None:
                 break
@@ -426,6 +431,9 @@ class DeviceHost:
     def _serve(self) -> None:
         while not self._stop.is_set():
             self.poll(timeout=0.05)
+            if self._recv_failed:  # a closed or broken bus: do not spin on it
+                self._recv_failed = False
+                self._stop.wait(0.05)
 
     def close(self) -> None:
         """Stop the thread (the bus stays open: it belongs to the caller). Idempotent."""

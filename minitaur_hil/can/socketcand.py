@@ -38,6 +38,7 @@ class ServerCounters:
     malformed: int = 0
     unknown_commands: int = 0
     send_errors: int = 0
+    bus_errors: int = 0
 
 
 def format_frame(msg: can.Message) -> str:
@@ -231,8 +232,11 @@ class SocketcandServer:
             except (can.CanError, OSError, ValueError) as exc:
                 if self._stop.is_set():
                     return
-                log.warning("socketcand server: bus receive failed: %s", exc)
-                time.sleep(0.01)
+                self.counters.bus_errors += 1
+                if self.counters.bus_errors <= 3 or self.counters.bus_errors % 1000 == 0:
+                    log.warning("socketcand server: bus receive failed (%d so far): %s",
+                                self.counters.bus_errors, exc)
+                self._stop.wait(0.05)
                 continue
             self._fan_out("".join(texts), exclude=None, frames=len(texts))
 
