@@ -106,16 +106,25 @@ class NatNetTap:
 # ------------------------------------------------------------------------------------------- lockstep
 
 
+def flushed_time(emu: Emulator) -> float:
+    """Sim time once the period the last full set commanded has run (single-thread lockstep runs it at the
+    start of the next poll)."""
+    emu.poll()
+    assert not emu.step_pending
+    return emu.sim_time
+
+
 def test_motor_bus_stands_the_robot_and_reads_the_physics_angles(rig: Rig) -> None:
-    t0 = rig.emu.sim_time
+    t0 = flushed_time(rig.emu)
     for _ in range(50):
         states = rig.motors.cycle(HOLD)
-    assert rig.emu.sim_time == pytest.approx(t0 + 50 * PERIOD)
-    assert all(s.fresh for s in states)
+    assert rig.emu.step_pending  # this cycle's period runs when the next cycle polls
     # Joint side on the bus == the physics' direction-corrected joint frame (16-bit position resolution),
-    # as of the reply: the state before the step that this cycle's last reply started.
+    # as of the replies: the state before the pending period.
     measured = [s.q for s in states]
-    assert measured == pytest.approx(list(rig.emu.world.q), abs=0.02)
+    assert measured == pytest.approx(list(rig.emu.world.q), abs=1e-3)
+    assert all(s.fresh for s in states)
+    assert flushed_time(rig.emu) == pytest.approx(t0 + 50 * PERIOD)
     assert measured == pytest.approx([math.pi / 2] * 8, abs=0.1)
     assert 0.14 < rig.emu.world.base_pose()[0][2] < 0.18
 
@@ -126,26 +135,26 @@ def test_imu_sample_time_is_sim_time(rig: Rig) -> None:
     sample = rig.imu.latest()
     assert sample.fresh
     assert sample.t_sample is not None
-    # The IMU frames of the previous step precede this cycle's replies: their sample time is the sim time at
-    # which this cycle's replies were packed.
-    assert sample.t_sample == pytest.approx(rig.emu.sim_time - PERIOD, abs=2e-4)
+    # The IMU frames of the previous period precede this cycle's replies: their sample time is the sim time
+    # at which this cycle's replies were packed.
+    assert sample.t_sample == pytest.approx(rig.emu.sim_time, abs=2e-4)
     roll, pitch, _, _ = rig.emu.world.imu()
     assert sample.roll == pytest.approx(roll, abs=0.01) and sample.pitch == pytest.approx(pitch, abs=0.01)
 
 
 def test_physics_waits_for_a_full_set_of_commands(rig: Rig) -> None:
     rig.motors.cycle(HOLD)
-    t0 = rig.emu.sim_time
+    t0 = flushed_time(rig.emu)
     raw = rig.motors._encode(0, HOLD[0])  # the bus's own frame builder
     for cfg in default_motor_configs()[:7]:
         rig.bus.send(can.Message(arbitration_id=cfg.can_id, data=raw, is_extended_id=False))
-    rig.emu.poll()
-    assert rig.emu.sim_time == t0  # seven motors commanded: nothing moves
+    assert flushed_time(rig.emu) == t0  # seven motors commanded: nothing moves
     rig.bus.send(
         can.Message(arbitration_id=default_motor_configs()[7].can_id, data=raw, is_extended_id=False)
     )
     rig.emu.poll()
-    assert rig.emu.sim_time == pytest.approx(t0 + PERIOD)
+    assert rig.emu.step_pending and rig.emu.sim_time == t0
+    assert flushed_time(rig.emu) == pytest.approx(t0 + PERIOD)
     rig.tapped()
     rig.motors.cycle(HOLD)  # resynchronise the bus's reply bookkeeping
 
@@ -197,7 +206,7 @@ def test_fault_drop_replies_and_silent_motor(rig: Rig) -> None:
     missing = dict(rig.motors.stats.missing_by_motor)
     rig.emu.set_fault("drop_replies", 3, motor="FL-L")
     rig.emu.set_fault("silent", True, motor=7)
-    t0 = rig.emu.sim_time
+    t0 = flushed_time(rig.emu)
     for _ in range(5):
         states = rig.motors.cycle(HOLD)
     after = rig.motors.stats.missing_by_motor
@@ -205,7 +214,7 @@ def test_fault_drop_replies_and_silent_motor(rig: Rig) -> None:
     assert after["BR-R"] - missing["BR-R"] == 5
     assert after["FR-L"] == missing["FR-L"]
     assert not states[7].fresh and states[0].fresh
-    assert rig.emu.sim_time == pytest.approx(t0 + 5 * PERIOD)  # a silent motor still takes its command
+    assert flushed_time(rig.emu) == pytest.approx(t0 + 5 * PERIOD)  # a silent motor still takes its command
 
 
 def test_fault_drop_rate_imu_drop_next_and_mocap_drop_rate(rig: Rig) -> None:
@@ -261,15 +270,14 @@ def test_fault_code_reaches_the_motor_state(rig: Rig) -> None:
 
 
 def test_fault_imu_dropout(rig: Rig) -> None:
-    rig.motors.cycle(HOLD)
     before = rig.motors.stats.imu_frames
-    rig.emu.set_fault("imu_dropout", True)
-    rig.motors.cycle(HOLD)  # reads the frames sent before the fault
+    rig.motors.cycle(HOLD)
     mid = rig.motors.stats.imu_frames
+    rig.emu.set_fault("imu_dropout", True)
     for _ in range(3):
         rig.motors.cycle(HOLD)
-    assert mid > before
-    assert rig.motors.stats.imu_frames == mid
+    assert mid > before  # one sample (4 frames) per lockstep period ...
+    assert rig.motors.stats.imu_frames == mid  # ... and none while the IMU is out
     time.sleep(rig.emu.config.imu.stale_after_s + 0.01)
     assert not rig.imu.latest().fresh
 
@@ -417,11 +425,11 @@ def test_inproc_transport_serves_the_motor_bus() -> None:
         r = Rig(emu, threaded=False)
         try:
             r.motors.enable()
-            t0 = emu.sim_time
+            t0 = flushed_time(emu)
             for _ in range(5):
                 states = r.motors.cycle(HOLD)
             assert all(s.fresh for s in states)
-            assert emu.sim_time == pytest.approx(t0 + 5 * PERIOD)
+            assert flushed_time(emu) == pytest.approx(t0 + 5 * PERIOD)
             assert [s.q for s in states] == pytest.approx([math.pi / 2] * 8, abs=0.1)
         finally:
             r.close()

@@ -11,10 +11,16 @@ Transports (``can``):
 
 Clocks (``clock``):
 
-* ``lockstep`` — physics advances ``control_period_s`` right after the reply to the command that completes a
-  set of 8 (every motor commanded since the last step), in the CAN host thread. Nothing moves between sets,
-  so the control side may take as long as it likes. Its reply timeout must cover one physics step
-  (tens of milliseconds on a loaded CPU), since the next cycle's replies wait for it.
+* ``lockstep`` — physics advances ``control_period_s`` once a set of 8 ordinary commands is complete (every
+  motor commanded since the last step), after the reply to the 8th and before any later frame is handled.
+  Nothing moves between sets, so the control side may take as long as it likes. Served from the host
+  thread (``serve_in_thread=True``), the step runs right after the 8th reply, and the control side's reply
+  timeout must cover one physics step (tens of milliseconds on a loaded CPU), since the next cycle's
+  replies wait for it. Served from the caller's thread (``serve_in_thread=False`` with
+  ``MotorBus(after_send=emulator.poll)``, the fastest in-process path), the step runs at the start of the
+  next ``poll``; every reply is then read before the physics it is followed by, so reply timeouts can stay
+  at their hardware values. ``Emulator.sim_time`` after a cycle is the time of the state its replies
+  reported.
 * ``realtime`` — physics is paced to the wall clock at ``1 / sim_dt_s`` (1 kHz) in its own thread, whatever
   the bus does; the motor watchdogs run on the wall clock.
 """

@@ -111,7 +111,7 @@ class Emulator:
         self._bus: Any = None
         self._control: Any = None
         self._physics_thread: threading.Thread | None = None
-        self._yield_before_step = cfg.serve_in_thread
+        self._step_pending = False
         self._stop = threading.Event()
         self._started = False
         self._closed = False
@@ -184,10 +184,21 @@ class Emulator:
         self.close()
 
     def poll(self, timeout: float = 0.0) -> int:
-        """Serve the frames waiting on the bus from the caller's thread (``serve_in_thread=False``)."""
+        """Serve the frames waiting on the bus from the caller's thread (``serve_in_thread=False``).
+
+        First runs the lockstep step a full set of commands left pending (see ``_after_frame``); call it once
+        per set of commands, e.g. ``MotorBus(..., after_send=emu.poll)``. Returns the frames handled.
+        """
         if self._host is None:
             raise RuntimeError("Emulator.poll before start()")
+        if self._step_pending:
+            self._step_period()
         return self._host.poll(timeout)
+
+    @property
+    def step_pending(self) -> bool:
+        """Single-thread lockstep: a full set arrived and its period runs at the next :meth:`poll`."""
+        return self._step_pending
 
     # ------------------------------------------------------------------------------------------ addresses
 
@@ -223,6 +234,7 @@ class Emulator:
     def reset(self) -> None:
         """Put the robot back in the start pose (the operator's job on the real robot), re-randomised."""
         with self._lock:
+            self._step_pending = False  # a period commanded for the old episode is not run in the new one
             self._reset_world()
             if self._started:
                 self._publish(send_imu=True)
@@ -294,16 +306,31 @@ class Emulator:
     # ------------------------------------------------------------------------------------------ stepping
 
     def _after_frame(self, event: FrameEvent) -> None:
-        """Lockstep: the reply to the command completing a set has been sent; advance one period."""
-        if event.full_set:
-            if self._yield_before_step:
-                # Let a control thread in this process take the reply it is waiting for before physics
-                # holds the GIL for a whole period: otherwise it waits for the 5 ms switch interval.
-                time.sleep(0)
-            with self._lock:
-                self._advance(self.config.steps_per_period)
-                self.control_steps += 1
-                self._publish(send_imu=True)
+        """Lockstep: the reply to the command completing a set has been sent; advance one period.
+
+        Served from the host thread, physics steps right here. Served from the caller's thread
+        (``serve_in_thread=False``), the step waits for the start of the next :meth:`poll`, still before any
+        later frame is handled: the caller (``MotorBus.cycle``) then reads this set's replies before physics
+        runs, so their receive times are spaced by the physics work they stand for, as on a real bus.
+        """
+        if not event.full_set:
+            return
+        if not self.config.serve_in_thread:
+            if self._step_pending:  # two sets in one poll: the caller did not poll per set; do not lose one
+                self._step_period()
+            self._step_pending = True
+            return
+        # Let a control thread in this process take the reply it is waiting for before physics holds the
+        # GIL for a whole period: otherwise it waits for the 5 ms switch interval.
+        time.sleep(0)
+        self._step_period()
+
+    def _step_period(self) -> None:
+        with self._lock:
+            self._step_pending = False
+            self._advance(self.config.steps_per_period)
+            self.control_steps += 1
+            self._publish(send_imu=True)
 
     def _advance(self, n: int) -> None:
         """Step physics ``n`` sim steps, re-reading the firmware commands at least every NatNet frame."""
