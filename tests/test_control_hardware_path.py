@@ -13,12 +13,14 @@ import pytest
 from minitaur_hil.can.socketcand import SocketcandServer
 from minitaur_hil.config import load_robot_config
 from minitaur_hil.control.clock import RealTimeClock
+from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.preflight import run_preflight
 from minitaur_hil.control.session import open_robot
 from minitaur_hil.control.stand_rig import StandRig
 from minitaur_hil.mocap.natnet_server import NatNetServer
 from minitaur_hil.mocap.sample import RigidBodyPose
 from minitaur_hil.resources import data_dir
+from minitaur_hil.safety.reasons import ReasonCode
 
 
 @pytest.fixture
@@ -44,6 +46,15 @@ reply_timeout_s = 0.05
 url = "{natnet.url}"
 [rates]
 bus_multiple = 4
+[gains]
+stand_ramp_s = 0.1
+[safestop]
+damping_s = 0.1
+[safety]  # a loaded CI machine is slower than a robot's computer: wide margins, the wiring is under test
+can_timeout_cycles = 20
+imu_timeout_s = 0.5
+mocap_max_age_s = 0.5
+overrun_streak = 1000
 """,
         encoding="utf-8",
     )
@@ -70,3 +81,16 @@ def test_hardware_session_and_preflight(bench: Path) -> None:
         assert rows["mocap live"].ok and rows["inside workspace"].ok
         assert rows["command rate vs motor watchdog"].ok  # 200 Hz bus
         assert "robot-cal.toml" in rows["calibration loaded"].detail
+
+
+def test_stand_over_the_hardware_path(bench: Path) -> None:
+    config = load_robot_config(bench)
+    with open_robot(config) as robot:
+        loop = ControlLoop(config, robot.io, robot.clock)
+        result = loop.stand(duration_s=0.3)
+        # Real time on a shared CPU: a stall long enough for a timeout watchdog is possible (and then correctly
+        # ends the stand); whatever ended it, the motors must end disabled, confirmed.
+        timing_trips = {ReasonCode.CAN_TIMEOUT, ReasonCode.IMU_TIMEOUT, ReasonCode.MOCAP_STALE}
+        assert result.reason is ReasonCode.TIME_LIMIT or result.reason in timing_trips, result.event
+        assert result.safe_stop is not None and result.safe_stop.confirmed
+        assert loop.status is not None and loop.status.pose is not None and loop.status.pose.tracked
