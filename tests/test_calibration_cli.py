@@ -17,7 +17,7 @@ from minitaur_hil.cli.main import app
 
 runner = CliRunner()
 BASE = default_calibration()
-FAST = ["--motion-s", "0.2", "--samples", "20"]
+FAST = ["--motion-s", "0.2", "--samples", "20", "--reply-timeout-ms", "100"]
 BENCH_ROBOT = Path(__file__).resolve().parent.parent / "examples" / "bench_robot.toml"
 
 

@@ -32,7 +32,7 @@ from minitaur_hil.can.config import ImuConfig, MotorConfig, default_motor_config
 from minitaur_hil.can.devices import DeviceHost, EmulatedImu, EmulatedMotor, FrameEvent
 
 _SUBSTEP_S = 0.0005
-_MAX_CATCH_UP_S = 0.1
+_MAX_CATCH_UP_S = 0.2
 
 
 @dataclass

@@ -66,7 +66,7 @@ YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Answer yes to every c
 ReplyTimeoutOpt = Annotated[
     float,
     typer.Option(
-        "--reply-timeout-ms", min=1.0, max=1000.0, help="Reply deadline per bus cycle, ms (default 20)."
+        "--reply-timeout-ms", min=1.0, max=1000.0, help="Reply deadline per bus cycle, ms (default 50)."
     ),
 ]
 DemoSeedOpt = Annotated[
@@ -220,7 +220,7 @@ def motors(
             help="Joint angle of the reference pose, rad (default π/2, see calibration/FORMAT.md).",
         ),
     ] = math.pi / 2,
-    reply_timeout_ms: ReplyTimeoutOpt = 20.0,
+    reply_timeout_ms: ReplyTimeoutOpt = 50.0,
     demo_seed: DemoSeedOpt = None,
     demo_flip: Annotated[
         list[str] | None,
@@ -320,7 +320,7 @@ def imu(
         float,
         typer.Option("--duration", min=0.5, max=120.0, help="How long to measure at rest, s (default 5)."),
     ] = 5.0,
-    reply_timeout_ms: ReplyTimeoutOpt = 20.0,
+    reply_timeout_ms: ReplyTimeoutOpt = 50.0,
     demo_seed: DemoSeedOpt = None,
     demo_wobble_deg: Annotated[
         float,
