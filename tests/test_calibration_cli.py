@@ -243,10 +243,23 @@ def test_show_validates_and_prints(tmp_path: Path) -> None:
     assert "motors[4].direction" in result.output
 
 
+def _flat(text: str) -> str:
+    """Help text without the box drawing and line wrapping of the terminal width."""
+    return " ".join(text.replace("│", " ").split())
+
+
 def test_help_states_units_and_defaults() -> None:
     result = runner.invoke(app, ["calibrate", "motors", "--help"])
     assert result.exit_code == 0
-    for text in ("N·m/rad", "default 2", "degrees", "rad", "--output", "--yes", "direction-check"):
-        assert text in result.output
+    text = _flat(result.output)
+    for words in (
+        "N·m/rad (default 2)",
+        "degrees of joint angle (default 6)",
+        "rad (default π/2",
+        "--output",
+    ):
+        assert words in text, words
+    assert "--yes" in text and "direction-check" in text
     result = runner.invoke(app, ["calibrate", "imu", "--help"])
-    assert "default 5" in result.output and "--duration" in result.output
+    text = _flat(result.output)
+    assert "s (default 5)" in text and "--duration" in text
