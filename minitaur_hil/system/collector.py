@@ -3,8 +3,8 @@
 One :meth:`Collector.run_episode` = reset (automatic in the emulator, the operator's on the robot) → the
 control loop's episode (enable, stand up, policy steps, SafeStop) → an :class:`Episode` carrying the steps
 and every mocap sample of the robot's body that arrived meanwhile, all on the common clock. The MCAP
-recorder gets every step (through the loop's non-blocking sink) and, from a passive second connection to
-the bus, every raw CAN frame.
+recorder gets every step (through the loop's non-blocking sink) and every raw CAN frame (from the motor
+bus's frame tap).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.safety.reasons import ReasonCode
 from minitaur_hil.system.clock import monotonic_to_common
 from minitaur_hil.system.episode import Episode, MocapTrack
+from minitaur_hil.system.lockstep import LockstepMocap
 
 
 @dataclass
@@ -51,6 +52,8 @@ class Collector:
         self.session = session
         self.robot = robot
         self.lockstep = session.emulator is not None and robot.emulator.clock == "lockstep"
+        if self.lockstep and session.io.mocap is not None and not isinstance(session.io.mocap, LockstepMocap):
+            session.io.mocap = LockstepMocap(session.io.mocap, session.clock)
         self.collector_id = collector_id
         self.recorder = recorder
         self._sink: BoundedSink | None = BoundedSink(self._record_step) if recorder is not None else None
@@ -61,9 +64,8 @@ class Collector:
         )
         body = robot.mocap.body
         self._body: str | int = int(body) if body.isdigit() else body
-        self._can_tap: Any = None
         if recorder is not None:
-            self._can_tap = _open_can_tap(session, recorder)
+            _tap_frames(session, recorder)
 
     def _to_common(self, t: float) -> float:
         return t if self.lockstep else monotonic_to_common(t)
@@ -142,27 +144,17 @@ class Collector:
         return CollectedEpisode(episode, result, wall)
 
     def close(self) -> None:
-        if self._can_tap is not None:
-            notifier, bus = self._can_tap
-            notifier.stop()
-            bus.shutdown()
-            self._can_tap = None
+        self.session.motor_bus.frame_tap = None
         if self._sink is not None:
             self._sink.close()
             self._sink = None
 
 
-def _open_can_tap(session: RobotSession, recorder: Any) -> tuple[Any, Any] | None:
-    """A second, passive connection to the bus that logs every frame to ``/can`` off the control thread."""
-    import can
+def _tap_frames(session: RobotSession, recorder: Any) -> None:
+    """Log every frame the motor bus sends and reads to ``/can``, from the bus's own reader (no second
+    connection, no thread); ``log_can`` only appends to the recorder's queue."""
 
-    from minitaur_hil.can.spec import open_bus
-    from minitaur_hil.logs.can_tap import RecorderListener
+    def tap(msg: Any, is_rx: bool) -> None:
+        recorder.log_can(time.time_ns(), msg.arbitration_id, bytes(msg.data), msg.is_extended_id, is_rx)
 
-    spec = session.emulator.can_spec if session.emulator is not None else session.config.bus.spec
-    try:
-        bus = open_bus(spec)
-    except (OSError, ValueError, can.CanError):  # a failed tap costs the raw-frame channel, not the episode
-        return None
-    notifier = can.Notifier(bus, [RecorderListener(recorder)], timeout=0.1)
-    return notifier, bus
+    session.motor_bus.frame_tap = tap

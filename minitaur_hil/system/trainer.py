@@ -169,6 +169,8 @@ def train_in_process(
                     progress.episode(rows[-1] if rows else {}, learner.counters)
             finally:
                 collector.close()
+        if learner.counters["updates"]:
+            learner.export_weights(link_hash)  # policy/latest.npz is the policy after the last update
     finally:
         recorder.close()
         learner.close()
