@@ -21,7 +21,6 @@ from minitaur_hil.cli import (
     log,
     mocap,
     motors,
-    plot,
     robot,
     train,
 )
@@ -51,7 +50,7 @@ def _root(
     """Teach a quadruped to walk with deep RL, on the robot or in the built-in emulator."""
 
 
-for _module in (doctor, motors, imu, bus, mocap, emulate, robot, train, log, calibrate, keys, plot):
+for _module in (doctor, motors, imu, bus, mocap, emulate, robot, train, log, calibrate, keys):
     _module.register(app)
 
 

@@ -1,9 +1,0 @@
-"""CLI commands: plot (not yet implemented)."""
-
-from __future__ import annotations
-
-import typer
-
-
-def register(app: typer.Typer) -> None:
-    """Add this module's commands to the root app."""
