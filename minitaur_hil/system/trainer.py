@@ -122,7 +122,10 @@ def train_in_process(
 
     if auto_reset and not robot.is_emulated:
         raise TrainerError("--auto-reset is for the emulator only: on the robot a person resets it", 2)
-    run = RunDir(run_root).create()
+    run = RunDir(run_root)
+    if resume and not run.config.exists():
+        raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", 2)
+    run.create()
     run_hash = write_run_config(run, robot, train, resume)
     link_hash = config_hash(robot)
     learner = Learner(run, robot, train, resume=resume)
