@@ -15,6 +15,7 @@ from minitaur_hil.emulator.motor_model import (
     TORQUE_PER_PWM_NM,
     DcMotorModel,
     MotorParameters,
+    OverheatGuard,
     mit_gain_to_pwm,
     pwm_gain_to_mit,
 )
@@ -222,15 +223,16 @@ def test_terrain_spec_errors_name_the_allowed_values() -> None:
 
 
 def test_overheat_protection_cuts_a_motor_held_above_2_45_nm_for_1_s() -> None:
-    with MinitaurWorld(WorldConfig(overheat_protection=True)) as w:
-        hot = [3.0, 2.0, 3.0, 2.0, 3.0, 2.0, 3.0, 2.0]
-        out = hot
-        for _ in range(1000):  # 1.0 s at 1 kHz: not yet "more than" 1 s
-            out = w._overheat(hot)
-        assert out == hot
-        out = w._overheat(hot)
-        assert out == [0.0, 2.0] * 4  # cut until the next reset
-        assert w._overheat([0.5] * 8) == [0.0, 0.5] * 4
+    guard = OverheatGuard(sim_dt_s=0.001)
+    hot = [3.0, 2.0, 3.0, 2.0, 3.0, 2.0, 3.0, 2.0]
+    out = hot
+    for _ in range(1000):  # 1.0 s at 1 kHz: not yet "more than" 1 s
+        out = guard.apply(hot)
+    assert out == hot
+    assert guard.apply(hot) == [0.0, 2.0] * 4  # cut until the next reset
+    assert guard.apply([0.5] * 8) == [0.0, 0.5] * 4
+    guard.reset()
+    assert guard.apply([0.5] * 8) == [0.5] * 8
 
 
 def test_no_artefact_self_contacts_at_rest(world: MinitaurWorld) -> None:
@@ -245,3 +247,14 @@ def test_no_artefact_self_contacts_at_rest(world: MinitaurWorld) -> None:
     assert not pairs & {(-1, m) for m in world._motor_ids}
     toes = [sorted((world._knee_ids[2 * k], world._knee_ids[2 * k + 1])) for k in range(4)]
     assert not pairs & {(a, b) for a, b in toes}
+
+
+def test_latency_in_whole_and_fractional_sim_steps() -> None:
+    from minitaur_hil.emulator.latency import delay_in_steps, interpolate
+
+    assert delay_in_steps(0.003, 0.001) == (3, 0.0)  # not (2, 0.99999...): 0.003 / 0.001 < 3 in floats
+    assert delay_in_steps(0.0025, 0.001) == (2, pytest.approx(0.5))
+    with pytest.raises(ValueError, match="latency"):
+        delay_in_steps(1.0, 0.001)
+    ring = [[float(i)] * 8 for i in range(128)]
+    assert interpolate(ring, 10, 0.5) == [9.5] * 8  # halfway to the older entry

@@ -104,3 +104,19 @@ class EmulatorConfig:
     @property
     def steps_per_period(self) -> int:
         return round(self.control_period_s / self.sim_dt_s)
+
+
+def socketcand_address(spec: str) -> tuple[str, int] | None:
+    """(host, port) to serve for ``socketcand:HOST:PORT`` (PORT 0 = a free one); None for other kinds."""
+    kind, _, rest = spec.strip().partition(":")
+    if kind != "socketcand":
+        return None
+    usage = f"bad emulator CAN spec {spec!r}; expected socketcand:HOST:PORT (PORT 0 = a free one)"
+    host, _, port_text = rest.partition(":")
+    try:
+        port = int(port_text.split(":", 1)[0])
+    except ValueError:
+        raise ValueError(usage) from None
+    if not host or not 0 <= port < 65536:
+        raise ValueError(usage)
+    return host, port

@@ -26,29 +26,23 @@ import math
 import threading
 import time
 import uuid
-from typing import Any, Literal, Self
+from typing import Any, Self
 
 import numpy as np
 
 from minitaur_hil.can.devices import DeviceHost, EmulatedImu, EmulatedMotor, FrameEvent
 from minitaur_hil.can.socketcand import SocketcandServer
 from minitaur_hil.can.spec import open_bus, parse_bus_spec
-from minitaur_hil.emulator.config import EmulatorConfig
+from minitaur_hil.emulator.config import EmulatorConfig, socketcand_address
 from minitaur_hil.emulator.faults import EmulatorFaults
 from minitaur_hil.emulator.randomization import sample_variation
+from minitaur_hil.emulator.scenarios import Direction, push_vector
 from minitaur_hil.emulator.terrain import TerrainSpec
 from minitaur_hil.emulator.world import MinitaurWorld, WorldConfig
 from minitaur_hil.mocap.natnet_server import NatNetServer, RigidBodyPose
 
 log = logging.getLogger(__name__)
 
-Direction = Literal["left", "right", "forward", "backward"]
-_BODY_DIRECTIONS: dict[str, tuple[float, float]] = {
-    "left": (0.0, 1.0),
-    "right": (0.0, -1.0),
-    "forward": (1.0, 0.0),
-    "backward": (-1.0, 0.0),
-}
 _MAX_REALTIME_LAG_STEPS = 50  # further behind than this, the realtime clock drops time instead of bursting
 
 
@@ -103,7 +97,7 @@ class Emulator:
                 seed=cfg.seed,
             )
         self.faults = EmulatorFaults(self.motors, self.imu, self.natnet, cfg.natnet_body_id)
-        self._serve_socketcand = _socketcand_address(cfg.can)
+        self._serve_socketcand = socketcand_address(cfg.can)
         if self._serve_socketcand is None:
             parse_bus_spec(cfg.can)  # fail early, with the drivers' message naming the accepted forms
         self._socketcand: SocketcandServer | None = None
@@ -259,19 +253,7 @@ class Emulator:
         if not 0.0 <= force_n <= 5000.0 or not 0.0 < duration_s <= 60.0:
             raise ValueError("push: force must be within 0..5000 N and duration within (0, 60] s")
         with self._lock:
-            if isinstance(direction, str):
-                if direction not in _BODY_DIRECTIONS:
-                    raise ValueError(f"push direction must be one of {', '.join(_BODY_DIRECTIONS)}")
-                bx, by = _BODY_DIRECTIONS[direction]
-                qx, qy, qz, qw = self.world.base_pose()[1]
-                yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-                c, s = math.cos(yaw), math.sin(yaw)
-                vec = (c * bx - s * by, s * bx + c * by, 0.0)
-            else:
-                norm = math.sqrt(sum(v * v for v in direction))
-                if norm == 0.0:
-                    raise ValueError("push direction vector must not be zero")
-                vec = (direction[0] / norm, direction[1] / norm, direction[2] / norm)
+            vec = push_vector(direction, self.world.base_pose()[1])
             self.world.push((vec[0] * force_n, vec[1] * force_n, vec[2] * force_n), duration_s)
 
     def set_fault(self, knob: str, value: Any, motor: int | str | None = None) -> None:
@@ -413,21 +395,3 @@ class Emulator:
                         self._next_imu_t = self.sim_time + self._imu_period
                 self._publish(send_imu=send_imu)
             done += due
-
-
-def _socketcand_address(spec: str) -> tuple[str, int] | None:
-    """(host, port) to serve for ``socketcand:HOST:PORT`` (PORT 0 = a free one); None for other kinds."""
-    kind, _, rest = spec.strip().partition(":")
-    if kind != "socketcand":
-        return None
-    host, _, port_text = rest.partition(":")
-    port_text = port_text.split(":", 1)[0]
-    try:
-        port = int(port_text)
-    except ValueError:
-        raise ValueError(
-            f"bad emulator CAN spec {spec!r}; expected socketcand:HOST:PORT (PORT 0 = free)"
-        ) from None
-    if not host or not 0 <= port < 65536:
-        raise ValueError(f"bad emulator CAN spec {spec!r}; expected socketcand:HOST:PORT (PORT 0 = free)")
-    return host, port

@@ -155,6 +155,33 @@ class DcMotorModel:
         return np.array(tau), np.array(obs)
 
 
+class OverheatGuard:
+    """Tan et al.'s overheat protection: a motor above 2.45 N·m for more than 1 s outputs 0 until reset."""
+
+    TORQUE_NM = 2.45
+    TIME_S = 1.0
+
+    def __init__(self, sim_dt_s: float) -> None:
+        self._limit_steps = self.TIME_S / sim_dt_s
+        self._counts = [0] * 8
+        self.tripped = [False] * 8
+
+    def reset(self) -> None:
+        self._counts = [0] * 8
+        self.tripped = [False] * 8
+
+    def apply(self, tau: list[float]) -> list[float]:
+        """The torques after protection (call once per sim step)."""
+        counts, tripped, out = self._counts, self.tripped, list(tau)
+        for j in range(8):
+            counts[j] = counts[j] + 1 if abs(tau[j]) > self.TORQUE_NM else 0
+            if counts[j] > self._limit_steps:
+                tripped[j] = True
+            if tripped[j]:
+                out[j] = 0.0
+        return out
+
+
 _TABLE_I: list[float] = TABLE_CURRENT_A.tolist()
 _TABLE_T: list[float] = TABLE_TORQUE_NM.tolist()
 _TABLE_STEP_A = _TABLE_I[1] - _TABLE_I[0]

@@ -26,7 +26,14 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 
-from minitaur_hil.emulator.motor_model import RESISTANCE_OHM, DcMotorModel, FloatArray, pwm_gain_to_mit
+from minitaur_hil.emulator.latency import HISTORY, delay_in_steps, interpolate
+from minitaur_hil.emulator.motor_model import (
+    RESISTANCE_OHM,
+    DcMotorModel,
+    FloatArray,
+    OverheatGuard,
+    pwm_gain_to_mit,
+)
 from minitaur_hil.emulator.randomization import PhysicsVariation
 from minitaur_hil.emulator.terrain import TerrainSpec, build_terrain
 
@@ -40,9 +47,6 @@ TOE_PIVOT_LEFT = (0.0, 0.01, 0.2)
 SPAWN_HEIGHT_M = 0.2
 _CHASSIS_LINKS = (0, 13)  # chassis_right, chassis_left: fixed to the base
 SETTLE_GAINS_PWM = (1.0, 0.015)
-_OVERHEAT_TORQUE_NM = 2.45
-_OVERHEAT_TIME_S = 1.0
-_HISTORY = 128
 # First-order winding temperature: I²R heating, 2 K/W to ambient, 60 J/K (≈ 2 min time constant).
 _THERMAL_RESISTANCE = 2.0
 _THERMAL_CAPACITY = 60.0
@@ -91,18 +95,17 @@ class MinitaurWorld:
         self.tau_observed = np.zeros(8)
         self.temperature_c = np.full(8, self.config.ambient_temperature_c)
         # Ring buffers (one entry per sim step) of joint angles, velocities and IMU readings, as lists.
-        self._hist_q: list[list[float]] = [[0.0] * 8] * _HISTORY
-        self._hist_qd: list[list[float]] = [[0.0] * 8] * _HISTORY
-        self._hist_imu: list[tuple[float, float, float, float]] = [(0.0, 0.0, 0.0, 0.0)] * _HISTORY
+        self._hist_q: list[list[float]] = [[0.0] * 8] * HISTORY
+        self._hist_qd: list[list[float]] = [[0.0] * 8] * HISTORY
+        self._hist_imu: list[tuple[float, float, float, float]] = [(0.0, 0.0, 0.0, 0.0)] * HISTORY
         self._hist_i = 0
         self._obs_delay = (0, 0.0)
         self._pd_delay = (0, 0.0)
         self._push_force = (0.0, 0.0, 0.0)
         self._push_left = 0
-        self._overheated = np.zeros(8, dtype=bool)
         self._i2_sum = [0.0] * 8
         self._i2_n = 0
-        self._overheat_list = [0] * 8
+        self.overheat = OverheatGuard(self.config.sim_dt_s)
         self.ground_height = 0.0
 
     # ---------------------------------------------------------------- building and resetting
@@ -177,14 +180,13 @@ class MinitaurWorld:
         self.sim_time = 0.0
         self.steps = 0
         self._push_left = 0
-        self._overheat_list = [0] * 8
-        self._overheated[:] = False
+        self.overheat.reset()
         self.temperature_c[:] = self.config.ambient_temperature_c
         self._set_latencies(self.variation.observation_latency_s, self.variation.pd_latency_s)
         self._read_state()
-        self._hist_q = [self.q.tolist()] * _HISTORY
-        self._hist_qd = [self.qd.tolist()] * _HISTORY
-        self._hist_imu = [self.imu()] * _HISTORY
+        self._hist_q = [self.q.tolist()] * HISTORY
+        self._hist_qd = [self.qd.tolist()] * HISTORY
+        self._hist_imu = [self.imu()] * HISTORY
         self._settle()
 
     def _filter_mounted_contacts(self) -> None:
@@ -215,12 +217,8 @@ class MinitaurWorld:
         self.motor.set_parameters(v.motor)
 
     def _set_latencies(self, observation_s: float, pd_s: float) -> None:
-        dt = self.config.sim_dt_s
-        limit = (_HISTORY - 2) * dt
-        if not (0.0 <= observation_s <= limit and 0.0 <= pd_s <= limit):
-            raise ValueError(f"latencies must be within 0..{limit:.3f} s")
-        self._obs_delay = (int(observation_s // dt), (observation_s % dt) / dt)
-        self._pd_delay = (int(pd_s // dt), (pd_s % dt) / dt)
+        self._obs_delay = delay_in_steps(observation_s, self.config.sim_dt_s, HISTORY)
+        self._pd_delay = delay_in_steps(pd_s, self.config.sim_dt_s, HISTORY)
 
     def _settle(self) -> None:
         kp, kd = (pwm_gain_to_mit(g) for g in SETTLE_GAINS_PWM)
@@ -289,13 +287,13 @@ class MinitaurWorld:
         observed: list[float] = []
         for _ in range(n):
             if delayed_pd:
-                q_pd = _interpolate(hist_q, i - pd_k, pd_f)
-                qd_pd = _interpolate(hist_qd, i - pd_k, pd_f)
+                q_pd = interpolate(hist_q, i - pd_k, pd_f)
+                qd_pd = interpolate(hist_qd, i - pd_k, pd_f)
             else:
                 q_pd, qd_pd = q, qd
             tau, observed, current = torques(q_pd, qd_pd, qd, q_des, qd_des, kp, kd, tau_ff, enabled)
             if overheat:
-                tau = self._overheat(tau)
+                tau = self.overheat.apply(tau)
             for j in range(8):
                 i2[j] += current[j] * current[j]
             set_array(
@@ -313,7 +311,7 @@ class MinitaurWorld:
             states = get_states(robot, ids, physicsClientId=c)
             q = [s[0] * d for s, d in zip(states, direction, strict=True)]
             qd = [s[1] * d for s, d in zip(states, direction, strict=True)]
-            i = (i + 1) % _HISTORY
+            i = (i + 1) % HISTORY
             hist_q[i] = q
             hist_qd[i] = qd
             if record_imu:
@@ -326,18 +324,6 @@ class MinitaurWorld:
         self.tau_applied = np.array(tau)
         self.tau_observed = np.array(observed)
         self._update_temperature(n * self.config.sim_dt_s)
-
-    def _overheat(self, tau: list[float]) -> list[float]:
-        """Tan et al.'s protection: above 2.45 N·m for more than 1 s, a motor outputs 0 until reset."""
-        limit_steps = _OVERHEAT_TIME_S / self.config.sim_dt_s
-        counts, out = self._overheat_list, list(tau)
-        for j in range(8):
-            counts[j] = counts[j] + 1 if abs(tau[j]) > _OVERHEAT_TORQUE_NM else 0
-            if counts[j] > limit_steps:
-                self._overheated[j] = True
-            if self._overheated[j]:
-                out[j] = 0.0
-        return out
 
     def _update_temperature(self, elapsed_s: float) -> None:
         if self._i2_n == 0:
@@ -361,7 +347,7 @@ class MinitaurWorld:
         if k == 0 and f == 0.0:
             return self.q.copy(), self.qd.copy()
         i = self._hist_i
-        return np.array(_interpolate(self._hist_q, i - k, f)), np.array(_interpolate(self._hist_qd, i - k, f))
+        return np.array(interpolate(self._hist_q, i - k, f)), np.array(interpolate(self._hist_qd, i - k, f))
 
     def observed_imu(self) -> tuple[float, float, float, float]:
         """:meth:`imu` as the sensor reports it, ``observation_latency`` ago."""
@@ -369,7 +355,7 @@ class MinitaurWorld:
         if k == 0 and f == 0.0:
             return self.imu()
         i = self._hist_i
-        a, b = self._hist_imu[(i - k) % _HISTORY], self._hist_imu[(i - k - 1) % _HISTORY]
+        a, b = self._hist_imu[(i - k) % HISTORY], self._hist_imu[(i - k - 1) % HISTORY]
         return (
             a[0] + f * (b[0] - a[0]),
             a[1] + f * (b[1] - a[1]),
@@ -432,12 +418,3 @@ class MinitaurWorld:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _interpolate(ring: list[list[float]], index: int, frac: float) -> list[float]:
-    """``ring[index]`` moved ``frac`` of the way to the entry before it (linear latency interpolation)."""
-    a = ring[index % _HISTORY]
-    if frac == 0.0:
-        return a
-    b = ring[(index - 1) % _HISTORY]
-    return [x + frac * (y - x) for x, y in zip(a, b, strict=True)]

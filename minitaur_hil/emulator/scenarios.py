@@ -1,0 +1,33 @@
+"""Scenario helpers: which way a push goes."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+Direction = Literal["left", "right", "forward", "backward"]
+_BODY_DIRECTIONS: dict[str, tuple[float, float]] = {
+    "left": (0.0, 1.0),
+    "right": (0.0, -1.0),
+    "forward": (1.0, 0.0),
+    "backward": (-1.0, 0.0),
+}
+
+
+def push_vector(
+    direction: Direction | tuple[float, float, float], base_quat: tuple[float, float, float, float]
+) -> tuple[float, float, float]:
+    """A unit world vector: a named direction relative to the robot's heading (yaw of ``base_quat``, x y z w),
+    or a given world vector normalised. Raises ValueError for an unknown name or a zero vector."""
+    if isinstance(direction, str):
+        if direction not in _BODY_DIRECTIONS:
+            raise ValueError(f"push direction must be one of {', '.join(_BODY_DIRECTIONS)}")
+        bx, by = _BODY_DIRECTIONS[direction]
+        qx, qy, qz, qw = base_quat
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        c, s = math.cos(yaw), math.sin(yaw)
+        return (c * bx - s * by, s * bx + c * by, 0.0)
+    norm = math.sqrt(sum(v * v for v in direction))
+    if norm == 0.0:
+        raise ValueError("push direction vector must not be zero")
+    return (direction[0] / norm, direction[1] / norm, direction[2] / norm)
