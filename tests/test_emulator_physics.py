@@ -253,7 +253,8 @@ def test_latency_in_whole_and_fractional_sim_steps() -> None:
     from minitaur_hil.emulator.latency import delay_in_steps, interpolate
 
     assert delay_in_steps(0.003, 0.001) == (3, 0.0)  # not (2, 0.99999...): 0.003 / 0.001 < 3 in floats
-    assert delay_in_steps(0.0025, 0.001) == (2, pytest.approx(0.5))
+    steps, frac = delay_in_steps(0.0025, 0.001)
+    assert steps == 2 and frac == pytest.approx(0.5)
     with pytest.raises(ValueError, match="latency"):
         delay_in_steps(1.0, 0.001)
     ring = [[float(i)] * 8 for i in range(128)]
