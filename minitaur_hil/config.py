@@ -6,7 +6,7 @@ A robot file describes one robot at the bench (or the built-in emulator)::
     mode = "hardware"                      # "emulator" | "hardware"
     calibration = "calibration/bench.toml"
 
-    [bus]                                  # the motor/IMU CAN bus
+    [bus]                                  # the motor/IMU CAN bus ([[buses]] for several, see BusConfig)
     spec = "socketcan:can0"
     [mocap]
     url = "natnet://192.168.1.10:1510"
@@ -70,8 +70,12 @@ class _Section(BaseModel):
 
 
 class BusConfig(_Section):
-    """The CAN bus carrying the 8 motors and the IMU."""
+    """One CAN bus. A single bus carries all 8 motors and the IMU; with several (``[[buses]]``), each lists its
+    ``motors`` by name and exactly one carries the IMU."""
 
+    name: str = Field(default="main", min_length=1, description="a label for tables and errors")
+    motors: list[str] = Field(default_factory=list, description="motor names on this bus; empty = all 8")
+    imu: bool = Field(default=True, description="the IMU is on this bus")
     spec: str = Field(default="virtual:minitaur", description="bus spec for minitaur_hil.can.spec.open_bus")
     bitrate: int = Field(
         default=1_000_000, ge=125_000, le=1_000_000, description="bit/s; bus-load check only"
@@ -280,7 +284,9 @@ class RobotConfig(BaseModel):
     calibration: Path | None = Field(
         default=None, description="calibration TOML; None = the shipped emulated one"
     )
-    bus: BusConfig = BusConfig()
+    buses: list[BusConfig] = Field(
+        default_factory=lambda: [BusConfig()], description="[bus] (one bus) or [[buses]] (several)"
+    )
     mocap: MocapConfig = MocapConfig()
     rates: RatesConfig = RatesConfig()
     gains: GainsConfig = GainsConfig()
@@ -307,14 +313,63 @@ class RobotConfig(BaseModel):
             raise ValueError(f"motors: {err}") from None
         return self
 
+    @model_validator(mode="before")
+    @classmethod
+    def _one_bus_table(cls, data: Any) -> Any:
+        """``[bus]`` is shorthand for a single entry of ``[[buses]]``."""
+        if isinstance(data, dict) and "bus" in data:
+            if "buses" in data:
+                raise ValueError("bus: give either [bus] (one bus) or [[buses]] (several), not both")
+            data = {**data, "buses": [data["bus"]]}
+            del data["bus"]
+        return data
+
+    @model_validator(mode="after")
+    def _buses_cover_the_motors(self) -> RobotConfig:
+        names = [m.name for m in self.motors]
+        if not self.buses:
+            raise ValueError("buses: at least one bus is needed")
+        if len({b.name for b in self.buses}) != len(self.buses):
+            raise ValueError(f"buses: bus names must be unique, got {[b.name for b in self.buses]}")
+        if sum(b.imu for b in self.buses) != 1:
+            raise ValueError("buses: exactly one bus must carry the IMU (imu = true)")
+        if len(self.buses) == 1:
+            listed = self.buses[0].motors
+            if listed and sorted(listed) != sorted(names):
+                raise ValueError(f"buses.motors: a single bus carries all 8 motors {names}, got {listed}")
+            return self
+        claimed = [n for b in self.buses for n in b.motors]
+        if sorted(claimed) != sorted(names):
+            raise ValueError(
+                f"buses.motors: with several buses every motor is listed on exactly one bus; "
+                f"motors {names}, listed {claimed}"
+            )
+        if self.mode == "emulator":
+            raise ValueError("buses: the emulator serves one bus; several buses need mode = 'hardware'")
+        return self
+
+    @property
+    def bus(self) -> BusConfig:
+        """The bus that carries the IMU (the only bus of a single-bus robot)."""
+        return next(b for b in self.buses if b.imu)
+
+    def bus_motors(self, bus: BusConfig) -> list[str]:
+        """The motor names on ``bus``, in leg-model order."""
+        names = [m.name for m in self.motors]
+        return names if len(self.buses) == 1 else [n for n in names if n in bus.motors]
+
     @model_validator(mode="after")
     def _hardware_needs_real_devices(self) -> RobotConfig:
         if self.mode != "hardware":
             return self
         if self.calibration is None:
             raise ValueError("calibration: a hardware robot needs a calibration file (mode = 'hardware')")
-        if self.bus.spec.startswith("virtual:"):
-            raise ValueError("bus.spec: a hardware robot needs a real bus (socketcan:..., socketcand:...)")
+        for bus in self.buses:
+            if bus.spec.startswith("virtual:"):
+                raise ValueError(
+                    f"bus.spec: a hardware robot needs a real bus (socketcan:..., socketcand:...), "
+                    f"bus {bus.name!r} is {bus.spec!r}"
+                )
         if self.mocap.required and self.mocap.url is None:
             raise ValueError("mocap.url: a hardware robot needs a mocap URL (or mocap.required = false)")
         if self.safestop.damping_s <= 0.0:

@@ -92,3 +92,25 @@ def test_hash_changes_with_content() -> None:
     a = config_hash(RobotConfig())
     assert a == config_hash(load_robot_config(None))
     assert a != config_hash(parse_robot_config({"gains": {"kp": 3.0}}))
+
+
+def test_buses() -> None:
+    left = ["FL-L", "FL-R", "BL-L", "BL-R"]
+    right = ["FR-L", "FR-R", "BR-L", "BR-R"]
+    hardware = {"mode": "hardware", "calibration": "c.toml", "mocap": {"required": False}}
+    two = [
+        {"name": "a", "spec": "socketcan:can0", "motors": left, "imu": True},
+        {"name": "b", "spec": "socketcan:can1", "motors": right, "imu": False},
+    ]
+    cfg = parse_robot_config({**hardware, "buses": two})
+    assert cfg.bus.name == "a" and cfg.bus_motors(cfg.buses[1]) == right
+    with pytest.raises(RobotConfigError, match="not both"):
+        parse_robot_config({**hardware, "buses": two, "bus": {"spec": "socketcan:can0"}})
+    overlap = [two[0], {**two[1], "motors": [*right[:3], "FL-L"]}]
+    with pytest.raises(RobotConfigError, match="exactly one bus"):
+        parse_robot_config({**hardware, "buses": overlap})
+    with pytest.raises(RobotConfigError, match="exactly one bus must carry the IMU"):
+        parse_robot_config({**hardware, "buses": [two[0], {**two[1], "imu": True}]})
+    with pytest.raises(RobotConfigError, match="emulator serves one bus"):
+        parse_robot_config({"buses": [{**two[0], "spec": "virtual:x"}, {**two[1], "spec": "virtual:y"}]})
+    assert parse_robot_config({"bus": {"spec": "virtual:z"}}).bus.spec == "virtual:z"

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.can.socketcand import SocketcandServer
 from minitaur_hil.config import load_robot_config
 from minitaur_hil.control.clock import RealTimeClock
@@ -94,3 +95,72 @@ def test_stand_over_the_hardware_path(bench: Path) -> None:
         assert result.reason is ReasonCode.TIME_LIMIT or result.reason in timing_trips, result.event
         assert result.safe_stop is not None and result.safe_stop.confirmed
         assert loop.status is not None and loop.status.pose is not None and loop.status.pose.tracked
+
+
+@pytest.fixture
+def two_bus_bench(tmp_path: Path) -> Iterator[tuple[Path, list[StandRig]]]:
+    configs = default_motor_configs()
+    left = StandRig(0.005, realtime=True, motors=configs[:4])
+    right = StandRig(0.005, realtime=True, motors=configs[4:])
+    servers = [SocketcandServer(f"virtual:{rig.channel}").start() for rig in (left, right)]
+    calibration = tmp_path / "robot-cal.toml"
+    calibration.write_text(data_dir("calibration").joinpath("emulated.toml").read_text(), encoding="utf-8")
+    names = [[c.name for c in configs[:4]], [c.name for c in configs[4:]]]
+    robot = tmp_path / "robot.toml"
+    robot.write_text(
+        f"""
+name = "two-bus-bench"
+mode = "hardware"
+calibration = "robot-cal.toml"
+[mocap]
+required = false
+[rates]
+bus_multiple = 4
+[gains]
+stand_ramp_s = 0.1
+[safestop]
+damping_s = 0.1
+[safety]
+can_timeout_cycles = 20
+imu_timeout_s = 0.5
+overrun_streak = 1000
+[[buses]]
+name = "left"
+spec = "{servers[0].spec}"
+motors = {names[0]!r}
+imu = true
+reply_timeout_s = 0.05
+[[buses]]
+name = "right"
+spec = "{servers[1].spec}"
+motors = {names[1]!r}
+imu = false
+reply_timeout_s = 0.05
+""".replace("'", '"'),
+        encoding="utf-8",
+    )
+    try:
+        yield robot, [left, right]
+    finally:
+        for server in servers:
+            server.close()
+        left.close()
+        right.close()
+
+
+def test_two_buses(two_bus_bench: tuple[Path, list[StandRig]]) -> None:
+    path, rigs = two_bus_bench
+    config = load_robot_config(path)
+    assert [b.name for b in config.buses] == ["left", "right"] and config.bus.name == "left"
+    with open_robot(config) as robot:
+        assert len(robot.motor_buses) == 2
+        report = run_preflight(robot)
+        rows = {row.name: row for row in report.rows}
+        assert rows["motors reply"].ok and "8/8" in rows["motors reply"].detail
+        assert rows["bus load left"].ok and rows["bus load right"].ok
+        loop = ControlLoop(config, robot.io, robot.clock)
+        result = loop.stand(duration_s=0.2)
+        timing_trips = {ReasonCode.CAN_TIMEOUT, ReasonCode.IMU_TIMEOUT}
+        assert result.reason is ReasonCode.TIME_LIMIT or result.reason in timing_trips, result.event
+        assert result.safe_stop is not None and result.safe_stop.confirmed
+    assert not any(rig.any_enabled() for rig in rigs)

@@ -7,6 +7,7 @@ threads and no blocking beyond the drivers' own ``cycle`` deadline.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,7 +20,16 @@ from minitaur_hil.can.motor_bus import MotorBus, MotorCommand, MotorState
 from minitaur_hil.mocap.source import MocapSource
 from minitaur_hil.robot.io import ImuIO, ImuReading, MocapIO, MotorIO, MotorReadings, PoseReading
 
-__all__ = ["ImuAdapter", "MocapAdapter", "MotorBusAdapter", "RobotIO", "readings_from_states"]
+LOG = logging.getLogger(__name__)
+
+__all__ = [
+    "ImuAdapter",
+    "MocapAdapter",
+    "MotorBusAdapter",
+    "MultiBusAdapter",
+    "RobotIO",
+    "readings_from_states",
+]
 
 
 def readings_from_states(states: list[MotorState]) -> MotorReadings:
@@ -57,6 +67,44 @@ class MotorBusAdapter:
     @property
     def last_round_trip_s(self) -> float:
         return self.bus.stats.last_round_trip_s
+
+
+class MultiBusAdapter:
+    """``MotorIO`` over several buses (``[[buses]]``): each part is an adapter and the leg-model indices of its
+    motors. Buses are cycled one after the other (each waits for its own replies); ``disable`` tries every bus
+    even when one fails."""
+
+    def __init__(self, parts: list[tuple[MotorBusAdapter, list[int]]]) -> None:
+        self.parts = parts
+        self.count = sum(len(indices) for _, indices in parts)
+
+    def enable(self) -> None:
+        for adapter, _ in self.parts:
+            adapter.enable()
+
+    def disable(self) -> tuple[bool, ...]:
+        confirmed = [False] * self.count
+        for adapter, indices in self.parts:
+            try:
+                result = adapter.disable()
+            except Exception:  # one dead bus must not keep the others enabled
+                LOG.exception("disable failed on one bus; the other buses are still disabled")
+                continue
+            for i, ok in zip(indices, result, strict=True):
+                confirmed[i] = ok
+        return tuple(confirmed)
+
+    def cycle(self, q_des: np.ndarray, kp: float, kd: float) -> MotorReadings:
+        n = self.count
+        q, qd, tau, temp = (np.full(n, math.nan) for _ in range(4))
+        fault = [0] * n
+        fresh = [False] * n
+        for adapter, indices in self.parts:
+            part = adapter.cycle(q_des[indices], kp, kd)
+            q[indices], qd[indices], tau[indices], temp[indices] = part.q, part.qd, part.tau, part.temperature
+            for j, i in enumerate(indices):
+                fault[i], fresh[i] = part.fault[j], part.fresh[j]
+        return MotorReadings(q, qd, tau, temp, tuple(fault), tuple(fresh))
 
 
 class ImuAdapter:

@@ -14,9 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from minitaur_hil.can.motor_bus import MotorCommand
+from minitaur_hil.can.motor_bus import MotorCommand, MotorState
+from minitaur_hil.config import BusConfig
 from minitaur_hil.control.devices import readings_from_states
 from minitaur_hil.control.session import RobotSession
+from minitaur_hil.robot.io import MotorReadings
 
 __all__ = ["CheckRow", "PreflightReport", "bus_load", "run_preflight", "worst_case_frame_bits"]
 
@@ -51,18 +53,43 @@ def worst_case_frame_bits(data_bytes: int) -> int:
     return 47 + 8 * data_bytes + (33 + 8 * data_bytes) // 4
 
 
-def bus_load(session: RobotSession, imu_rate_hz: float | None = None) -> float:
-    """Fraction of the bus the loop uses: 8 commands + 8 replies per bus cycle, plus the IMU's frames."""
+def bus_load(session: RobotSession, imu_rate_hz: float | None = None, bus: BusConfig | None = None) -> float:
+    """Fraction of one bus (default: the IMU's) the loop uses: a command and a reply per motor on it per bus
+    cycle, plus the IMU's frames when it carries the IMU."""
     cfg = session.config
-    per_cycle = sum(worst_case_frame_bits(8) + worst_case_frame_bits(m.reply_len) for m in cfg.motors)
-    if imu_rate_hz is not None:
+    bus = bus or cfg.bus
+    names = set(cfg.bus_motors(bus))
+    motors = [m for m in cfg.motors if m.name in names]
+    per_cycle = sum(worst_case_frame_bits(8) + worst_case_frame_bits(m.reply_len) for m in motors)
+    if not bus.imu:
+        imu_hz = 0.0
+    elif imu_rate_hz is not None:
         imu_hz = imu_rate_hz
     elif session.emulator is not None and cfg.emulator.clock == "lockstep":
         imu_hz = cfg.rates.bus_hz  # the lockstep emulator sends one IMU sample per bus cycle
     else:
-        imu_hz = cfg.bus.imu_rate_hz
+        imu_hz = bus.imu_rate_hz
     imu_bits = imu_hz * sum(worst_case_frame_bits(n) for n in _IMU_FRAME_BYTES)
-    return (per_cycle * cfg.rates.bus_hz + imu_bits) / cfg.bus.bitrate
+    return (per_cycle * cfg.rates.bus_hz + imu_bits) / bus.bitrate
+
+
+def _poll(session: RobotSession, cycles: int) -> tuple[list[str], np.ndarray, MotorReadings]:
+    """Limp cycles on every bus; (names, replied in every cycle, last readings), in the buses' order."""
+    names: list[str] = []
+    replied_parts: list[np.ndarray] = []
+    states: list[MotorState] = []
+    for bus in session.motor_buses:
+        if bus.enabled:
+            raise RuntimeError("pre-flight runs with the motors disabled")
+        limp = [MotorCommand.limp()] * len(bus.configs)
+        replied = np.ones(len(bus.configs), dtype=bool)
+        for _ in range(max(cycles, 1)):
+            last = bus.cycle(limp)
+            replied &= np.array([s.fresh for s in last], dtype=bool)
+        names.extend(bus.names)
+        replied_parts.append(replied)
+        states.extend(last)
+    return names, np.concatenate(replied_parts), readings_from_states(states)
 
 
 def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
@@ -70,18 +97,10 @@ def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
 
     (In lockstep emulation each cycle is a physics period of a limp robot, which sinks: keep ``cycles`` small.)"""
     cfg = session.config
-    bus = session.motor_bus
-    if bus.enabled:
-        raise RuntimeError("pre-flight runs with the motors disabled")
-    limp = [MotorCommand.limp()] * len(bus.configs)
-    replied = np.ones(len(bus.configs), dtype=bool)
-    for _ in range(max(cycles, 1)):
-        states = bus.cycle(limp)
-        replied &= np.array([s.fresh for s in states], dtype=bool)
-    readings = readings_from_states(states)
+    names, replied, readings = _poll(session, cycles)
     rows: list[CheckRow] = []
 
-    missing = [name for name, ok in zip(bus.names, replied, strict=True) if not ok]
+    missing = [name for name, ok in zip(names, replied, strict=True) if not ok]
     rows.append(
         CheckRow(
             "motors reply",
@@ -90,7 +109,7 @@ def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
             + (f"; silent: {missing}" if missing else ""),
         )
     )
-    faults = {bus.names[i]: code for i, code in enumerate(readings.fault) if code}
+    faults = {names[i]: code for i, code in enumerate(readings.fault) if code}
     rows.append(CheckRow("motor faults", not faults, "none" if not faults else str(faults)))
     limit = cfg.safety.motor_temperature_max_c
     temps = readings.temperature
@@ -105,7 +124,7 @@ def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
     margin = cfg.safety.joint_margin_rad
     low, high = cfg.legs.joint_min_rad - margin, cfg.legs.joint_max_rad + margin
     q = readings.q
-    outside = [bus.names[i] for i in range(len(q)) if not (np.isfinite(q[i]) and low <= q[i] <= high)]
+    outside = [names[i] for i in range(len(q)) if not (np.isfinite(q[i]) and low <= q[i] <= high)]
     rows.append(
         CheckRow(
             "joint angles in limits",
@@ -130,15 +149,17 @@ def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
     rows.extend(_mocap_rows(session))
     cal = session.calibration
     rows.append(CheckRow("calibration loaded", True, f"{session.calibration_source} (robot {cal.robot!r})"))
-    load = bus_load(session)
-    rows.append(
-        CheckRow(
-            "bus load",
-            load <= cfg.bus.max_load,
-            f"{load * 100:.0f} % of {cfg.bus.bitrate / 1e6:g} Mbit/s at {cfg.rates.bus_hz:g} Hz "
-            f"(limit {cfg.bus.max_load * 100:.0f} %)",
+    for bus in cfg.buses:
+        load = bus_load(session, bus=bus)
+        label = "bus load" if len(cfg.buses) == 1 else f"bus load {bus.name}"
+        rows.append(
+            CheckRow(
+                label,
+                load <= bus.max_load,
+                f"{load * 100:.0f} % of {bus.bitrate / 1e6:g} Mbit/s at {cfg.rates.bus_hz:g} Hz "
+                f"(limit {bus.max_load * 100:.0f} %)",
+            )
         )
-    )
     rows.append(_watchdog_row(session))
     return PreflightReport(tuple(rows))
 

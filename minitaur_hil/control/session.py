@@ -13,8 +13,9 @@ pumps the emulator right after sending, ``MotorBus(after_send=emulator.poll)``; 
 per full set of commands) with a :class:`SimClock` stamped by the IMU's sample time (sim time). Real time runs
 the emulator's own threads with a :class:`RealTimeClock`, like the robot.
 
-Hardware (``mode = "hardware"``): the configured bus, the calibration file applied to the motors and the IMU, the
-mocap URL, and a :class:`RealTimeClock`. Nothing is enabled here; the loop enables motors per episode.
+Hardware (``mode = "hardware"``): the configured bus(es) (several ``[[buses]]`` are cycled one after the other
+behind one ``MultiBusAdapter``), the calibration file applied to the motors and the IMU, the mocap URL, and a
+:class:`RealTimeClock`. Nothing is enabled here; the loop enables motors per episode.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from minitaur_hil.can.motor_bus import MotorBus
 from minitaur_hil.can.spec import open_bus
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.clock import LoopClock, RealTimeClock, SimClock
-from minitaur_hil.control.devices import ImuAdapter, MocapAdapter, MotorBusAdapter, RobotIO
+from minitaur_hil.control.devices import ImuAdapter, MocapAdapter, MotorBusAdapter, MultiBusAdapter, RobotIO
 
 if TYPE_CHECKING:
     from minitaur_hil.emulator.emulator import Emulator
@@ -60,6 +61,12 @@ class RobotSession:
     mocap: MocapSource | None = None
     emulator: Emulator | None = None
     _closers: list[Any] = field(default_factory=list)
+    #: Every bus of the robot (``motor_bus`` is the one with the IMU); one entry on a single-bus robot.
+    motor_buses: list[MotorBus] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.motor_buses:
+            self.motor_buses = [self.motor_bus]
 
     @property
     def is_emulated(self) -> bool:
@@ -195,11 +202,27 @@ def _open_hardware(
 ) -> RobotSession:
     from minitaur_hil.mocap.urls import open_source
 
-    bus = open_bus(config.bus.spec)
-    closers.append(bus.shutdown)
     imu = Imu(config.imu)
-    motor_bus = MotorBus(bus, motors, reply_timeout_s=config.bus.reply_timeout_s, imu=imu)
-    closers.append(motor_bus.close)
+    by_name = {m.name: (i, m) for i, m in enumerate(motors)}
+    buses: list[MotorBus] = []
+    parts: list[tuple[MotorBusAdapter, list[int]]] = []
+    primary: MotorBus | None = None
+    for bus_config in config.buses:
+        names = config.bus_motors(bus_config)
+        bus = open_bus(bus_config.spec)
+        closers.append(bus.shutdown)
+        motor_bus = MotorBus(
+            bus,
+            [by_name[n][1] for n in names],
+            reply_timeout_s=bus_config.reply_timeout_s,
+            imu=imu if bus_config.imu else None,
+        )
+        closers.append(motor_bus.close)
+        buses.append(motor_bus)
+        parts.append((MotorBusAdapter(motor_bus), [by_name[n][0] for n in names]))
+        if bus_config.imu:
+            primary = motor_bus
+    assert primary is not None  # RobotConfig guarantees one bus with the IMU
     mocap = None
     if config.mocap.url is not None:
         mocap = open_source(config.mocap.url)
@@ -207,12 +230,22 @@ def _open_hardware(
         closers.append(mocap.close)
         mocap.wait_for_sample(MOCAP_WAIT_S)
     io = RobotIO(
-        MotorBusAdapter(motor_bus),
+        parts[0][0] if len(parts) == 1 else MultiBusAdapter(parts),
         ImuAdapter(imu, calibration.imu),
         MocapAdapter(mocap, config.mocap.body) if mocap is not None else None,
     )
     return RobotSession(
-        config, io, RealTimeClock(), motor_bus, imu, calibration, source, mocap, None, closers
+        config,
+        io,
+        RealTimeClock(),
+        primary,
+        imu,
+        calibration,
+        source,
+        mocap,
+        None,
+        closers,
+        motor_buses=buses,
     )
 
 
@@ -222,7 +255,9 @@ def describe(session: RobotSession) -> dict[str, str]:
     return {
         "robot": cfg.name,
         "mode": f"{cfg.mode} ({cfg.emulator.clock})" if session.is_emulated else cfg.mode,
-        "bus": session.emulator.can_spec if session.emulator is not None else cfg.bus.spec,
+        "bus": session.emulator.can_spec
+        if session.emulator is not None
+        else ", ".join(f"{b.name}={b.spec}" for b in cfg.buses),
         "mocap": (session.emulator.natnet_url or "-")
         if session.emulator is not None
         else (cfg.mocap.url or "-"),

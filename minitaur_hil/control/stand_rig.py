@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import can
 import numpy as np
 
-from minitaur_hil.can.config import ImuConfig, default_motor_configs
+from minitaur_hil.can.config import ImuConfig, MotorConfig, default_motor_configs
 from minitaur_hil.can.devices import DeviceHost, EmulatedImu, EmulatedMotor, FrameEvent
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.motor_bus import MotorBus
@@ -38,21 +38,30 @@ class StandRig:
     """Device models + joints on a stand, advanced ``period_s`` of sim time per full command set (lockstep) or by
     the elapsed wall time (``realtime``)."""
 
-    def __init__(self, period_s: float, pose: float = 2.0, *, realtime: bool = False) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        pose: float = 2.0,
+        *,
+        realtime: bool = False,
+        motors: Sequence[MotorConfig] | None = None,
+    ) -> None:
+        """:param motors: the motors on this rig's bus (default: all 8 of ``default_motor_configs()``); a subset
+        emulates one bus of a multi-bus robot (the full set that advances the joints is then that subset)."""
         self.period_s = period_s
         self.realtime = realtime
         self._t0 = time.monotonic()
         self.t = 0.0
         self.channel = f"stand-rig-{uuid.uuid4().hex}"
-        self.configs = default_motor_configs()
+        self.configs = list(motors) if motors is not None else default_motor_configs()
         self.motors = [EmulatedMotor(c, clock=self._now) for c in self.configs]
         self.imu = EmulatedImu(ImuConfig())
         self.bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         self.host = DeviceHost(self.bus, self.motors, self.imu)
         self.host.on_after_frame(self._after_frame)
         self.direction = np.array([c.direction for c in self.configs], dtype=float)
-        self.q = np.full(8, pose)  # joint side, rad
-        self.qd = np.zeros(8)
+        self.q = np.full(len(self.configs), pose)  # joint side, rad
+        self.qd = np.zeros(len(self.configs))
         #: Roll as a function of sim time (tests tilt the robot with it).
         self.roll_at: Callable[[float], float] = lambda t: 0.0
         self.motor_bus: MotorBus | None = None
