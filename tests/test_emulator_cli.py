@@ -162,5 +162,5 @@ def test_separate_process_serves_the_motor_bus_and_natnet(emulator_process: dict
     finally:
         bus.shutdown()
     proc = emulator_process["proc"]
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)  # stops as cleanly as Ctrl-C: exit status 0
     assert proc.wait(timeout=20) == 0

@@ -2,6 +2,7 @@
 talk to a running one over its emulator-only control channel (never the CAN bus)."""
 
 import json
+import signal
 import time
 from enum import StrEnum
 from pathlib import Path
@@ -128,12 +129,22 @@ def emulate(
         typer.echo(f"error: cannot serve the emulator: {exc}", err=True)
         raise typer.Exit(EXIT_FAILURE) from None
     try:
+        previous = signal.signal(signal.SIGTERM, _stop_on_sigterm)  # `kill` stops it as cleanly as Ctrl-C
+    except ValueError:  # not the main thread: leave signals alone
+        previous = None
+    try:
         _announce(emulator, json_out)
         _run(emulator, duration)
     except KeyboardInterrupt:
         pass
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         emulator.close()
+
+
+def _stop_on_sigterm(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _announce(emulator: Any, json_out: bool) -> None:
