@@ -77,12 +77,12 @@ def test_declining_the_motion_writes_unverified_directions(tmp_path: Path) -> No
     assert cal.provenance.motors.method == "reference-pose"
 
 
-def test_refuses_existing_or_shipped_outputs_before_touching_motors(tmp_path: Path) -> None:
+def test_refuses_shipped_outputs_and_unreadable_existing_ones_before_touching_motors(tmp_path: Path) -> None:
     out = tmp_path / "robot.toml"
     out.write_text("keep me", encoding="utf-8")
     result = runner.invoke(app, ["calibrate", "motors", "-o", str(out), "--yes"])
-    assert result.exit_code == 2
-    assert "--force" in result.output
+    assert result.exit_code == 2  # an existing output is the starting point, and this one is not TOML
+    assert "not valid TOML" in result.output
     assert out.read_text(encoding="utf-8") == "keep me"
     shipped = shipped_calibration_dir()
     assert shipped is not None
@@ -92,8 +92,31 @@ def test_refuses_existing_or_shipped_outputs_before_touching_motors(tmp_path: Pa
             app, ["calibrate", command, "-o", str(shipped / "emulated.toml"), "--force", "--yes"]
         )
         assert result.exit_code == 2
-        assert "shipped calibration folder" in result.output
+        assert "shipped read-only calibration file" in result.output
     assert (shipped / "emulated.toml").read_bytes() == before
+
+
+def test_existing_output_from_another_file_needs_force(tmp_path: Path) -> None:
+    shipped = shipped_calibration_dir()
+    assert shipped is not None
+    out = tmp_path / "robot.toml"
+    out.write_bytes((shipped / "emulated.toml").read_bytes())
+    args = ["calibrate", "imu", "-o", str(out), "--from", str(shipped / "example_bench.toml"), "--yes"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    assert "--force" in result.output
+    assert out.read_bytes() == (shipped / "emulated.toml").read_bytes()
+
+
+def test_declining_an_in_place_update_writes_nothing(tmp_path: Path) -> None:
+    shipped = shipped_calibration_dir()
+    assert shipped is not None
+    out = tmp_path / "robot.toml"
+    out.write_bytes((shipped / "emulated.toml").read_bytes())
+    result = runner.invoke(app, ["calibrate", "imu", "-o", str(out)], input="n\n")
+    assert result.exit_code == 1
+    assert "update its IMU section in place?" in result.output
+    assert out.read_bytes() == (shipped / "emulated.toml").read_bytes()
 
 
 def test_yes_on_a_real_bus_needs_no_direction_check(tmp_path: Path) -> None:
@@ -198,7 +221,8 @@ def test_scripted_imu_calibration_recovers_hidden_bias(tmp_path: Path) -> None:
     assert imu.pitch_offset == pytest.approx(pitch, abs=0.002)
 
 
-def test_imu_calibration_updates_an_existing_file_in_place(tmp_path: Path) -> None:
+def test_motors_then_imu_on_one_output_updates_it_in_place(tmp_path: Path) -> None:
+    """The README's first calibration: two commands, one file, no --force."""
     out = tmp_path / "robot.toml"
     first = runner.invoke(
         app,
@@ -206,12 +230,9 @@ def test_imu_calibration_updates_an_existing_file_in_place(tmp_path: Path) -> No
     )
     assert first.exit_code == 0, first.output
     motors_before = load_calibration(out).motors
-    result = runner.invoke(
-        app,
-        ["calibrate", "imu", "--from", str(out), "-o", str(out), "--force", "--duration", "0.6"],
-        input="y\n",
-    )
+    result = runner.invoke(app, ["calibrate", "imu", "-o", str(out), "--duration", "0.6"], input="y\ny\n")
     assert result.exit_code == 0, result.output
+    assert "update its IMU section in place?" in result.output
     cal = load_calibration(out)
     assert cal.motors == motors_before
     assert cal.provenance.imu.method == "rest-average"

@@ -14,12 +14,14 @@ from hypothesis import strategies as st
 from minitaur_hil.calibration.model import (
     BUILTIN_RANGE_SETS,
     FORMAT_VERSION,
+    SHIPPED_FILES,
     Calibration,
     CalibrationError,
     ImuCalibration,
     MotorCalibration,
     default_calibration,
     dump_calibration,
+    is_shipped_file,
     load_calibration,
     parse_calibration,
     provenance_now,
@@ -303,17 +305,18 @@ def test_non_utf8_and_missing_files(tmp_path: Path) -> None:
         load_calibration(tmp_path)
 
 
-def test_save_refuses_shipped_folder_and_existing_file(tmp_path: Path) -> None:
+def test_save_refuses_shipped_files_and_existing_file(tmp_path: Path) -> None:
     cal = default_calibration()
     shipped = shipped_calibration_dir()
     assert shipped is not None
-    before = (shipped / "emulated.toml").read_bytes()
-    with pytest.raises(CalibrationError, match="shipped calibration folder"):
-        save_calibration(cal, shipped / "emulated.toml", overwrite=True)
-    with pytest.raises(CalibrationError, match="shipped calibration folder"):
-        save_calibration(cal, shipped / "new.toml")
-    assert (shipped / "emulated.toml").read_bytes() == before
-    assert not (shipped / "new.toml").exists()
+    for name in SHIPPED_FILES:
+        before = (shipped / name).read_bytes()
+        assert is_shipped_file(shipped / name)
+        with pytest.raises(CalibrationError, match="shipped read-only calibration file"):
+            save_calibration(cal, shipped / name, overwrite=True)
+        assert (shipped / name).read_bytes() == before
+    # A new file beside them is the user's own (DESIGN: calibrate writes calibration/<robot>.toml).
+    assert not is_shipped_file(shipped / "my_robot.toml")
 
     target = tmp_path / "robot.toml"
     save_calibration(cal, target)

@@ -44,6 +44,7 @@ __all__ = [
     "IMU_MAX_ANGLE_OFFSET_RAD",
     "IMU_MAX_GYRO_BIAS_RAD_S",
     "REFERENCE_POSE_RAD",
+    "SHIPPED_FILES",
     "Calibration",
     "CalibrationError",
     "ImuCalibration",
@@ -53,6 +54,7 @@ __all__ = [
     "RangeSet",
     "default_calibration",
     "dump_calibration",
+    "is_shipped_file",
     "load_calibration",
     "parse_calibration",
     "provenance_now",
@@ -376,6 +378,19 @@ def dump_calibration(cal: Calibration) -> str:
     return header + tomli_w.dumps(document)
 
 
+#: The read-only defaults shipped in the ``calibration/`` data folder (new files beside them are the user's).
+SHIPPED_FILES = ("emulated.toml", "example_bench.toml")
+
+
+def is_shipped_file(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is one of the shipped read-only calibration files."""
+    shipped = shipped_calibration_dir()
+    if shipped is None:
+        return False
+    target = Path(path).expanduser().absolute().resolve()
+    return any(target == (shipped / name).resolve() for name in SHIPPED_FILES)
+
+
 def shipped_calibration_dir() -> Path | None:
     """The folder holding the shipped read-only calibration files (None where it cannot be found)."""
     from minitaur_hil.resources import data_dir
@@ -393,11 +408,10 @@ def save_calibration(cal: Calibration, path: str | os.PathLike[str], *, overwrit
     :raises CalibrationError: when ``path`` is a shipped read-only file, or exists and ``overwrite`` is False.
     """
     target = Path(path).expanduser().absolute()
-    shipped = shipped_calibration_dir()
-    if shipped is not None and target.resolve().parent == shipped:
+    if is_shipped_file(target):
         raise CalibrationError(
-            f"{target}: refusing to write into the shipped calibration folder {shipped}; "
-            "name a path of your own (e.g. ~/robots/bench.calibration.toml)"
+            f"{target}: refusing to overwrite a shipped read-only calibration file; "
+            "name a path of your own (e.g. calibration/my_robot.toml)"
         )
     if target.exists() and not overwrite:
         raise CalibrationError(f"{target}: exists; pass overwrite=True (CLI: --force) to replace it")

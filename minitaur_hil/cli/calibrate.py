@@ -61,7 +61,14 @@ OutputOpt = Annotated[
         dir_okay=False,
     ),
 ]
-ForceOpt = Annotated[bool, typer.Option("--force", help="Replace the output file if it exists.")]
+ForceOpt = Annotated[
+    bool,
+    typer.Option(
+        "--force",
+        help="Replace an existing output even when starting --from another file (an existing output is "
+        "otherwise updated in place, after a confirmation).",
+    ),
+]
 YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Answer yes to every confirmation (scripted use).")]
 ReplyTimeoutOpt = Annotated[
     float,
@@ -86,15 +93,27 @@ def _console() -> "Console":
     return Console()
 
 
-def _check_output(output: Path, force: bool) -> None:
-    """Exit 2 before any motor is touched if the result could not be written."""
-    from minitaur_hil.calibration.model import shipped_calibration_dir
+def _check_output(output: Path, force: bool, start_from: Path | None, yes: bool, section: str) -> Path | None:
+    """Exit 2 before any motor is touched if the result could not be written; return where to start from.
 
-    shipped = shipped_calibration_dir()
-    if shipped is not None and output.expanduser().absolute().resolve().parent == shipped:
-        _fail(f"{output} is in the shipped calibration folder {shipped}: name a path of your own", 2)
-    if output.exists() and not force:
-        _fail(f"{output} exists: pass --force to replace it (use --from {output} to start from it)", 2)
+    An existing output without ``--from`` is updated in place: it is the starting calibration and only the
+    ``section`` this command measures changes. Replacing it with a result started from another file needs
+    ``--force``.
+    """
+    from minitaur_hil.calibration.model import is_shipped_file
+
+    if is_shipped_file(output):
+        _fail(f"{output} is a shipped read-only calibration file: name a path of your own", 2)
+    if not output.exists():
+        return start_from
+    same = start_from is not None and start_from.resolve() == output.resolve()
+    if start_from is not None and not same and not force:
+        _fail(f"{output} exists: pass --force to replace it with a result started from {start_from}", 2)
+    if start_from is None or same:
+        if not (force or _ask(f"{output} exists: update its {section} section in place?", yes)):
+            _fail("declined; nothing was written", 1)
+        return output
+    return start_from
 
 
 def _target(robot: Path | None, bus: str | None, start_from: Path | None) -> "CalibrationTarget":
@@ -149,11 +168,12 @@ def _refused(err: "CalibrationRefusedError") -> NoReturn:
     )
 
 
-def _save(calibration: "Calibration", output: Path, force: bool) -> None:
+def _save(calibration: "Calibration", output: Path) -> None:
+    """Write the result; ``_check_output`` has already decided that an existing file may be replaced."""
     from minitaur_hil.calibration.model import CalibrationError, save_calibration
 
     try:
-        written = save_calibration(calibration, output, overwrite=force)
+        written = save_calibration(calibration, output, overwrite=True)
     except (CalibrationError, OSError) as err:
         _fail(str(err), 2)
     typer.secho(f"wrote {written}", fg=typer.colors.GREEN)
@@ -247,7 +267,7 @@ def motors(
     from minitaur_hil.calibration.report import motor_table
     from minitaur_hil.can.motor_bus import MotorBusError
 
-    _check_output(output, force)
+    start_from = _check_output(output, force, start_from, yes, "motor")
     target = _target(robot, bus, start_from)
     console = _console()
     console.print(f"[cyan]{target.description}[/cyan]")
@@ -306,7 +326,7 @@ def motors(
     console.print(motor_table(target.base, result.calibration, result.readings, result.flipped(), hidden))
     for warning in result.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
-    _save(result.calibration, output, force)
+    _save(result.calibration, output)
 
 
 def imu(
@@ -338,7 +358,7 @@ def imu(
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
     from minitaur_hil.calibration.report import imu_table
 
-    _check_output(output, force)
+    start_from = _check_output(output, force, start_from, yes, "IMU")
     target = _target(robot, bus, start_from)
     console = _console()
     console.print(f"[cyan]{target.description}[/cyan]")
@@ -372,7 +392,7 @@ def imu(
             _refused(err)
         truth = rig.imu_truth if rig is not None else None
     console.print(imu_table(result.calibration, result.statistics, truth))
-    _save(result.calibration, output, force)
+    _save(result.calibration, output)
 
 
 def show(
