@@ -3,6 +3,7 @@ talk to a running one over its emulator-only control channel (never the CAN bus)
 
 import json
 import signal
+import sys
 import time
 from enum import StrEnum
 from pathlib import Path
@@ -134,7 +135,7 @@ def emulate(
         previous = None
     try:
         _announce(emulator, json_out)
-        _run(emulator, duration)
+        _run(emulator, duration, live=not json_out and sys.stdout.isatty())
     except KeyboardInterrupt:
         pass
     finally:
@@ -169,10 +170,51 @@ def _announce(emulator: Any, json_out: bool) -> None:
     typer.echo("robot config: bus.spec = the can address, mocap.url = the natnet address. Ctrl-C stops.")
 
 
-def _run(emulator: Any, duration: float) -> None:
+def _run(emulator: Any, duration: float, live: bool) -> None:
+    """Wait for Ctrl-C (or ``duration``); on a terminal, show a live view of the robot."""
     start = time.monotonic()
-    while duration <= 0.0 or time.monotonic() - start < duration:
-        time.sleep(0.05 if duration <= 0.0 else min(0.05, max(0.0, duration - (time.monotonic() - start))))
+
+    def remaining() -> float:
+        return 0.5 if duration <= 0.0 else max(0.0, duration - (time.monotonic() - start))
+
+    if not live:
+        while duration <= 0.0 or remaining() > 0.0:
+            time.sleep(min(0.05, remaining()))
+        return
+    from rich.live import Live
+
+    t_sim0, t0 = emulator.sim_time, time.monotonic()
+    with Live(_live_table(emulator, 0.0), refresh_per_second=4) as view:
+        while duration <= 0.0 or remaining() > 0.0:
+            time.sleep(min(0.25, remaining()))
+            elapsed = time.monotonic() - t0
+            view.update(_live_table(emulator, (emulator.sim_time - t_sim0) / elapsed if elapsed > 0 else 0.0))
+
+
+def _live_table(emulator: Any, rtf: float) -> Table:
+    s = emulator.status()
+    table = Table(title="emulator (Ctrl-C stops)")
+    for column in (
+        "sim time (s)",
+        "real-time factor",
+        "control steps",
+        "base z (m)",
+        "roll pitch (rad)",
+        "NatNet clients",
+        "overruns",
+    ):
+        table.add_column(column, justify="right")
+    clients = len(emulator.natnet.clients) if emulator.natnet is not None else 0
+    table.add_row(
+        f"{s['sim_time']:.2f}",
+        f"{rtf:.2f}x",
+        str(s["control_steps"]),
+        f"{s['base_pos'][2]:.3f}",
+        f"{s['roll']:+.2f} {s['pitch']:+.2f}",
+        str(clients),
+        str(s["realtime_overruns"]),
+    )
+    return table
 
 
 def _client(control: str) -> Any:
