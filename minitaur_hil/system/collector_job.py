@@ -15,12 +15,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from minitaur_hil.config import RobotConfig, config_hash
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Spool, check_collector_id, write_atomic
-from minitaur_hil.system.trainer import TrainerError, exploration_rng, open_robot_seeded
+from minitaur_hil.system.trainer import TrainerError, exploration_rng, log_attachments, open_robot_seeded
 from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
 
 
@@ -55,7 +57,7 @@ def run_collector(
     handshake_wait_s: float = 2.0,
 ) -> int:
     """Collect until stopped (or ``max_episodes``); returns the number of episodes collected."""
-    from minitaur_hil.logs.recorder import EpisodeRecorder
+    from minitaur_hil.logs.recorder_api import open_recorder
     from minitaur_hil.robot.observation import ACT_DIM
     from minitaur_hil.system.collector import Collector
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
@@ -69,7 +71,12 @@ def run_collector(
     spool = Spool(run.spool(collector_id))
     seq = load_next_seq(run, collector_id, spool)
     client = CollectorClient(endpoints, collector_id, cfg_hash, spool, keys=keys)
-    recorder = EpisodeRecorder(run.episodes / collector_id, {}, {"config_hash": cfg_hash, "collector": collector_id})
+    recorder = open_recorder(
+        run.episodes / collector_id,
+        log_attachments(robot, tomli_w.dumps(robot.model_dump(mode="json", exclude_none=True)).encode()),
+        {"config_hash": cfg_hash, "collector": collector_id},
+        writer="thread" if robot.is_emulated else "process",
+    )
     operator = OperatorStop()
     stop = stop or threading.Event()
     weights: dict[str, Any] | None = None

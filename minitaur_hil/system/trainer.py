@@ -86,10 +86,11 @@ def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume
     return run_hash
 
 
-def _attachments(run: RunDir, robot: RobotConfig) -> dict[str, bytes]:
+def log_attachments(robot: RobotConfig, config_toml: bytes) -> dict[str, bytes]:
+    """What every MCAP log carries: the effective config, the DBC files and the calibration in force."""
     from minitaur_hil.resources import data_dir
 
-    files: dict[str, bytes] = {"config.toml": run.config.read_bytes()}
+    files: dict[str, bytes] = {"config.toml": config_toml}
     for name in ("mit_motor.dbc", "imu.dbc"):
         entry = data_dir("drivers").joinpath(name)
         if entry.is_file():
@@ -97,8 +98,6 @@ def _attachments(run: RunDir, robot: RobotConfig) -> dict[str, bytes]:
     calibration = robot.calibration or Path(str(data_dir("calibration").joinpath("emulated.toml")))
     if Path(calibration).is_file():
         files["calibration.toml"] = Path(calibration).read_bytes()
-        if not run.calibration.exists():
-            run.calibration.write_bytes(files["calibration.toml"])
     return files
 
 
@@ -113,7 +112,7 @@ def train_in_process(
     max_episodes: int | None = None,
 ) -> TrainSummary:
     """Train until ``train.total_steps`` control steps were collected (or ``max_episodes`` more episodes)."""
-    from minitaur_hil.logs.recorder import EpisodeRecorder
+    from minitaur_hil.logs.recorder_api import open_recorder
     from minitaur_hil.robot.observation import ACT_DIM
     from minitaur_hil.system.collector import Collector
     from minitaur_hil.system.learner import Learner
@@ -130,7 +129,14 @@ def train_in_process(
     link_hash = config_hash(robot)
     learner = Learner(run, robot, train, resume=resume)
     sac = learner.sac_cfg
-    recorder = EpisodeRecorder(run.episodes, _attachments(run, robot), {"config_hash": run_hash, "robot": robot.name})
+    attachments = log_attachments(robot, run.config.read_bytes())
+    if "calibration.toml" in attachments and not run.calibration.exists():
+        run.calibration.write_bytes(attachments["calibration.toml"])
+    # On the robot the encoding and disk writes get a process of their own, off the control loop's GIL.
+    recorder = open_recorder(
+        run.episodes, attachments, {"config_hash": run_hash, "robot": robot.name},
+        writer="thread" if robot.is_emulated else "process",
+    )
     operator = OperatorStop()
     split = TimeSplit()
     started = time.monotonic()
