@@ -128,3 +128,25 @@ def test_watchdog_margin_on_hardware(fresh: RobotSession) -> None:
     fast = dataclasses.replace(fresh, emulator=None, config=config(rates={"bus_multiple": 4}))
     row = next(r for r in run_preflight(fast).rows if r.name == "command rate vs motor watchdog")
     assert row.ok
+
+
+def test_key_stop_ends_one_episode_ctrl_c_at_the_prompt_ends_the_run(fresh: RobotSession) -> None:
+    loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
+    calls = [0]
+
+    def policy(_: np.ndarray) -> np.ndarray:
+        calls[0] += 1
+        if calls[0] == 2:
+            loop.operator.request("key")
+        return np.zeros(8)
+
+    prompts: list[str] = []
+
+    def ask(text: str) -> str:
+        prompts.append(text)
+        loop.operator.request("ctrl-c")  # pressed while the prompt waits
+        return ""
+
+    run = run_bench(fresh, loop, policy, 3, ask=ask, say=lambda text: None)
+    assert run.results[0].reason.value == "operator_stop" and len(prompts) == 1
+    assert len(run.results) == 1 and run.stopped_by_operator

@@ -170,6 +170,26 @@ def _key_stop(operator: "OperatorStop") -> Iterator[None]:
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
 
+def _ask(console: Console, operator: "OperatorStop") -> Any:
+    """The reset prompt's reader: on a terminal it also returns "s" when Ctrl-C or SIGTERM arrives meanwhile
+    (the signal handlers only set the operator flag, so a plain input() would wait for Enter)."""
+
+    def ask(text: str) -> str:
+        if not sys.stdin.isatty():
+            return console.input(text)
+        import select
+
+        console.print(text, end="")
+        while not operator.requested:
+            ready, _, _ = select.select([sys.stdin], [], [], 0.2)
+            if ready:
+                return sys.stdin.readline()
+        console.print()
+        return "s"
+
+    return ask
+
+
 def _live(loop: "ControlLoop") -> contextlib.AbstractContextManager[Any]:
     stack = contextlib.ExitStack()
     stack.enter_context(_key_stop(loop.operator))
@@ -282,7 +302,7 @@ def walk(
                 auto_reset=auto_reset,
                 first_index=first,
                 say=console.print,
-                ask=lambda text: console.input(text),
+                ask=_ask(console, loop.operator),
                 show_preflight=lambda report: console.print(_preflight_table(report)),
                 episode_context=lambda index: _live(loop),
             )

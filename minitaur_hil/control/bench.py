@@ -129,12 +129,14 @@ def run_bench(
         if last:
             say(reset_prompt(result, None))
             break
+        loop.operator.clear()  # a key stop ended this episode only; a Ctrl-C at the prompt sets it again
         if auto_reset:
             say(reset_prompt(result, None))
-            loop.operator.clear()
             continue
         while True:
             choice = parse_reset_answer(ask(reset_prompt(result, index + 1)))
+            if loop.operator.reason in {"ctrl-c", "sigterm"}:
+                choice = ResetChoice.STOP  # a Ctrl-C or SIGTERM at the prompt ends the run
             if choice is ResetChoice.STOP:
                 run.stopped_by_operator = True
                 return run
