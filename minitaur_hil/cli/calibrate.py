@@ -362,6 +362,10 @@ def imu(
     target = _target(robot, bus, start_from)
     console = _console()
     console.print(f"[cyan]{target.description}[/cyan]")
+    console.print(
+        "The motors get zero-gain polls while the IMU is read: an enabled motor would go limp, so the robot "
+        "must rest on its body or a level stand, not stand on its legs."
+    )
     if not _ask(f"Robot on a level surface, at rest, nobody touching it, for {duration_s:.1f} s?", yes):
         _fail("declined", 1)
 
