@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -39,7 +41,7 @@ def make_ours(device: str) -> Callable[[int], None]:
         np.zeros(t, bool),
         np.r_[np.zeros(t - 1, bool), True],
     )
-    agent = SACAgent(OBS, ACT, SACConfig(batch_size=BATCH), device=device, seed=0)
+    agent = SACAgent(OBS, ACT, SACConfig(batch_size=BATCH), device=device, seed=0, tune_allocator=False)
 
     def run(n: int) -> None:
         for _ in range(n):
@@ -102,6 +104,33 @@ def measure(run: Callable[[int], None], updates: int) -> float:
     return updates / (time.perf_counter() - t0)
 
 
+class ChildSB3:
+    """SB3 in a child process that never had glibc's malloc thresholds changed ("as shipped")."""
+
+    def __init__(self, device: str, threads: int, warmup: int) -> None:
+        cmd = [sys.executable, __file__, "--serve-sb3", device, "--threads", str(threads)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self(warmup)
+
+    def __call__(self, updates: int) -> float:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(f"{updates}\n")
+        self.proc.stdin.flush()
+        return float(self.proc.stdout.readline())
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(timeout=60)
+
+
+def serve_sb3(device: str, threads: int) -> None:
+    torch.set_num_threads(threads)
+    run = make_sb3(device)
+    for line in sys.stdin:
+        print(measure(run, int(line)), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -111,32 +140,64 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=200, help="warm-up updates before timing (default 200)")
     parser.add_argument("--threads", default="1,2", help="CPU thread counts, comma separated (default 1,2)")
     parser.add_argument("--no-cuda", action="store_true", help="skip the cuda rows even when cuda is present")
+    parser.add_argument("--serve-sb3", metavar="DEVICE", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.serve_sb3:
+        serve_sb3(args.serve_sb3, int(args.threads))
+        return
+    from minitaur_hil.rl.cpu_tuning import default_malloc, tune_malloc
+
     settings = [("cpu", int(t)) for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:
         settings.append(("cuda", 1))
+    names = ("ours", "sb3", "sb3+malloc")
     rows = []
     for device, threads in settings:
         torch.set_num_threads(threads)
-        impls = {"ours": make_ours(device), "sb3": make_sb3(device)}
-        for run in impls.values():
-            run(args.warmup)
-        rates: dict[str, list[float]] = {name: [] for name in impls}
+        ours, sb3_tuned = make_ours(device), make_sb3(device)
+        child = ChildSB3(device, threads, args.warmup)
+        ours(args.warmup)
+        sb3_tuned(args.warmup)
+
+        def run_ours(n: int, f: Callable[[int], None] = ours) -> float:
+            tune_malloc()
+            return measure(f, n)
+
+        def run_sb3_tuned(n: int, f: Callable[[int], None] = sb3_tuned) -> float:
+            tune_malloc()
+            return measure(f, n)
+
+        impls: dict[str, Callable[[int], float]] = {
+            "ours": run_ours,
+            "sb3": child,
+            "sb3+malloc": run_sb3_tuned,
+        }
+        rates: dict[str, list[float]] = {name: [] for name in names}
         for rep in range(args.reps):
-            order = list(impls) if rep % 2 == 0 else list(reversed(impls))
+            order = list(names) if rep % 2 == 0 else list(reversed(names))
             for name in order:
-                rates[name].append(measure(impls[name], args.updates))
+                rates[name].append(impls[name](args.updates))
+        child.close()
+        default_malloc()
         med = {k: statistics.median(v) for k, v in rates.items()}
-        per_rep = statistics.median(o / s for o, s in zip(rates["ours"], rates["sb3"], strict=True))
-        rows.append((device, threads, med["ours"], med["sb3"], med["ours"] / med["sb3"], per_rep, rates))
+        per_rep = {
+            base: statistics.median(o / s for o, s in zip(rates["ours"], rates[base], strict=True))
+            for base in ("sb3", "sb3+malloc")
+        }
+        rows.append((device, threads, med, per_rep, rates))
     print(f"SAC update throughput: obs {OBS}, act {ACT}, batch {BATCH}, 2x256, torch {torch.__version__}")
+    print("sb3 = SB3 as shipped (own process); sb3+malloc = SB3 with our glibc malloc thresholds")
     header = (
-        f"{'device':<6} {'threads':>7} {'ours upd/s':>11} {'SB3 upd/s':>10} {'ratio':>6} {'ratio/rep':>9}"
+        f"{'device':<6} {'threads':>7} {'ours':>8} {'sb3':>8} {'sb3+malloc':>10} "
+        f"{'ours/sb3':>9} {'ours/sb3+malloc':>15}"
     )
-    print(header)
+    print(header + "   (updates/s, medians; ratios = median of per-repetition ratios)")
     print("-" * len(header))
-    for device, threads, ours, sb3, ratio, per_rep, _ in rows:
-        print(f"{device:<6} {threads:>7} {ours:>11.1f} {sb3:>10.1f} {ratio:>6.2f} {per_rep:>9.2f}")
+    for device, threads, med, per_rep, _ in rows:
+        print(
+            f"{device:<6} {threads:>7} {med['ours']:>8.1f} {med['sb3']:>8.1f} {med['sb3+malloc']:>10.1f} "
+            f"{per_rep['sb3']:>9.2f} {per_rep['sb3+malloc']:>15.2f}"
+        )
     for device, threads, *_, rates in rows:
         raw = {k: [round(x) for x in v] for k, v in rates.items()}
         print(f"raw {device}/{threads}: {raw}")

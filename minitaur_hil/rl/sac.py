@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from minitaur_hil.rl.config import SACConfig
+from minitaur_hil.rl.cpu_tuning import tune_malloc
 from minitaur_hil.rl.flat_adam import FlatAdam, bind_to_flat, flatten_parameters
 from minitaur_hil.rl.networks import GaussianActor, TwinCritic
 from minitaur_hil.rl.replay import Batch
@@ -49,6 +50,8 @@ class SACAgent:
     :param cfg: hyperparameters (paper defaults).
     :param device: "cpu", "cuda", "cuda:1" or "auto".
     :param seed: seeds parameter initialisation and the agent's own sampling generator.
+    :param tune_allocator: on CPU, raise glibc's malloc thresholds for the whole process (see cpu_tuning.py;
+        ~20 % faster updates).
     """
 
     def __init__(
@@ -58,12 +61,15 @@ class SACAgent:
         cfg: SACConfig | None = None,
         device: str | torch.device = "cpu",
         seed: int | None = None,
+        tune_allocator: bool = True,
     ) -> None:
         self.cfg = cfg if cfg is not None else SACConfig()
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.device = resolve_device(device)
         self.target_entropy = self.cfg.resolved_target_entropy(act_dim)
+        if tune_allocator and self.device.type == "cpu":
+            tune_malloc()
         init_gen = torch.Generator().manual_seed(seed) if seed is not None else None
         with torch.random.fork_rng(devices=[]):
             if init_gen is not None:
@@ -142,13 +148,14 @@ class SACAgent:
             q_next = self.critic_target(next_obs, next_a).min(dim=0).values
             target_q = rew + cfg.gamma * (1.0 - term) * (q_next - alpha * next_logp)
 
-        q = self.critic(obs, act)
+        proj = self.critic.project_obs(obs)  # shared by Q(s, a) and Q(s, pi(s))
+        q = self.critic.from_projection(proj, act)
         # 0.5 * sum over both critics of the MSE (the paper's J_Q per critic; SB3's scaling).
         critic_loss = 0.5 * (q - target_q).square().mean(dim=1).sum()
         total = critic_loss
         if do_actor:
             a_pi, logp = self.actor.sample(obs, self.generator)
-            q_pi = self.critic(obs, a_pi, detach_weights=True).min(dim=0).values
+            q_pi = self.critic.from_projection(proj.detach(), a_pi, detach_weights=True).min(dim=0).values
             actor_loss = (alpha * logp - q_pi).mean()
             gap = logp.detach() + self.target_entropy
             if cfg.alpha_loss == "log_alpha":

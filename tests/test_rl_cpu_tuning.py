@@ -1,0 +1,44 @@
+"""The malloc tuning removes the per-update page faults that fresh mmaps of activation buffers cost."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent(
+    """
+    import resource, sys
+    import numpy as np
+    from minitaur_hil.rl.config import SACConfig
+    from minitaur_hil.rl.replay import Batch
+    from minitaur_hil.rl.sac import SACAgent
+    rng = np.random.default_rng(0)
+    n = 256
+    batch = Batch(rng.normal(size=(n, 112)).astype(np.float32), rng.uniform(-1, 1, (n, 8)).astype(np.float32),
+                  rng.normal(size=n).astype(np.float32), rng.normal(size=(n, 112)).astype(np.float32),
+                  np.zeros(n, np.float32), np.zeros(n, np.float32))
+    agent = SACAgent(112, 8, SACConfig(), seed=0, tune_allocator=sys.argv[1] == "1")
+    for _ in range(10):
+        agent.update(batch)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        agent.update(batch)
+    print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 20)
+    """
+)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
+def test_tuned_allocator_has_almost_no_page_faults_per_update() -> None:
+    def faults(tuned: bool) -> float:
+        out = subprocess.run(
+            [sys.executable, "-c", SCRIPT, "1" if tuned else "0"], capture_output=True, text=True, check=True
+        )
+        return float(out.stdout.strip())
+
+    tuned, untuned = faults(True), faults(False)
+    assert tuned < 20, tuned
+    assert untuned > 10 * max(tuned, 1.0), (tuned, untuned)
