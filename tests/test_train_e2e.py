@@ -68,3 +68,33 @@ def test_train_resume_in_emulator(tmp_path: Path) -> None:
     assert int(rows[-1]["updates"]) == int(rows[-1]["total_steps"]) - 60
     assert int(rows[-1]["policy_version"]) > 0  # later episodes ran the learned policy
     assert len(Inbox(run / "replay")) == len(rows)
+
+
+@pytest.mark.slow
+def test_prompted_resets_continue_rerun_preflight_and_stop(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without --auto-reset the trainer asks between episodes: Enter continues, r re-runs the pre-flight, s stops."""
+    from minitaur_hil.config import load_robot_config
+    from minitaur_hil.system.config import load_train_config
+    from minitaur_hil.system.trainer import train_in_process
+
+    robot_file = tmp_path / "robot.toml"
+    robot_file.write_text(ROBOT_TOML)
+    train_file = tmp_path / "train.toml"
+    train_file.write_text(TRAIN_TOML)
+    answers = iter(["", "r", "", "s"])
+    prompts: list[str] = []
+
+    def fake_input(prompt: str = "") -> str:
+        prompts.append(prompt)
+        return next(answers)
+
+    monkeypatch.setattr("builtins.input", fake_input)
+    summary = train_in_process(
+        load_robot_config(robot_file), load_train_config(train_file, total_steps=10_000), tmp_path / "run",
+        auto_reset=False,
+    )  # fmt: skip
+    assert summary.stopped_by_operator
+    assert summary.episodes == 3  # Enter after 1, r + Enter after 2, s after 3
+    assert len(prompts) == 4 and all("Reset the robot" in p for p in prompts)
+    assert "Episode 0 ended after 40 steps" in prompts[0]
+    assert len(read_csv(tmp_path / "run" / "metrics.csv")) == 3

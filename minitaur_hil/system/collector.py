@@ -1,7 +1,6 @@
 """The collector: the control loop plus what turns its episodes into records for the learner and the log.
 
-One :meth:`Collector.run_episode` = reset (automatic in the emulator, the operator's on the robot) → the
-control loop's episode (enable, stand up, policy steps, SafeStop) → an :class:`Episode` carrying the steps
+One :meth:`Collector.run_episode` = the control loop's episode (enable, stand up, policy steps, SafeStop) → an :class:`Episode` carrying the steps
 and every mocap sample of the robot's body that arrived meanwhile, all on the common clock. The MCAP
 recorder gets every step (through the loop's non-blocking sink) and every raw CAN frame (from the motor
 bus's frame tap).
@@ -10,7 +9,6 @@ bus's frame tap).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -91,13 +89,6 @@ class Collector:
             pos=np.array([s.pos for s in mine], dtype=np.float64),
             tracked=np.array([s.tracked and s.valid for s in mine], dtype=bool),
         )
-
-    def reset_robot(self, prompt: Callable[[], None] | None = None) -> None:
-        """Put the robot back at the start: the emulator resets itself; a person resets the real one."""
-        if self.session.emulator is not None:
-            self.session.emulator.reset()
-        elif prompt is not None:
-            prompt()
 
     def run_episode(
         self, policy: Policy, *, episode_index: int, seq: int, policy_version: int, policy_age_s: float

@@ -59,6 +59,7 @@ def run_collector(
     """Collect until stopped (or ``max_episodes``); returns the number of episodes collected."""
     from minitaur_hil.logs.recorder_api import open_recorder
     from minitaur_hil.robot.observation import ACT_DIM
+    from minitaur_hil.system.bench_flow import BenchFlow, RunStopError
     from minitaur_hil.system.collector import Collector
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
 
@@ -88,9 +89,12 @@ def run_collector(
         while not client.connected and time.monotonic() < deadline:
             client.service(timeout_s=0.05)
         with operator.signals(), open_robot_seeded(robot, seed + seq) as session:
+            say = console.print if console is not None else print
+            flow = BenchFlow(session, operator, auto_reset, ask=input, say=say)
             collector = Collector(session, robot, collector_id, recorder, operator=operator)
             try:
-                while not (stop.is_set() or operator.requested):
+                flow.before_first()
+                while not stop.is_set():
                     if max_episodes is not None and collected >= max_episodes:
                         break
                     client.service()
@@ -104,7 +108,7 @@ def run_collector(
                     else:
                         policy = GaussianNumpyPolicy(weights["policy_npz"], rng, int(weights["policy_version"]))
                         age = max(0.0, time.time() - float(weights["created_t"]))
-                    collector.reset_robot(None if auto_reset else _prompt_reset)
+                    flow.reset_before_episode()
                     done = collector.run_episode(
                         policy, episode_index=seq, seq=seq, policy_version=policy.version, policy_age_s=age
                     )
@@ -112,6 +116,9 @@ def run_collector(
                     seq += 1
                     write_atomic(_state_path(run, collector_id), json.dumps({"next_seq": seq}).encode())
                     collected += 1
+                    more = max_episodes is None or collected < max_episodes
+                    if not flow.after_episode(done.result, seq, more):
+                        break
                     if console is not None:
                         console.print(
                             f"episode {seq - 1}: {done.episode.steps} steps, {done.episode.end_reason}, "
@@ -120,11 +127,11 @@ def run_collector(
             finally:
                 collector.close()
         client.flush(flush_timeout_s)
+    except RunStopError as exc:
+        client.flush(flush_timeout_s)
+        raise TrainerError(str(exc), exc.exit_code) from exc
     finally:
         client.close()
         recorder.close()
     return collected
 
-
-def _prompt_reset() -> None:
-    input("Reset the robot to its start pose, then press Enter to start the next episode: ")

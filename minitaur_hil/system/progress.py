@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any, Self
 
@@ -39,6 +40,22 @@ class TrainProgress:
     def __exit__(self, *exc: object) -> None:
         if self._progress is not None:
             self._progress.stop()
+
+    def ask(self, prompt: str) -> str:
+        """Ask the operator, with the live bar paused so the prompt stays readable."""
+        if self._progress is not None:
+            self._progress.stop()
+        try:
+            return self.console.input(prompt) if self.console is not None else input(prompt)
+        finally:
+            if self._progress is not None:
+                self._progress.start()
+
+    def say(self, text: str) -> None:
+        if self.console is not None:
+            self.console.print(text)
+        else:
+            sys.stdout.write(text + "\n")
 
     def episode(self, row: dict[str, Any], counters: dict[str, int]) -> None:
         now = time.monotonic()

@@ -114,6 +114,7 @@ def train_in_process(
     """Train until ``train.total_steps`` control steps were collected (or ``max_episodes`` more episodes)."""
     from minitaur_hil.logs.recorder_api import open_recorder
     from minitaur_hil.robot.observation import ACT_DIM
+    from minitaur_hil.system.bench_flow import BenchFlow, RunStopError, print_preflight
     from minitaur_hil.system.collector import Collector
     from minitaur_hil.system.learner import Learner
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
@@ -143,11 +144,15 @@ def train_in_process(
     episodes_this_run = 0
     policy_blob: tuple[int, bytes] | None = None
     progress = TrainProgress(console, train.total_steps, learner.counters["env_steps"])
+    stopped = False
     try:
         with operator.signals(), open_robot_seeded(robot, train.seed) as session, progress:
+            flow = BenchFlow(session, operator, auto_reset, ask=progress.ask, say=progress.say,
+                             show_preflight=print_preflight(console) if console is not None else None)  # fmt: skip
             collector = Collector(session, robot, COLLECTOR_ID, recorder, operator=operator)
             try:
-                while learner.counters["env_steps"] < train.total_steps and not operator.requested:
+                flow.before_first()
+                while learner.counters["env_steps"] < train.total_steps and not stopped:
                     if max_episodes is not None and episodes_this_run >= max_episodes:
                         break
                     index = learner.counters["episodes"]
@@ -160,7 +165,7 @@ def train_in_process(
                             policy_blob = learner.export_weights(link_hash)
                         policy = GaussianNumpyPolicy(policy_blob[1], rng, policy_blob[0])
                     with split.measure("reset"):
-                        collector.reset_robot(None if auto_reset else _prompt_reset)
+                        flow.reset_before_episode()
                     collected = collector.run_episode(
                         policy, episode_index=index, seq=index, policy_version=policy.version, policy_age_s=0.0
                     )
@@ -176,10 +181,16 @@ def train_in_process(
                         learner.checkpoint({"trainer": "in_process"})
                     episodes_this_run += 1
                     progress.episode(rows[-1] if rows else {}, learner.counters)
+                    more = learner.counters["env_steps"] < train.total_steps and (
+                        max_episodes is None or episodes_this_run < max_episodes
+                    )
+                    stopped = not flow.after_episode(collected.result, learner.counters["episodes"], more) and more
             finally:
                 collector.close()
         if learner.counters["updates"]:
             learner.export_weights(link_hash)  # policy/latest.npz is the policy after the last update
+    except RunStopError as exc:
+        raise TrainerError(str(exc), exc.exit_code) from exc
     finally:
         recorder.close()
         learner.close()
@@ -187,7 +198,7 @@ def train_in_process(
     speed = float(rows[-1]["speed_m_s"]) if episodes_this_run and rows else 0.0
     return TrainSummary(
         run.root, last["episodes"], last["env_steps"], last["updates"], time.monotonic() - started, speed,
-        operator.requested, split.totals(),
+        stopped or operator.requested, split.totals(),
     )  # fmt: skip
 
 
@@ -202,6 +213,3 @@ def open_robot_seeded(robot: RobotConfig, seed: int) -> Any:
     except (OSError, ValueError, RuntimeError) as exc:
         raise TrainerError(f"cannot open the robot {robot.name!r}: {exc}") from exc
 
-
-def _prompt_reset() -> None:
-    input("Reset the robot to its start pose, then press Enter to start the next episode: ")
