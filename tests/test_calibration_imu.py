@@ -92,7 +92,9 @@ def test_refuses_when_the_robot_rocks(rig_bus: tuple[BenchRig, MotorBus]) -> Non
 
 def test_refuses_a_slow_tilt(rig_bus: tuple[BenchRig, MotorBus]) -> None:
     rig, bus = rig_bus
-    rig.set_imu(ImuTruth(tilt_rad_s=0.006))
+    rig.set_imu(
+        ImuTruth(tilt_rad_s=0.005)
+    )  # drift 3.75 mrad over the second quarter to the last, std 1.4 mrad
     with pytest.raises(CalibrationRefusedError, match="drifted") as info:
         calibrate_imu(pump_through_motor_bus(bus), BASE, limits=LIMITS)
     assert _reasons(info.value) == {"moving"}

@@ -114,7 +114,8 @@ def test_a_motor_that_stays_silent_fails_verification(rig: BenchRig) -> None:
 
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError) as info:
         safe_zero(bus, ["BR-L"], confirm=confirm_then_motor_dies, settings=SETTINGS)
-    assert "did not report |position|" in str(info.value)
+    assert _reasons(info.value) == {("bus", "aborted")}
+    assert "BR-L" in str(info.value)
 
 
 def test_reference_pose_zero_then_offsets_are_minus_direction_times_pose(rig: BenchRig) -> None:
