@@ -92,9 +92,8 @@ def test_refuses_when_the_robot_rocks(rig_bus: tuple[BenchRig, MotorBus]) -> Non
 
 def test_refuses_a_slow_tilt(rig_bus: tuple[BenchRig, MotorBus]) -> None:
     rig, bus = rig_bus
-    rig.set_imu(
-        ImuTruth(tilt_rad_s=0.005)
-    )  # drift 3.75 mrad over the second quarter to the last, std 1.4 mrad
+    # Over 1 s: the last quarter's mean 3.75 mrad above the first's (> 3), std 1.4 mrad (< 2): drift, not rocking.
+    rig.set_imu(ImuTruth(tilt_rad_s=0.005))
     with pytest.raises(CalibrationRefusedError, match="drifted") as info:
         calibrate_imu(pump_through_motor_bus(bus), BASE, limits=LIMITS)
     assert _reasons(info.value) == {"moving"}
