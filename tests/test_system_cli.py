@@ -50,3 +50,15 @@ def test_learner_off_loopback_needs_keys(tmp_path: Path) -> None:
     assert result.exit_code == 2 and "CURVE keys are required" in result.output
     result = runner.invoke(app, ["collect", "--learner", "10.1.2.3", "--run-dir", str(tmp_path / "c")])
     assert result.exit_code == 2 and "CURVE keys are required" in result.output
+
+
+def test_auto_reset_refused_on_hardware(tmp_path: Path) -> None:
+    robot = tmp_path / "bench.toml"
+    calibration = Path(__file__).resolve().parent.parent / "calibration" / "example_bench.toml"
+    robot.write_text(
+        f'mode = "hardware"\ncalibration = "{calibration}"\n[bus]\nspec = "socketcand:127.0.0.1:1"\n'
+        '[mocap]\nurl = "natnet://127.0.0.1"\n'
+    )
+    result = runner.invoke(app, ["train", "--robot", str(robot), "--auto-reset", "--run-dir", str(tmp_path / "r")])
+    assert result.exit_code == 2, result.output
+    assert "emulator only" in result.output

@@ -58,6 +58,15 @@ def _load(robot: Path | None, config: Path | None, **overrides: Any) -> tuple[An
         raise typer.Exit(2) from exc
 
 
+def _auto_reset(requested: bool | None, robot: Any) -> bool:
+    if requested is None:
+        return bool(robot.is_emulated)
+    if requested and not robot.is_emulated:
+        console.print("[red]--auto-reset is for the emulator only: on the robot a person resets it[/red]")
+        raise typer.Exit(2)
+    return requested
+
+
 def _client_keys(key: Path | None, server_key: Path | None) -> Any:
     from minitaur_hil.system.keys import CurveKeys, load_keypair, load_public_key
 
@@ -93,8 +102,11 @@ def train(
         typer.Option("--env", help="Train a gymnasium task instead of the robot, e.g. gymnasium:Pendulum-v1."),
     ] = None,
     auto_reset: Annotated[
-        bool, typer.Option("--auto-reset/--prompt-reset", help="Reset without asking (emulator only).")
-    ] = True,
+        bool | None,
+        typer.Option("--auto-reset/--prompt-reset",
+                     help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
+                          "emulator, prompt on the robot]."),
+    ] = None,
 ) -> None:
     """Train the robot with SAC (the paper's Algorithm 1): collect an episode, park the robot safely, run
     as many gradient steps as steps were collected, repeat. Without --robot it trains the built-in emulator
@@ -108,11 +120,11 @@ def train(
     from minitaur_hil.system.trainer import TrainerError, train_in_process
 
     robot_cfg, train_cfg = _load(robot, config, total_steps=steps, seed=seed)
-    if not robot_cfg.is_emulated and auto_reset:
-        auto_reset = False  # --auto-reset is for the emulator only; on hardware the operator resets
     run = _default_run_dir(run_dir)
     try:
-        summary = train_in_process(robot_cfg, train_cfg, run, resume=resume, auto_reset=auto_reset, console=console)
+        summary = train_in_process(
+            robot_cfg, train_cfg, run, resume=resume, auto_reset=_auto_reset(auto_reset, robot_cfg), console=console
+        )
     except TrainerError as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(exc.exit_code) from exc
@@ -201,8 +213,11 @@ def collect(
     key: KeyOpt = None,
     server_key: ServerKeyOpt = None,
     auto_reset: Annotated[
-        bool, typer.Option("--auto-reset/--prompt-reset", help="Reset without asking (emulator only).")
-    ] = True,
+        bool | None,
+        typer.Option("--auto-reset/--prompt-reset",
+                     help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
+                          "emulator, prompt on the robot]."),
+    ] = None,
 ) -> None:
     """Run the data-collection job on the robot's computer: episodes with the latest weights, spooled to
     disk and sent to the learner; never waits on the link. Without --robot: the built-in emulator."""
@@ -216,7 +231,7 @@ def collect(
         keys = _client_keys(key, server_key)
         run_collector(
             robot_cfg, _default_run_dir(run_dir), collector_id, LearnerEndpoints.on_host(learner, port),
-            keys=keys, max_episodes=episodes, seed=seed or 0, auto_reset=auto_reset and robot_cfg.is_emulated,
+            keys=keys, max_episodes=episodes, seed=seed or 0, auto_reset=_auto_reset(auto_reset, robot_cfg),
             stop=_stop_on_signals(), console=console,
         )  # fmt: skip
     except LinkRefusedError as exc:
