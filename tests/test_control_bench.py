@@ -150,3 +150,23 @@ def test_key_stop_ends_one_episode_ctrl_c_at_the_prompt_ends_the_run(fresh: Robo
     run = run_bench(fresh, loop, policy, 3, ask=ask, say=lambda text: None)
     assert run.results[0].reason.value == "operator_stop" and len(prompts) == 1
     assert len(run.results) == 1 and run.stopped_by_operator
+
+
+def test_emulator_records_validate_against_the_log_schemas(fresh: RobotSession) -> None:
+    import jsonschema
+
+    from minitaur_hil.control.records import BoundedSink, StepRecord
+    from minitaur_hil.logs.channels import CHANNELS, timestamp
+
+    records: list[StepRecord] = []
+    sink = BoundedSink(records.append)
+    loop = ControlLoop(fresh.config, fresh.io, fresh.clock, sink=sink)
+    result = loop.run_episode(zeros)
+    sink.close()
+    topics: set[str] = set()
+    for record in records:
+        for topic, message in record.to_messages().items():
+            jsonschema.validate({**message, "timestamp": timestamp(0)}, CHANNELS[topic].schema)
+            topics.add(topic)
+    assert {"/motors", "/imu", "/mocap", "/observation", "/action", "/reward", "/timing"} <= topics
+    assert np.isfinite(result.x).all()  # a tracked mocap pose at every step
