@@ -107,9 +107,9 @@ class NatNetTap:
 
 
 def flushed_time(emu: Emulator) -> float:
-    """Sim time once the period the last full set commanded has run (single-thread lockstep runs it at the
-    start of the next poll)."""
-    emu.poll()
+    """Sim time once the period the last full set commanded has run (lockstep runs it before the next frame
+    is handled, or on ``flush``)."""
+    emu.flush()
     assert not emu.step_pending
     return emu.sim_time
 
@@ -157,6 +157,22 @@ def test_physics_waits_for_a_full_set_of_commands(rig: Rig) -> None:
     assert flushed_time(rig.emu) == pytest.approx(t0 + PERIOD)
     rig.tapped()
     rig.motors.cycle(HOLD)  # resynchronise the bus's reply bookkeeping
+
+
+@pytest.mark.parametrize("threaded", [False, True])
+def test_replies_are_read_before_the_physics_they_precede(threaded: bool) -> None:
+    """A limp robot falls between lockstep periods; the bus's 'how far can a joint move since the last
+    reply' check must still accept every reply, and enabling afterwards must work."""
+    with make(serve_in_thread=threaded, natnet=False) as emu:
+        r = Rig(emu, threaded=threaded, reply_timeout_s=0.5)
+        try:
+            for _ in range(5):
+                r.motors.cycle([MotorCommand.limp()] * 8)
+            r.motors.enable(timeout_s=0.5)
+            assert r.motors.stats.implausible == 0
+            assert emu.world.base_pose()[0][2] < 0.13  # it did fall while limp
+        finally:
+            r.close()
 
 
 def test_natnet_streams_y_up_at_120_hz_of_sim_time(rig: Rig) -> None:
@@ -306,37 +322,19 @@ def test_fault_mocap_loss_occlusion_and_nan(rig: Rig) -> None:
         tap.close()
 
 
-def _wait_for_step(emu: Emulator, steps: int) -> None:
-    """Threaded lockstep: wait until physics has finished the step a cycle started."""
-    deadline = time.monotonic() + 10.0
-    while emu.control_steps < steps and time.monotonic() < deadline:
-        time.sleep(0.002)
-    assert emu.control_steps >= steps
-
-
-def _quiet(emu: Emulator) -> None:
-    """Threaded lockstep: wait until no physics step is running (no step for 0.1 s)."""
-    last = -1
-    while emu.control_steps != last:
-        last = emu.control_steps
-        time.sleep(0.1)
-
-
 def test_fault_reply_latency_makes_replies_late() -> None:
     with make() as emu:
         r = Rig(emu, threaded=True, reply_timeout_s=0.02)
         try:
             r.motors.enable(timeout_s=0.5)
-            steps = emu.control_steps
             r.motors.cycle(HOLD)
-            _wait_for_step(emu, steps + 1)
+            emu.flush()  # physics now, so that it cannot hold up the next replies
             emu.set_fault("reply_latency_s", 0.06, motor="FL-R")
             before = r.motors.stats.missing_by_motor["FL-R"]
-            steps = emu.control_steps
             states = r.motors.cycle(HOLD)
             assert not states[1].fresh and states[0].fresh
             assert r.motors.stats.missing_by_motor["FL-R"] == before + 1
-            _wait_for_step(emu, steps + 1)
+            emu.flush()
             time.sleep(0.1)  # the host thread sends the held-back reply 60 ms after its command
             emu.clear_faults()
             late = r.motors.stats.late
@@ -406,15 +404,14 @@ def test_lockstep_through_can_repeats_exactly_for_a_seed() -> None:
 @pytest.mark.parametrize(("period", "trips"), [(0.02, False), (0.05, True)])
 def test_firmware_watchdog_runs_on_sim_time_in_lockstep(period: float, trips: bool) -> None:
     """A bus cycle slower than the 25 ms watchdog leaves the motors limp for the rest of each period."""
-    # Served from the host thread: with a single-thread lockstep, a reply read right after a 50 ms step can
-    # fail MotorBus's wall-clock "how far could it have moved" check (see the emulator's report).
+    # Served from the host thread, to cover the threaded lockstep as well.
     with make(control_period_s=period, natnet=False) as emu:
         r = Rig(emu, threaded=True, reply_timeout_s=0.5)
         try:
             r.motors.enable(timeout_s=0.5)
             for _ in range(3):
                 r.motors.cycle(HOLD)
-            _quiet(emu)
+            emu.flush()
             assert (emu.motors[0].counters.watchdog_trips > 0) == trips
         finally:
             r.close()
@@ -462,13 +459,11 @@ def test_socketcand_transport_serves_the_motor_bus() -> None:
         try:
             motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.5)
             motors.enable(timeout_s=0.5)
-            _quiet(emu)
-            t0 = emu.sim_time
+            t0 = flushed_time(emu)
             for _ in range(5):
                 states = motors.cycle(HOLD)
             assert all(s.fresh for s in states)
-            _quiet(emu)
-            assert emu.sim_time == pytest.approx(t0 + 5 * PERIOD)
+            assert flushed_time(emu) == pytest.approx(t0 + 5 * PERIOD)
             motors.disable()
         finally:
             bus.shutdown()

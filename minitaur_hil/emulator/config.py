@@ -11,16 +11,15 @@ Transports (``can``):
 
 Clocks (``clock``):
 
-* ``lockstep`` — physics advances ``control_period_s`` once a set of 8 ordinary commands is complete (every
-  motor commanded since the last step), after the reply to the 8th and before any later frame is handled.
-  Nothing moves between sets, so the control side may take as long as it likes. Served from the host
-  thread (``serve_in_thread=True``), the step runs right after the 8th reply, and the control side's reply
-  timeout must cover one physics step (tens of milliseconds on a loaded CPU), since the next cycle's
-  replies wait for it. Served from the caller's thread (``serve_in_thread=False`` with
-  ``MotorBus(after_send=emulator.poll)``, the fastest in-process path), the step runs at the start of the
-  next ``poll``; every reply is then read before the physics it is followed by, so reply timeouts can stay
-  at their hardware values. ``Emulator.sim_time`` after a cycle is the time of the state its replies
-  reported.
+* ``lockstep`` — a set of 8 ordinary commands (every motor commanded since the last step) makes one
+  ``control_period_s`` of physics pending; it runs after the reply to the 8th command and before the host
+  handles any later frame (``lockstep.py``), so nothing moves between sets and the control side may take as
+  long as it likes. Fastest in process: ``serve_in_thread=False`` and ``MotorBus(after_send=emulator.poll)``
+  (physics runs inside the poll, before the bus starts its reply deadline, so reply timeouts keep their
+  hardware values). Served from the host thread (``serve_in_thread=True``, and every cross-process
+  transport), the next cycle's replies wait for the pending physics: the control side's reply timeout must
+  cover one period of physics (tens of milliseconds on a loaded CPU). ``Emulator.sim_time`` after a cycle is
+  the time of the state its replies reported; ``Emulator.flush()`` runs a pending period at once.
 * ``realtime`` — physics is paced to the wall clock at ``1 / sim_dt_s`` (1 kHz) in its own thread, whatever
   the bus does; the motor watchdogs run on the wall clock.
 """

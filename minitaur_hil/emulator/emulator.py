@@ -35,6 +35,7 @@ from minitaur_hil.can.socketcand import SocketcandServer
 from minitaur_hil.can.spec import open_bus, parse_bus_spec
 from minitaur_hil.emulator.config import EmulatorConfig, socketcand_address
 from minitaur_hil.emulator.faults import EmulatorFaults
+from minitaur_hil.emulator.lockstep import SteppingBus
 from minitaur_hil.emulator.randomization import sample_variation
 from minitaur_hil.emulator.scenarios import Direction, push_vector
 from minitaur_hil.emulator.terrain import TerrainSpec
@@ -102,6 +103,7 @@ class Emulator:
             parse_bus_spec(cfg.can)  # fail early, with the drivers' message naming the accepted forms
         self._socketcand: SocketcandServer | None = None
         self._host: DeviceHost | None = None
+        self._stepping_bus: SteppingBus | None = None
         self._bus: Any = None
         self._control: Any = None
         self._physics_thread: threading.Thread | None = None
@@ -132,9 +134,12 @@ class Emulator:
             self._bus = open_bus(cfg.can)
         if self.natnet is not None:
             self.natnet.start()
-        self._host = DeviceHost(self._bus, self.motors, self.imu)
         if cfg.clock == "lockstep":
+            self._stepping_bus = SteppingBus(self._bus, self._run_pending)
+            self._host = DeviceHost(self._stepping_bus, self.motors, self.imu)
             self._host.on_after_frame(self._after_frame)
+        else:
+            self._host = DeviceHost(self._bus, self.motors, self.imu)
         self._publish(send_imu=False)
         self._send_pose()
         if cfg.control_port is not None:
@@ -162,6 +167,8 @@ class Emulator:
             self._control.close()
         if self._host is not None:
             self._host.close()
+        if self._stepping_bus is not None:
+            self._stepping_bus.shutdown()
         if self._socketcand is not None:
             self._socketcand.close()
         if self._bus is not None:
@@ -180,14 +187,25 @@ class Emulator:
     def poll(self, timeout: float = 0.0) -> int:
         """Serve the frames waiting on the bus from the caller's thread (``serve_in_thread=False``).
 
-        First runs the lockstep step a full set of commands left pending (see ``_after_frame``); call it once
-        per set of commands, e.g. ``MotorBus(..., after_send=emu.poll)``. Returns the frames handled.
+        A pending lockstep period runs first, as before any frame; call it once per set of commands, e.g.
+        ``MotorBus(..., after_send=emu.poll)``. Returns the number of frames handled.
         """
         if self._host is None:
             raise RuntimeError("Emulator.poll before start()")
-        if self._step_pending:
-            self._step_period()
+        self.flush()
         return self._host.poll(timeout)
+
+    def flush(self) -> bool:
+        """Lockstep: run the period a completed set of commands left pending, now (from any thread).
+
+        Returns whether one ran. Useful before reading the final state of an episode; the next frame on the
+        bus would run it anyway.
+        """
+        with self._lock:
+            if not self._step_pending:
+                return False
+            self._step_period()
+            return True
 
     @property
     def step_pending(self) -> bool:
@@ -288,24 +306,17 @@ class Emulator:
     # ------------------------------------------------------------------------------------------ stepping
 
     def _after_frame(self, event: FrameEvent) -> None:
-        """Lockstep: the reply to the command completing a set has been sent; advance one period.
-
-        Served from the host thread, physics steps right here. Served from the caller's thread
-        (``serve_in_thread=False``), the step waits for the start of the next :meth:`poll`, still before any
-        later frame is handled: the caller (``MotorBus.cycle``) then reads this set's replies before physics
-        runs, so their receive times are spaced by the physics work they stand for, as on a real bus.
-        """
+        """Lockstep: the reply to the command completing a set has been sent; its period is now pending and
+        runs before the host handles the next frame (``lockstep.py`` explains why not right here)."""
         if not event.full_set:
             return
-        if not self.config.serve_in_thread:
-            if self._step_pending:  # two sets in one poll: the caller did not poll per set; do not lose one
-                self._step_period()
-            self._step_pending = True
-            return
-        # Let a control thread in this process take the reply it is waiting for before physics holds the
-        # GIL for a whole period: otherwise it waits for the 5 ms switch interval.
-        time.sleep(0)
-        self._step_period()
+        if self._step_pending:  # a second set before any other frame: cannot happen with one bus reader
+            self._step_period()
+        self._step_pending = True
+
+    def _run_pending(self) -> None:
+        if self._step_pending:  # cheap check on every frame; re-checked under the lock
+            self.flush()
 
     def _step_period(self) -> None:
         with self._lock:
