@@ -173,3 +173,16 @@ def test_stand_holds_nominal(rig_loop: Callable[..., tuple[StandRig, ControlLoop
     assert result.reason is ReasonCode.TIME_LIMIT and result.cycles == 25
     assert loop.status is not None and np.allclose(loop.status.motors.q, 2.0, atol=0.05)
     assert not rig.any_enabled()
+
+
+def test_trip_record_carries_the_safety_message(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+    records: list[StepRecord] = []
+    sink = BoundedSink(records.append)
+    rig, loop = rig_loop(sink=sink)
+    rig.roll_at = lambda t: 0.0 if t < 0.3 else 0.7
+    result = loop.run_episode(zero_policy, max_steps=100)
+    sink.close()
+    last = records[-1].to_messages()
+    assert last["/safety"]["reason"] == "fall_tilt" and last["/safety"]["level"] == "trip"
+    jsonschema.validate({**last["/safety"], "timestamp": timestamp(0)}, CHANNELS["/safety"].schema)
+    assert records[-1].step == result.steps and records[-1].action is None
