@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from minitaur_hil.rl.config import SACConfig
-from minitaur_hil.rl.export import export_policy
+from minitaur_hil.rl.export import export_policy, policy_arrays
 from minitaur_hil.rl.numpy_policy import NumpyPolicy
 from minitaur_hil.rl.replay import Batch
 from minitaur_hil.rl.sac import SACAgent
@@ -72,3 +72,15 @@ def test_numpy_policy_does_not_import_torch(tmp_path: Path) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "(8,)"
+
+
+def test_arrays_round_trip_as_raw_bytes() -> None:
+    # What the learner would publish over the link: raw little-endian bytes plus dtype and shape.
+    agent = trained_agent()
+    arrays = policy_arrays(agent, {}, {}, "h")
+    wire = {k: (v.dtype.str, v.shape, v.tobytes()) for k, v in arrays.items()}
+    received = {k: np.frombuffer(b, dtype=np.dtype(d)).reshape(s) for k, (d, s, b) in wire.items()}
+    obs = np.random.default_rng(2).normal(size=(20, 112)).astype(np.float32)
+    np.testing.assert_allclose(
+        NumpyPolicy.from_arrays(received)(obs), agent.act(obs, True), atol=1e-5, rtol=0
+    )

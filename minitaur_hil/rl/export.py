@@ -22,19 +22,16 @@ if TYPE_CHECKING:
     from minitaur_hil.rl.sac import SACAgent
 
 
-def export_policy(
+def policy_arrays(
     agent: SACAgent,
-    path: str | Path,
     obs_spec: Mapping[str, Any],
     action_spec: Mapping[str, Any],
     config_hash: str,
-) -> Path:
-    """Write the agent's policy to ``path`` atomically and return the path.
+) -> dict[str, np.ndarray]:
+    """The exported policy as named little-endian arrays (``meta`` is UTF-8 JSON as uint8).
 
-    :param obs_spec: JSON-able description of the observation (at least ``dim``; e.g. names, history length).
-    :param action_spec: JSON-able description of the action (at least ``dim``; optional ``low``/``high`` lists
-        used by :meth:`NumpyPolicy.env_action` to rescale from [-1, 1]).
-    :param config_hash: hash of the run's effective config, checked by the robot against its handshake.
+    The same mapping is what :func:`export_policy` writes; it can also be sent over a link as msgpack raw
+    array bytes and loaded on the robot with :meth:`NumpyPolicy.from_arrays`.
     """
     actor = agent.actor
     arrays: dict[str, np.ndarray] = {}
@@ -45,14 +42,14 @@ def export_policy(
         bias = getattr(module, "bias", None)
         if weight is None or bias is None:
             continue
-        arrays[f"trunk.{linear_idx}.weight"] = weight.detach().cpu().numpy().astype(np.float32)
-        arrays[f"trunk.{linear_idx}.bias"] = bias.detach().cpu().numpy().astype(np.float32)
+        arrays[f"trunk.{linear_idx}.weight"] = weight.detach().cpu().numpy().astype("<f4")
+        arrays[f"trunk.{linear_idx}.bias"] = bias.detach().cpu().numpy().astype("<f4")
         hidden.append(int(weight.shape[0]))
         linear_idx += 1
     for head in ("mean", "log_std"):
         layer = getattr(actor, head)
-        arrays[f"{head}.weight"] = layer.weight.detach().cpu().numpy().astype(np.float32)
-        arrays[f"{head}.bias"] = layer.bias.detach().cpu().numpy().astype(np.float32)
+        arrays[f"{head}.weight"] = layer.weight.detach().cpu().numpy().astype("<f4")
+        arrays[f"{head}.bias"] = layer.bias.detach().cpu().numpy().astype("<f4")
     obs_spec = {"dim": agent.obs_dim, **dict(obs_spec)}
     action_spec = {"dim": agent.act_dim, **dict(action_spec)}
     if obs_spec["dim"] != agent.obs_dim or action_spec["dim"] != agent.act_dim:
@@ -70,6 +67,24 @@ def export_policy(
         "num_updates": agent.num_updates,
     }
     arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
+    return arrays
+
+
+def export_policy(
+    agent: SACAgent,
+    path: str | Path,
+    obs_spec: Mapping[str, Any],
+    action_spec: Mapping[str, Any],
+    config_hash: str,
+) -> Path:
+    """Write the agent's policy to ``path`` atomically and return the path.
+
+    :param obs_spec: JSON-able description of the observation (at least ``dim``; e.g. names, history length).
+    :param action_spec: JSON-able description of the action (at least ``dim``; optional ``low``/``high`` lists
+        used by :meth:`NumpyPolicy.env_action` to rescale from [-1, 1]).
+    :param config_hash: hash of the run's effective config, checked by the robot against its handshake.
+    """
+    arrays = policy_arrays(agent, obs_spec, action_spec, config_hash)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-", suffix=".npz")

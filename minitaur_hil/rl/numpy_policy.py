@@ -7,6 +7,7 @@ ReLU MLP, computed in float64 so it agrees with torch's float32 forward to ~1e-6
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -55,20 +56,28 @@ class NumpyPolicy:
         :raises ValueError: for a file of another format or version, or with inconsistent layer shapes.
         """
         with np.load(Path(path), allow_pickle=False) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
-            if meta.get("format") != POLICY_FORMAT or meta.get("version") != POLICY_FORMAT_VERSION:
-                raise ValueError(f"{path}: not a {POLICY_FORMAT} v{POLICY_FORMAT_VERSION} file")
-            layers = [
-                (z[f"trunk.{k}.weight"], z[f"trunk.{k}.bias"]) for k in range(len(meta["hidden_sizes"]))
-            ]
-            mean = (z["mean.weight"], z["mean.bias"])
+            arrays = {k: z[k] for k in z.files}
+        try:
+            return cls.from_arrays(arrays)
+        except (KeyError, ValueError) as exc:
+            raise ValueError(f"{path}: {exc}") from exc
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> NumpyPolicy:
+        """Build from the named arrays of ``rl.export.policy_arrays`` (e.g. received over the link)."""
+        meta = json.loads(bytes(np.asarray(arrays["meta"], dtype=np.uint8)).decode())
+        if meta.get("format") != POLICY_FORMAT or meta.get("version") != POLICY_FORMAT_VERSION:
+            raise ValueError(f"not a {POLICY_FORMAT} v{POLICY_FORMAT_VERSION} policy")
+        n_hidden = len(meta["hidden_sizes"])
+        layers = [(arrays[f"trunk.{k}.weight"], arrays[f"trunk.{k}.bias"]) for k in range(n_hidden)]
+        mean = (arrays["mean.weight"], arrays["mean.bias"])
         width = int(meta["obs_spec"]["dim"])
         for w, b in [*layers, mean]:
             if w.ndim != 2 or w.shape[1] != width or b.shape != (w.shape[0],):
-                raise ValueError(f"{path}: layer shapes do not chain ({w.shape}, {b.shape}, input {width})")
+                raise ValueError(f"layer shapes do not chain ({w.shape}, {b.shape}, input {width})")
             width = w.shape[0]
         if width != int(meta["action_spec"]["dim"]):
-            raise ValueError(f"{path}: output size {width} != action dim {meta['action_spec']['dim']}")
+            raise ValueError(f"output size {width} != action dim {meta['action_spec']['dim']}")
         return cls(layers, mean, meta)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
