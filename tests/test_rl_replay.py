@@ -187,7 +187,7 @@ def test_damaged_file_reported_then_rebuilt(tmp_path: Path) -> None:
     assert damaged.damaged == ["00000001.npz"]
     # The learner re-derives the episodes from its logs and rebuilds (here: from the originals, as tuples
     # and mappings too).
-    items = [
+    items: list[Episode | dict[str, np.ndarray] | tuple[np.ndarray, ...]] = [
         eps[0],
         {f: getattr(eps[1], f) for f in eps[1].__dataclass_fields__},
         tuple(vars(eps[2]).values()),

@@ -150,7 +150,10 @@ def test_log_prob_matches_torch_distributions() -> None:
     base = torch.distributions.Normal(mean, log_std.exp())
     dist = torch.distributions.TransformedDistribution(base, [torch.distributions.TanhTransform()])
     torch.testing.assert_close(
-        logp, dist.log_prob(a.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1), rtol=1e-3, atol=1e-3
+        logp,
+        dist.log_prob(a.clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1),  # type: ignore[no-untyped-call]
+        rtol=1e-3,
+        atol=1e-3,
     )
 
 
