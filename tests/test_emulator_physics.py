@@ -107,6 +107,8 @@ def test_reset_pose_closed_chain_and_stand_for_5_s(world: MinitaurWorld) -> None
     assert max(heights) - min(heights) < 0.01
     assert world.toe_gap_m() < 1e-3
     assert world.sim_time == pytest.approx(5.0)
+    # holding its weight heats the windings a little (I²R), and only a little in 5 s
+    assert np.all(world.temperature_c > 25.0) and np.all(world.temperature_c < 40.0)
 
 
 def test_paper_gains_are_compliant_but_still_stand(world: MinitaurWorld) -> None:

@@ -124,6 +124,7 @@ def test_motor_bus_stands_the_robot_and_reads_the_physics_angles(rig: Rig) -> No
     measured = [s.q for s in states]
     assert measured == pytest.approx(list(rig.emu.world.q), abs=1e-3)
     assert all(s.fresh for s in states)
+    assert all(s.temperature is not None and 25.0 <= s.temperature < 40.0 for s in states)  # 8-byte replies
     assert flushed_time(rig.emu) == pytest.approx(t0 + 50 * PERIOD)
     assert measured == pytest.approx([math.pi / 2] * 8, abs=0.1)
     assert 0.14 < rig.emu.world.base_pose()[0][2] < 0.18

@@ -93,7 +93,8 @@ class MinitaurWorld:
         self.qd = np.zeros(8)
         self.tau_applied = np.zeros(8)
         self.tau_observed = np.zeros(8)
-        self.temperature_c = np.full(8, self.config.ambient_temperature_c)
+        self._temperature = [self.config.ambient_temperature_c] * 8
+        self._heat_elapsed_s = 0.0
         # Ring buffers (one entry per sim step) of joint angles, velocities and IMU readings, as lists.
         self._hist_q: list[list[float]] = [[0.0] * 8] * HISTORY
         self._hist_qd: list[list[float]] = [[0.0] * 8] * HISTORY
@@ -181,7 +182,10 @@ class MinitaurWorld:
         self.steps = 0
         self._push_left = 0
         self.overheat.reset()
-        self.temperature_c[:] = self.config.ambient_temperature_c
+        self._temperature = [self.config.ambient_temperature_c] * 8
+        self._i2_sum[:] = [0.0] * 8
+        self._i2_n = 0
+        self._heat_elapsed_s = 0.0
         self._set_latencies(self.variation.observation_latency_s, self.variation.pd_latency_s)
         self._read_state()
         self._hist_q = [self.q.tolist()] * HISTORY
@@ -323,16 +327,22 @@ class MinitaurWorld:
         self.q, self.qd = np.array(q), np.array(qd)
         self.tau_applied = np.array(tau)
         self.tau_observed = np.array(observed)
-        self._update_temperature(n * self.config.sim_dt_s)
+        self._heat_elapsed_s += n * self.config.sim_dt_s
 
-    def _update_temperature(self, elapsed_s: float) -> None:
-        if self._i2_n == 0:
-            return
-        heat_w = np.array(self._i2_sum) / self._i2_n * RESISTANCE_OHM
-        loss_w = (self.temperature_c - self.config.ambient_temperature_c) / _THERMAL_RESISTANCE
-        self.temperature_c = self.temperature_c + elapsed_s * (heat_w - loss_w) / _THERMAL_CAPACITY
-        self._i2_sum[:] = [0.0] * 8
-        self._i2_n = 0
+    @property
+    def temperature_c(self) -> FloatArray:
+        """Winding temperatures (°C): first-order I²R heating, integrated lazily over the steps since the
+        last read (the time constant is minutes, so one Euler step per read is exact enough)."""
+        if self._i2_n:
+            ambient, elapsed = self.config.ambient_temperature_c, self._heat_elapsed_s
+            for j in range(8):
+                heat_w = self._i2_sum[j] / self._i2_n * RESISTANCE_OHM
+                loss_w = (self._temperature[j] - ambient) / _THERMAL_RESISTANCE
+                self._temperature[j] += elapsed * (heat_w - loss_w) / _THERMAL_CAPACITY
+            self._i2_sum[:] = [0.0] * 8
+            self._i2_n = 0
+            self._heat_elapsed_s = 0.0
+        return np.array(self._temperature)
 
     def _read_state(self) -> None:
         states = pb.getJointStates(self.robot, self._motor_ids, physicsClientId=self._client)
