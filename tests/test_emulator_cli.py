@@ -62,10 +62,14 @@ def test_emulate_prints_where_to_connect() -> None:
     assert info["clock"] == "lockstep"
 
 
-def test_emulate_rejects_a_bad_terrain_with_a_usage_error() -> None:
-    result = runner.invoke(app, ["emulate", "--can", "virtual:x", "--terrain", "lava", "--duration", "0.1"])
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [(["--can", "virtual:x", "--terrain", "lava"], "allowed: flat"), (["--can", "bogus"], "bad bus spec")],
+)
+def test_emulate_rejects_bad_settings_with_a_usage_error(args: list[str], message: str) -> None:
+    result = runner.invoke(app, ["emulate", *args, "--duration", "0.1"])
     assert result.exit_code == 2
-    assert "allowed: flat" in result.output
+    assert message in result.output
 
 
 def test_control_commands_fail_cleanly_without_an_emulator() -> None:

@@ -52,7 +52,11 @@ class Emulator:
 
     def __init__(self, config: EmulatorConfig | None = None) -> None:
         self.config = cfg = config or EmulatorConfig()
+        # Validate the specs before anything is built, so that a bad one leaks no pybullet client.
         self._terrain = TerrainSpec.parse(cfg.terrain)
+        self._serve_socketcand = socketcand_address(cfg.can)
+        if self._serve_socketcand is None:
+            parse_bus_spec(cfg.can)  # the drivers' message names the accepted forms
         self._rng = np.random.default_rng(cfg.seed)
         self._lock = threading.RLock()
         self._dir = np.array([float(m.direction) for m in cfg.motors])
@@ -98,9 +102,6 @@ class Emulator:
                 seed=cfg.seed,
             )
         self.faults = EmulatorFaults(self.motors, self.imu, self.natnet, cfg.natnet_body_id)
-        self._serve_socketcand = socketcand_address(cfg.can)
-        if self._serve_socketcand is None:
-            parse_bus_spec(cfg.can)  # fail early, with the drivers' message naming the accepted forms
         self._socketcand: SocketcandServer | None = None
         self._host: DeviceHost | None = None
         self._stepping_bus: SteppingBus | None = None
