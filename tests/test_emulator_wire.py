@@ -453,6 +453,23 @@ def test_realtime_clock_runs_physics_without_commands() -> None:
             tap.shutdown()
 
 
+def test_realtime_robot_stands_under_the_motor_bus() -> None:
+    # A generous watchdog: a shared CI machine may stall this thread for more than the firmware's 25 ms.
+    with make(clock="realtime", watchdog_s=0.2, natnet=False) as emu:
+        r = Rig(emu, threaded=True, reply_timeout_s=0.05)
+        try:
+            r.motors.enable(timeout_s=0.5)
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:
+                states = r.motors.cycle(HOLD)
+                time.sleep(0.005)
+            assert sum(s.fresh for s in states) >= 7
+            assert 0.14 < emu.world.base_pose()[0][2] < 0.18  # standing again after the limp wait
+            assert r.imu.latest().t_sample == pytest.approx(emu.sim_time, abs=0.05)
+        finally:
+            r.close()
+
+
 def test_socketcand_transport_serves_the_motor_bus() -> None:
     with make(can="socketcand:127.0.0.1:0", natnet=False) as emu:
         assert emu.can_spec.startswith("socketcand:127.0.0.1:")
