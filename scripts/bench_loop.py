@@ -16,16 +16,23 @@ Lockstep (SimClock, as fast as it goes):
   Baseline in the same run: bare ``MotorBus.cycle`` on the same rig (no loop around it).
 
 "software" = bus round trip + the loop's own compute (everything but waiting for the tick); "compute" = the
-loop's own work only. Median of ``--repeats`` runs. Run: ``.venv/bin/python scripts/bench_loop.py``.
+loop's own work only. Median of ``--repeats`` runs. Run: ``.venv/bin/python scripts/bench_loop.py [--rt-priority 50]`` (the option puts
+the control thread under SCHED_FIFO during the real-time runs, as on the robot; lockstep runs stay normal).
 """
 
 from __future__ import annotations
 
+import os
+
+# The policy is a tiny mat-vec: BLAS worker threads only add wake-ups and spinning (set this on the robot too).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
+import contextlib
 import itertools
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -33,7 +40,7 @@ from rich.console import Console
 from rich.table import Table
 
 from minitaur_hil.config import RobotConfig, parse_robot_config
-from minitaur_hil.control.clock import RealTimeClock
+from minitaur_hil.control.clock import RealTimeClock, request_realtime_priority
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.records import BoundedSink, StepRecord
 from minitaur_hil.control.stand_rig import StandRig
@@ -96,13 +103,28 @@ def run_loop(cfg: RobotConfig, io: Any, clock: Any, steps: int) -> tuple[TimingS
     return result.timing, wall, loop.timing.total_cycles - start_cycles[0]
 
 
+RT_PRIORITY = 0  # set from --rt-priority
+
+
+@contextlib.contextmanager
+def control_priority() -> Iterator[bool]:
+    """SCHED_FIFO for the control thread only while a real-time run lasts (threads started before keep theirs)."""
+    granted = RT_PRIORITY > 0 and request_realtime_priority(RT_PRIORITY)
+    try:
+        yield granted
+    finally:
+        if granted:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def bare_clock_jitter(period_s: float, cycles: int) -> float:
     clock = RealTimeClock()
-    clock.start(period_s)
     jitters = []
-    for _ in range(cycles):
-        scheduled, actual = clock.wait_next()
-        jitters.append(actual - scheduled)
+    with control_priority():
+        clock.start(period_s)
+        for _ in range(cycles):
+            scheduled, actual = clock.wait_next()
+            jitters.append(actual - scheduled)
     return float(np.percentile(jitters, 99))
 
 
@@ -111,7 +133,8 @@ def realtime_rig(steps: int) -> tuple[TimingSummary, float]:
     rig = StandRig(1.0 / cfg.rates.bus_hz, realtime=True)
     io = rig.robot_io(reply_timeout_s=0.01)
     try:
-        timing, _, _ = run_loop(cfg, io, rig.clock(), steps)
+        with control_priority():
+            timing, _, _ = run_loop(cfg, io, rig.clock(), steps)
     finally:
         io.close()
         rig.close()
@@ -122,7 +145,7 @@ def realtime_pybullet(steps: int) -> tuple[TimingSummary, float]:
     from minitaur_hil.control.session import open_robot
 
     cfg = config(50.0, clock="realtime")
-    with open_robot(cfg) as robot:
+    with open_robot(cfg) as robot, control_priority():
         robot.reset_robot()
         timing, _, _ = run_loop(cfg, robot.io, robot.clock, steps)
     return timing, 0.0
@@ -173,7 +196,15 @@ def main() -> None:
     )
     parser.add_argument("--lockstep-steps", type=int, default=3000, help="steps per lockstep run")
     parser.add_argument("--skip-pybullet", action="store_true")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority of the control thread in real-time runs",
+    )
     args = parser.parse_args()
+    global RT_PRIORITY
+    RT_PRIORITY = args.rt_priority
     console = Console(width=160)
 
     realtime: list[tuple[str, Callable[[int], tuple[TimingSummary, float]]]] = [("rig", realtime_rig)]
@@ -183,7 +214,8 @@ def main() -> None:
         lockstep.append(("pybullet", lockstep_pybullet))
 
     floor = statistics.median(bare_clock_jitter(0.02, args.realtime_steps) for _ in range(args.repeats))
-    table = Table(title=f"50 Hz real time (median of {args.repeats}; ms)")
+    priority = f", SCHED_FIFO {RT_PRIORITY}" if RT_PRIORITY else ", normal priority"
+    table = Table(title=f"50 Hz real time (median of {args.repeats}; ms{priority})")
     for column in (
         "robot",
         "software p50",

@@ -87,3 +87,11 @@ def test_bad_policy_is_a_usage_error(fast_robot: Path, tmp_path: Path) -> None:
     junk.write_bytes(b"not a policy")
     result = runner.invoke(app, ["walk", "--robot", str(fast_robot), "--policy", str(junk)])
     assert result.exit_code == 2 and "cannot load policy" in result.output
+
+
+def test_rt_priority_is_ignored_in_lockstep(fast_robot: Path) -> None:
+    result = runner.invoke(
+        app, ["stand", "--robot", str(fast_robot), "--duration", "0.1", "--rt-priority", "10"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "ignored in lockstep" in result.output

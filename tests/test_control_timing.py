@@ -58,3 +58,12 @@ def test_realtime_clock_reanchors_after_a_stall() -> None:
     assert clock.missed >= 5
     next_scheduled, _ = clock.wait_next()
     assert next_scheduled > actual  # re-anchored: no burst through the missed ticks
+
+
+def test_realtime_priority_range() -> None:
+    import pytest
+
+    from minitaur_hil.control.clock import request_realtime_priority
+
+    with pytest.raises(ValueError, match=r"1\.\.99"):
+        request_realtime_priority(0)

@@ -32,6 +32,16 @@ RobotOption = Annotated[
         "--robot", help="Robot TOML file (see examples/). Default: the built-in emulator, in-process."
     ),
 ]
+PriorityOption = Annotated[
+    int,
+    typer.Option(
+        "--rt-priority",
+        min=0,
+        max=99,
+        help="Linux: run the control loop under SCHED_FIFO at this priority (1..99; needs root or "
+        "CAP_SYS_NICE), as on the robot's computer. Default: 0 = normal scheduling.",
+    ),
+]
 ClockOption = Annotated[
     str | None,
     typer.Option(
@@ -76,6 +86,22 @@ def _open(config: "RobotConfig") -> "RobotSession":
     facts = describe(session)
     console.print("  ".join(f"[bold]{k}[/bold] {v}" for k, v in facts.items()))
     return session
+
+
+def _priority(priority: int, session: "RobotSession") -> None:
+    """Raise the control thread's priority (after the emulator's threads started, so they keep theirs). Not in
+    lockstep: a loop that never sleeps must not run under SCHED_FIFO."""
+    from minitaur_hil.control.clock import request_realtime_priority
+
+    if not priority:
+        return
+    if not session.clock.realtime:
+        _console().print(
+            "[yellow]--rt-priority ignored in lockstep (no deadline, the loop never sleeps)[/yellow]"
+        )
+        return
+    if not request_realtime_priority(priority):
+        _console().print(f"[yellow]SCHED_FIFO {priority} not permitted: running at normal priority[/yellow]")
 
 
 def _preflight_table(report: "PreflightReport") -> Table:
@@ -205,6 +231,7 @@ def stand(
         float | None, typer.Option("--duration", help="Seconds to hold the pose. Default: until q or Ctrl-C.")
     ] = None,
     clock: ClockOption = None,
+    rt_priority: PriorityOption = 0,
 ) -> None:
     """Hold the nominal pose (swing 0, extension 2.0 rad) with the paper's gains, with a live view of the motors,
     the IMU, mocap and the safety supervisor. Ends with damping, then disable."""
@@ -222,6 +249,7 @@ def stand(
         if not report.ok:
             raise typer.Exit(EXIT_FAILURE)
         loop = ControlLoop(config, session.io, session.clock)
+        _priority(rt_priority, session)
         if session.is_emulated:
             session.reset_robot()
         with loop.operator.signals(), _live(loop):
@@ -259,6 +287,7 @@ def walk(
         ),
     ] = None,
     clock: ClockOption = None,
+    rt_priority: PriorityOption = 0,
 ) -> None:
     """Run a trained policy for N episodes (deterministic, numpy forward pass) with the same live view. Between
     episodes: Enter continues, s stops, r re-runs the pre-flight check."""
@@ -293,6 +322,7 @@ def walk(
     first = config.legs.smoothing_episodes if smoothing_episode is None else smoothing_episode
     with _open(config) as session:
         loop = ControlLoop(config, session.io, session.clock)
+        _priority(rt_priority, session)
         with loop.operator.signals():
             run = run_bench(
                 session,

@@ -14,11 +14,29 @@ Both report ``now()`` in seconds; ages of sensor samples are computed against :m
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from typing import Protocol
 
-__all__ = ["LoopClock", "RealTimeClock", "SimClock"]
+__all__ = ["LoopClock", "RealTimeClock", "SimClock", "request_realtime_priority"]
+
+
+def request_realtime_priority(priority: int) -> bool:
+    """Run the calling thread under SCHED_FIFO at ``priority`` (1..99) so that other processes cannot delay its
+    ticks; threads it starts later inherit it. Linux with CAP_SYS_NICE (or root) only; returns False where that
+    is not allowed and leaves the scheduling as it was. The loop sleeps most of each period, so it does not starve
+    the machine; the busy-wait before a deadline is ``RealTimeClock.spin_s`` per cycle."""
+    if not 1 <= priority <= 99:
+        raise ValueError(f"priority must be within 1..99, got {priority}")
+    setter = getattr(os, "sched_setscheduler", None)
+    if setter is None:
+        return False
+    try:
+        setter(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError):
+        return False
+    return True
 
 
 class LoopClock(Protocol):

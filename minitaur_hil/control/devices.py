@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -24,6 +25,7 @@ LOG = logging.getLogger(__name__)
 
 __all__ = [
     "ImuAdapter",
+    "LockstepMocap",
     "MocapAdapter",
     "MotorBusAdapter",
     "MultiBusAdapter",
@@ -168,6 +170,34 @@ class MocapAdapter:
             t_receive=s.t_receive,
             frame=s.frame,
         )
+
+
+class LockstepMocap:
+    """Lockstep emulation: ``latest`` waits (briefly, in wall time) for the NatNet frame of the current sim time.
+
+    In lockstep sim time only advances when the loop cycles, but poses still travel over UDP to the client's
+    thread; on a busy CPU that thread can fall behind a loop that never sleeps, and the pose would look stale in
+    sim time. Waiting here (up to ``timeout_s``) keeps lockstep deterministic; a pose that does not come (mocap
+    loss) is returned as it is and the supervisor judges it."""
+
+    def __init__(
+        self, inner: MocapIO, sim_time: Callable[[], float], frame_period_s: float, timeout_s: float = 0.1
+    ) -> None:
+        self.inner = inner
+        self.sim_time = sim_time
+        self.frame_period_s = frame_period_s
+        self.timeout_s = timeout_s
+
+    def latest(self) -> PoseReading | None:
+        target = self.sim_time() - self.frame_period_s - 1e-6
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            pose = self.inner.latest()
+            if pose is not None and pose.t_mocap is not None and pose.t_mocap >= target:
+                return pose
+            if time.monotonic() >= deadline:
+                return pose
+            time.sleep(0.0002)
 
 
 @dataclass

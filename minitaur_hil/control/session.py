@@ -35,7 +35,15 @@ from minitaur_hil.can.motor_bus import MotorBus
 from minitaur_hil.can.spec import open_bus
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.clock import LoopClock, RealTimeClock, SimClock
-from minitaur_hil.control.devices import ImuAdapter, MocapAdapter, MotorBusAdapter, MultiBusAdapter, RobotIO
+from minitaur_hil.control.devices import (
+    ImuAdapter,
+    LockstepMocap,
+    MocapAdapter,
+    MotorBusAdapter,
+    MultiBusAdapter,
+    RobotIO,
+)
+from minitaur_hil.robot.io import MocapIO
 
 if TYPE_CHECKING:
     from minitaur_hil.emulator.emulator import Emulator
@@ -176,10 +184,13 @@ def _open_emulated(
         clock = SimClock(sim_time)
     else:
         clock = RealTimeClock()
+    pose: MocapIO | None = MocapAdapter(mocap, config.mocap.body) if mocap is not None else None
+    if pose is not None and lockstep:
+        pose = LockstepMocap(pose, lambda: emulator.sim_time, 1.0 / emulator.config.natnet_rate_hz)
     io = RobotIO(
         MotorBusAdapter(motor_bus),
         ImuAdapter(imu, calibration.imu, sim_time=(lambda: emulator.sim_time) if lockstep else None),
-        MocapAdapter(mocap, config.mocap.body) if mocap is not None else None,
+        pose,
     )
     return RobotSession(config, io, clock, motor_bus, imu, calibration, source, mocap, emulator, closers)
 
