@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from pathlib import Path
 
@@ -66,7 +67,8 @@ def test_train_resume_in_emulator(tmp_path: Path) -> None:
     assert episodes == list(range(1, len(rows) + 1))  # the counters continue, none repeated
     assert int(rows[-1]["total_steps"]) >= 180
     assert int(rows[-1]["updates"]) == int(rows[-1]["total_steps"]) - 60
-    assert int(rows[-1]["policy_version"]) > 0  # later episodes ran the learned policy
+    versions = [int(r["policy_version"]) for r in rows if int(r["total_steps"]) > 60 + 40]
+    assert versions and all(b > a for a, b in itertools.pairwise(versions))  # fresh weights every episode
     assert len(Inbox(run / "replay")) == len(rows)
 
 

@@ -106,7 +106,7 @@ def run_collector(
                     if weights is None:
                         policy, age = UniformRandomPolicy(ACT_DIM, rng), 0.0
                     else:
-                        policy = GaussianNumpyPolicy(weights["policy_npz"], rng, int(weights["policy_version"]))
+                        policy = GaussianNumpyPolicy(weights["policy"], rng, int(weights["policy_version"]))
                         age = max(0.0, time.time() - float(weights["created_t"]))
                     flow.reset_before_episode()
                     done = collector.run_episode(

@@ -223,27 +223,23 @@ class Learner:
         self.episodes_log.write(row)
 
     # -- weights and checkpoints -----------------------------------------------------------------------------
-    def export_weights(self, cfg_hash: str) -> tuple[int, bytes]:
-        """Bump the policy version, export the actor, and return (version, the policy file's bytes)."""
-        from minitaur_hil.rl.export import export_policy
+    def export_weights(self, cfg_hash: str) -> tuple[int, dict[str, np.ndarray]]:
+        """Bump the policy version, write ``policy/latest.npz`` and return (version, the policy's arrays)."""
+        from minitaur_hil.rl.export import export_policy, policy_arrays
         from minitaur_hil.robot.observation import HISTORY_LENGTH, OBS_NAMES
 
         self.counters["policy_version"] += 1
-        version = self.counters["policy_version"]
-        path = export_policy(
-            self.agent,
-            self.run.policy_latest,
-            obs_spec={"dim": INPUT_DIM, "names": list(OBS_NAMES), "history": HISTORY_LENGTH},
-            action_spec={"dim": ACT_DIM, "low": [-1.0] * ACT_DIM, "high": [1.0] * ACT_DIM},
-            config_hash=cfg_hash,
-        )
-        return version, path.read_bytes()
+        obs_spec = {"dim": INPUT_DIM, "names": list(OBS_NAMES), "history": HISTORY_LENGTH}
+        action_spec = {"dim": ACT_DIM, "low": [-1.0] * ACT_DIM, "high": [1.0] * ACT_DIM}
+        export_policy(self.agent, self.run.policy_latest, obs_spec, action_spec, cfg_hash)
+        return self.counters["policy_version"], policy_arrays(self.agent, obs_spec, action_spec, cfg_hash)
 
     def weights_envelope(self, cfg_hash: str) -> dict[str, Any]:
-        version, blob = self.export_weights(cfg_hash)
+        """Weights for the link: the policy's named arrays travel as msgpack raw array bytes."""
+        version, arrays = self.export_weights(cfg_hash)
         return {
             "v": PROTOCOL_VERSION, "kind": "weights", "cfg_hash": cfg_hash, "policy_version": version,
-            "created_t": time.time(), "policy_npz": blob,
+            "created_t": time.time(), "policy": arrays,
         }  # fmt: skip
 
     def checkpoint(self, extra: dict[str, Any] | None = None) -> Path:

@@ -7,13 +7,15 @@ exported file; this one also reads the log-std head.
 
 from __future__ import annotations
 
-import io
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
+
+from minitaur_hil.rl.numpy_policy import NumpyPolicy
 
 F32 = npt.NDArray[np.float32]
 
@@ -40,23 +42,30 @@ class GaussianNumpyPolicy:
     """The exported SAC actor: ``tanh(mean + std * noise)``, or ``tanh(mean)`` when deterministic."""
 
     def __init__(
-        self, npz: bytes | Path, rng: np.random.Generator, version: int, deterministic: bool = False
+        self,
+        policy: Mapping[str, np.ndarray] | Path,
+        rng: np.random.Generator,
+        version: int,
+        deterministic: bool = False,
     ) -> None:
-        source = io.BytesIO(npz) if isinstance(npz, bytes) else npz
-        with np.load(source, allow_pickle=False) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
-            if meta.get("format") != "minitaur-hil-policy":
-                raise ValueError("not a minitaur-hil policy file")
-            n = len(meta["hidden_sizes"])
-            self._trunk = [
-                (z[f"trunk.{k}.weight"].astype(np.float64).T.copy(), z[f"trunk.{k}.bias"].astype(np.float64))
-                for k in range(n)
-            ]
-            self._mean = (z["mean.weight"].astype(np.float64).T.copy(), z["mean.bias"].astype(np.float64))
-            self._log_std = (
-                z["log_std.weight"].astype(np.float64).T.copy(),
-                z["log_std.bias"].astype(np.float64),
-            )
+        """:param policy: the named arrays of ``rl.export.policy_arrays`` (as received over the link), or an
+        exported policy file."""
+        if isinstance(policy, Path):
+            with np.load(policy, allow_pickle=False) as z:
+                policy = {name: z[name] for name in z.files}
+        # NumpyPolicy validates the format and that the layers chain; the log-std head is read here.
+        NumpyPolicy.from_arrays(policy)
+        meta = json.loads(bytes(np.asarray(policy["meta"], dtype=np.uint8)).decode())
+        n = len(meta["hidden_sizes"])
+
+        def layer(name: str) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+            return policy[f"{name}.weight"].astype(np.float64).T.copy(), policy[f"{name}.bias"].astype(np.float64)
+
+        self._trunk = [layer(f"trunk.{k}") for k in range(n)]
+        self._mean = layer("mean")
+        self._log_std = layer("log_std")
+        if self._log_std[0].shape != self._mean[0].shape:
+            raise ValueError("policy log_std head does not match its mean head")
         self.meta = meta
         self.log_std_range = tuple(meta.get("log_std_range", (-20.0, 2.0)))
         self.obs_dim = int(meta["obs_spec"]["dim"])

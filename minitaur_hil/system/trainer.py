@@ -142,7 +142,8 @@ def train_in_process(
     split = TimeSplit()
     started = time.monotonic()
     episodes_this_run = 0
-    policy_blob: tuple[int, bytes] | None = None
+    policy_blob: tuple[int, dict[str, Any]] | None = None
+    exported_at = -1  # the learner's update count when policy_blob was exported
     progress = TrainProgress(console, train.total_steps, learner.counters["env_steps"])
     stopped = False
     try:
@@ -161,8 +162,9 @@ def train_in_process(
                     if learner.counters["env_steps"] < sac.learning_starts:
                         policy = UniformRandomPolicy(ACT_DIM, rng)
                     else:
-                        if policy_blob is None or policy_blob[0] != learner.counters["policy_version"]:
+                        if policy_blob is None or exported_at != learner.counters["updates"]:
                             policy_blob = learner.export_weights(link_hash)
+                            exported_at = learner.counters["updates"]
                         policy = GaussianNumpyPolicy(policy_blob[1], rng, policy_blob[0])
                     with split.measure("reset"):
                         flow.reset_before_episode()
