@@ -112,3 +112,16 @@ def test_crash_after_receive_loses_nothing(tmp_path: Path) -> None:
     back = make_learner(tmp_path / "run", resume=True)
     assert back.counters["episodes"] == 3 and back.counters["env_steps"] == 90
     assert len(back.replay) == 90
+
+
+def test_policy_version_moves_only_with_new_weights(tmp_path: Path) -> None:
+    learner = make_learner(tmp_path / "run")
+    drive(learner, range(2))
+    v1, arrays1 = learner.export_weights("h")
+    v1_again, _ = learner.export_weights("h")
+    assert v1 == v1_again == 1
+    drive(learner, range(2, 3))
+    v2, arrays2 = learner.export_weights("h")
+    assert v2 == 2
+    assert not np.array_equal(arrays1["mean.weight"], arrays2["mean.weight"])
+    assert (tmp_path / "run" / "policy" / "latest.npz").is_file()

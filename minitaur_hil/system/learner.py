@@ -117,7 +117,9 @@ class Learner:
         self.replay = ReplayBuffer(self.sac_cfg.replay_capacity, INPUT_DIM, ACT_DIM, seed=train.seed + 1)
         self.counters: dict[str, int] = {
             "episodes": 0, "env_steps": 0, "updates": 0, "policy_version": 0, "inbox_applied": 0,
+            "exported_at_updates": -1,
         }  # fmt: skip
+        self._exported: dict[str, np.ndarray] | None = None
         self.last_update: dict[str, float] = {}
         self._pending_rows: list[dict[str, Any]] = []
         self.episodes_log = CsvLog(run.metrics, EPISODE_COLUMNS)
@@ -224,15 +226,24 @@ class Learner:
 
     # -- weights and checkpoints -----------------------------------------------------------------------------
     def export_weights(self, cfg_hash: str) -> tuple[int, dict[str, np.ndarray]]:
-        """Bump the policy version, write ``policy/latest.npz`` and return (version, the policy's arrays)."""
+        """The current policy as (version, its arrays), also written to ``policy/latest.npz``.
+
+        The version goes up only when the agent was updated since the last export, so the same weights always
+        carry the same version, also across a resume.
+        """
         from minitaur_hil.rl.export import export_policy, policy_arrays
         from minitaur_hil.robot.observation import HISTORY_LENGTH, OBS_NAMES
 
-        self.counters["policy_version"] += 1
+        if self._exported is not None and self.counters["exported_at_updates"] == self.counters["updates"]:
+            return self.counters["policy_version"], self._exported
+        if self.counters["exported_at_updates"] != self.counters["updates"]:
+            self.counters["policy_version"] += 1
+            self.counters["exported_at_updates"] = self.counters["updates"]
         obs_spec = {"dim": INPUT_DIM, "names": list(OBS_NAMES), "history": HISTORY_LENGTH}
         action_spec = {"dim": ACT_DIM, "low": [-1.0] * ACT_DIM, "high": [1.0] * ACT_DIM}
         export_policy(self.agent, self.run.policy_latest, obs_spec, action_spec, cfg_hash)
-        return self.counters["policy_version"], policy_arrays(self.agent, obs_spec, action_spec, cfg_hash)
+        self._exported = policy_arrays(self.agent, obs_spec, action_spec, cfg_hash)
+        return self.counters["policy_version"], self._exported
 
     def weights_envelope(self, cfg_hash: str) -> dict[str, Any]:
         """Weights for the link: the policy's named arrays travel as msgpack raw array bytes."""

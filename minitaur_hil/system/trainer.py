@@ -142,8 +142,6 @@ def train_in_process(
     split = TimeSplit()
     started = time.monotonic()
     episodes_this_run = 0
-    policy_blob: tuple[int, dict[str, Any]] | None = None
-    exported_at = -1  # the learner's update count when policy_blob was exported
     progress = TrainProgress(console, train.total_steps, learner.counters["env_steps"])
     stopped = False
     try:
@@ -162,10 +160,8 @@ def train_in_process(
                     if learner.counters["env_steps"] < sac.learning_starts:
                         policy = UniformRandomPolicy(ACT_DIM, rng)
                     else:
-                        if policy_blob is None or exported_at != learner.counters["updates"]:
-                            policy_blob = learner.export_weights(link_hash)
-                            exported_at = learner.counters["updates"]
-                        policy = GaussianNumpyPolicy(policy_blob[1], rng, policy_blob[0])
+                        version, arrays = learner.export_weights(link_hash)
+                        policy = GaussianNumpyPolicy(arrays, rng, version)
                     with split.measure("reset"):
                         flow.reset_before_episode()
                     collected = collector.run_episode(
