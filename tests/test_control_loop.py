@@ -175,7 +175,9 @@ def test_stand_holds_nominal(rig_loop: Callable[..., tuple[StandRig, ControlLoop
     assert not rig.any_enabled()
 
 
-def test_trip_record_carries_the_safety_message(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
+def test_trip_record_carries_the_safety_message(
+    rig_loop: Callable[..., tuple[StandRig, ControlLoop]],
+) -> None:
     records: list[StepRecord] = []
     sink = BoundedSink(records.append)
     rig, loop = rig_loop(sink=sink)
