@@ -20,10 +20,8 @@ from minitaur_hil.control.records import BoundedSink, EpisodeResult, StepRecord
 from minitaur_hil.control.session import RobotSession
 from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.safety.operator import OperatorStop
-from minitaur_hil.safety.reasons import ReasonCode
 from minitaur_hil.system.clock import monotonic_to_common
 from minitaur_hil.system.episode import Episode, MocapTrack
-from minitaur_hil.system.lockstep import LockstepMocap
 
 
 @dataclass
@@ -50,16 +48,10 @@ class Collector:
         self.session = session
         self.robot = robot
         self.lockstep = session.emulator is not None and robot.emulator.clock == "lockstep"
-        if self.lockstep and session.io.mocap is not None and not isinstance(session.io.mocap, LockstepMocap):
-            session.io.mocap = LockstepMocap(session.io.mocap, session.clock)
         self.collector_id = collector_id
         self.recorder = recorder
         self._sink: BoundedSink | None = BoundedSink(self._record_step) if recorder is not None else None
-        # Lockstep has no deadline to overrun: a cycle waits for physics by design.
-        disabled = frozenset({ReasonCode.OVERRUN_STREAK}) if self.lockstep else frozenset()
-        self.loop = ControlLoop(
-            robot, session.io, session.clock, sink=self._sink, operator=operator, disabled_watchdogs=disabled
-        )
+        self.loop = ControlLoop(robot, session.io, session.clock, sink=self._sink, operator=operator)
         body = robot.mocap.body
         self._body: str | int = int(body) if body.isdigit() else body
         if recorder is not None:

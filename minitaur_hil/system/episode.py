@@ -40,8 +40,9 @@ class MocapTrack:
 class Episode:
     """A control episode of T steps: T+1 observations (the last one is s_T), T actions.
 
-    ``terminated`` means the episode ended in a terminal state (a fall or a safety trip): no bootstrapping.
-    ``truncated`` means it hit the time limit: the learner bootstraps from s_T.
+    ``terminated`` means the episode ended in a terminal MDP state (a fall: ``ReasonCode.terminal``), so the
+    learner does not bootstrap; ``truncated`` means it was cut short (the time limit, or a trip that says
+    nothing about the state: a lost sensor, the operator), so the learner bootstraps from s_T.
     """
 
     collector_id: str
