@@ -125,3 +125,13 @@ def test_policy_version_moves_only_with_new_weights(tmp_path: Path) -> None:
     assert v2 == 2
     assert not np.array_equal(arrays1["mean.weight"], arrays2["mean.weight"])
     assert (tmp_path / "run" / "policy" / "latest.npz").is_file()
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    learner = make_learner(tmp_path / "run")
+    drive(learner, range(2))
+    learner.checkpoint({})
+    path = tmp_path / "run" / "checkpoints" / "latest.pt"
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])  # cut short, as by a full disk
+    with pytest.raises(ValueError, match="not a loadable run checkpoint"):
+        make_learner(tmp_path / "run", resume=True)
