@@ -67,12 +67,12 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
     """Inverse of :func:`rng_state`."""
     torch.set_rng_state(state["torch"])
     n = state["numpy"]
-    keys = n["keys"].numpy().astype(np.uint32)
+    keys = n["keys"].cpu().numpy().astype(np.uint32)
     np.random.set_state((n["name"], keys, n["pos"], n["has_gauss"], n["cached_gaussian"]))
     p = state["python"]
     random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
 def save_checkpoint(
@@ -135,21 +135,18 @@ def load_checkpoint(
     :param strict_config: refuse a checkpoint whose config hash differs from the agent's.
     :raises ValueError: for a file of another format, other dimensions or (strict) another config.
     """
-    payload = torch.load(Path(path), map_location=agent.device, weights_only=True)
+    # RNG states and the generator state are CPU byte tensors whatever the agent's device; the agent's
+    # tensors are copied onto its device by load_state_dict.
+    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
     if payload.get("format") != CHECKPOINT_FORMAT or payload.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} v{CHECKPOINT_VERSION} file")
     if list(payload["dims"]) != [agent.obs_dim, agent.act_dim]:
         raise ValueError(f"{path}: dims {payload['dims']} != agent's {[agent.obs_dim, agent.act_dim]}")
     if strict_config and payload["config_hash"] != agent.cfg.config_hash():
         raise ValueError(f"{path}: config hash {payload['config_hash']} != agent's {agent.cfg.config_hash()}")
-    state = payload["agent"]
-    # The generator state is a CPU byte tensor even for a CUDA generator; map_location must not move it.
-    state["generator"] = state["generator"].cpu()
-    agent.load_state_dict(state)
+    agent.load_state_dict(payload["agent"])
     if restore_rng:
-        rng = payload["rng"]
-        rng["torch"] = rng["torch"].cpu()
-        set_rng_state(rng)
+        set_rng_state(payload["rng"])
     if replay is not None and payload["replay"] is not None:
         replay.load_state_dict(payload["replay"])
     return CheckpointInfo(

@@ -100,6 +100,10 @@ class SACConfig:
         base.update(overrides)
         return cls(**base)
 
+    def __hash__(self) -> int:
+        # The generated hash would fail on the ``extra`` dict; hash the canonical JSON instead.
+        return hash(self.config_hash())
+
     def resolved_target_entropy(self, act_dim: int) -> float:
         """The entropy target H in nats: the configured value or -|A|."""
         return float(-act_dim) if self.target_entropy is None else float(self.target_entropy)
