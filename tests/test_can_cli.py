@@ -76,13 +76,14 @@ def test_zero_one_motor_and_refuse_unknown_names() -> None:
     code, out = run("motors", "zero", "--yes", "-m", "FL-L", "--timeout-s", "3")
     assert code == 0, out
     assert "FL-L" in out
+    assert "WRITES FLASH" in out and "SILENT" in out  # the reference's warnings, even with --yes
     code, out = run("motors", "zero", "--yes", "-m", "XX")
     assert code == 2 and "unknown motor" in out
 
 
 def test_zero_asks_first() -> None:
     code, out = run("motors", "zero", input="n\n")
-    assert code == 1 and "calibration pose" in out
+    assert code == 1 and "calibration pose" in out and "WRITES FLASH" in out
 
 
 def test_disable() -> None:

@@ -302,12 +302,15 @@ def zero(
 ) -> None:
     """Set the motors' current position as their zero (firmware set-zero), then verify it.
 
-    Only while disabled; the robot must be in its calibration pose. Exit 1 if a motor does not verify.
+    Only while disabled, with every motor answering, fault-free and still; the warnings (flash write, the
+    motor's silence afterwards, stale calibration offsets) are shown before anything is sent. Exit 1 if a
+    check fails, the operator declines or a motor does not verify.
     """
     from rich.console import Console
     from rich.table import Table
 
-    from minitaur_hil.can.motor_bus import MotorBusError
+    from minitaur_hil.calibration.refusal import CalibrationRefusedError
+    from minitaur_hil.calibration.zeroing import ZERO_WARNINGS, ZeroSettings, safe_zero
 
     target = _target(robot, bus)
     names = motor or [m.name for m in target.motors]
@@ -316,20 +319,27 @@ def zero(
         typer.secho(f"error: unknown motor(s) {unknown}; configured: {[m.name for m in target.motors]}",
                     fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
-    if not yes:
-        typer.confirm(f"Set the current position of {names} as zero? The robot must be in its calibration "
-                      "pose.", abort=True)
+
+    def confirm(message: str) -> bool:
+        if yes:
+            typer.echo("\n".join(ZERO_WARNINGS))
+            return True
+        return typer.confirm(f"{message}\nThe robot must be in its calibration pose.", default=False)
+
     with _connect(target) as conn, _motor_bus(conn, reply_timeout_ms) as mb:
         try:
-            result = mb.zero(names, timeout_s=timeout_s, tolerance_rad=tolerance_rad)
-        except MotorBusError as err:
+            reports = safe_zero(mb, names, confirm=confirm,
+                                settings=ZeroSettings(timeout_s=timeout_s, tolerance_rad=tolerance_rad))
+        except CalibrationRefusedError as err:
             typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
             raise typer.Exit(1) from None
     table = Table(title="zeroed")
     table.add_column("motor")
-    table.add_column("position after zero (rad)", justify="right")
-    for name, pos in result.items():
-        table.add_row(name, f"{pos:+.5f}")
+    table.add_column("raw before (rad)", justify="right")
+    table.add_column("after zero (rad)", justify="right")
+    table.add_column("verified")
+    for r in reports:
+        table.add_row(r.name, f"{r.before:+.5f}", f"{r.after:+.5f}", "yes" if r.verified else "NO")
     Console().print(table)
 
 
