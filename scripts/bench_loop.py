@@ -79,10 +79,33 @@ def config(policy_hz: float, clock: str = "lockstep", **extra: Any) -> RobotConf
     return parse_robot_config(data)
 
 
+RECORDER = "off"  # set per run: "off", "thread" or "process" (an MCAP EpisodeRecorder fed by the sink)
+
+
 def run_loop(cfg: RobotConfig, io: Any, clock: Any, steps: int) -> tuple[TimingSummary, float, int]:
-    """One episode of ``steps`` policy steps; returns timing of the policy phase, wall seconds and cycles."""
+    """One episode of ``steps`` policy steps; returns timing of the policy phase, wall seconds and cycles.
+
+    With ``RECORDER`` on, every StepRecord's messages go to an MCAP recorder, as in training.
+    """
     records: list[StepRecord] = []
-    sink = BoundedSink(records.append)
+    recorder: Any = None
+    tmp: Any = None
+    consumer: Callable[[StepRecord], object] = records.append
+    if RECORDER != "off":
+        import tempfile
+
+        from minitaur_hil.logs.recorder_api import open_recorder
+
+        tmp = tempfile.TemporaryDirectory()
+        recorder = open_recorder(tmp.name, {}, {}, writer=RECORDER)  # type: ignore[arg-type]
+        recorder.start_episode(0)
+
+        def consumer(record: StepRecord) -> None:
+            t_ns = time.time_ns()
+            for channel, message in record.to_messages().items():
+                recorder.log(channel, t_ns, message)
+
+    sink = BoundedSink(consumer)
     loop = ControlLoop(cfg, io, clock, sink=sink)
     policy = make_policy()
     start_cycles = [0]
@@ -98,6 +121,12 @@ def run_loop(cfg: RobotConfig, io: Any, clock: Any, steps: int) -> tuple[TimingS
     result = loop.run_episode(timed, max_steps=steps)
     wall = time.perf_counter() - t_policy[0] - (result.safe_stop.duration_s if result.safe_stop else 0.0)
     sink.close()
+    if recorder is not None:
+        recorder.end_episode({})
+        recorder.close()
+        if recorder.drops:
+            raise RuntimeError(f"the recorder dropped {recorder.drops} messages")
+        tmp.cleanup()
     if result.reason.value != "time_limit":
         raise RuntimeError(f"benchmark episode ended early: {result.reason.value} {result.event}")
     return result.timing, wall, loop.timing.total_cycles - start_cycles[0]
@@ -197,6 +226,12 @@ def main() -> None:
     parser.add_argument("--lockstep-steps", type=int, default=3000, help="steps per lockstep run")
     parser.add_argument("--skip-pybullet", action="store_true")
     parser.add_argument(
+        "--recorder",
+        choices=("off", "thread", "process", "all"),
+        default="all",
+        help="real-time runs with the MCAP recorder on (thread or process writer); 'all' = off, thread, process",
+    )
+    parser.add_argument(
         "--rt-priority",
         type=int,
         default=0,
@@ -207,17 +242,20 @@ def main() -> None:
     RT_PRIORITY = args.rt_priority
     console = Console(width=160)
 
-    realtime: list[tuple[str, Callable[[int], tuple[TimingSummary, float]]]] = [("rig", realtime_rig)]
+    modes = ("off", "thread", "process") if args.recorder == "all" else (args.recorder,)
+    robots: list[tuple[str, Callable[[int], tuple[TimingSummary, float]]]] = [("rig", realtime_rig)]
     lockstep: list[tuple[str, Callable[[int], tuple[float, float, TimingSummary]]]] = [("rig", lockstep_rig)]
     if not args.skip_pybullet:
-        realtime.append(("pybullet", realtime_pybullet))
+        robots.append(("pybullet", realtime_pybullet))
         lockstep.append(("pybullet", lockstep_pybullet))
+    realtime = [(name, bench, mode) for name, bench in robots for mode in modes]
 
     floor = statistics.median(bare_clock_jitter(0.02, args.realtime_steps) for _ in range(args.repeats))
     priority = f", SCHED_FIFO {RT_PRIORITY}" if RT_PRIORITY else ", normal priority"
     table = Table(title=f"50 Hz real time (median of {args.repeats}; ms{priority})")
     for column in (
         "robot",
+        "MCAP recorder",
         "software p50",
         "software p99",
         "compute p50",
@@ -228,14 +266,18 @@ def main() -> None:
         "overruns",
     ):
         table.add_column(column, justify="right")
-    for name, bench in realtime:
-        runs = [bench(args.realtime_steps)[0] for _ in range(args.repeats)]
+    global RECORDER
+    for name, rt_bench, mode in realtime:
+        RECORDER = mode
+        runs = [rt_bench(args.realtime_steps)[0] for _ in range(args.repeats)]
+        RECORDER = "off"
 
         def med(field: str, runs: list[TimingSummary] = runs) -> float:
-            return statistics.median(getattr(r, field) for r in runs) * 1e3
+            return float(statistics.median(getattr(r, field) for r in runs)) * 1e3
 
         table.add_row(
             name,
+            mode,
             f"{med('software_p50'):.3f}",
             f"{med('software_p99'):.3f}",
             f"{med('compute_p50'):.3f}",
