@@ -42,7 +42,7 @@ def instrument() -> None:
     from minitaur_hil.system.learner import Learner
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
 
-    Emulator._advance = timed("physics (emulator thread)", Emulator._advance)  # type: ignore[method-assign]
+    Emulator._advance = timed("physics (inside the bus cycle)", Emulator._advance)  # type: ignore[method-assign]
     MotorBus.cycle = timed("bus cycle (incl. waiting on physics)", MotorBus.cycle)  # type: ignore[method-assign]
     Supervisor.check = timed("safety supervisor", Supervisor.check)  # type: ignore[method-assign]
     GaussianNumpyPolicy.__call__ = timed("policy forward", GaussianNumpyPolicy.__call__)  # type: ignore[method-assign]
@@ -97,8 +97,8 @@ def main() -> None:
     for name, total in sorted(TOTALS.items(), key=lambda kv: -kv[1]):
         print(f"{name:<40} {total:>9.1f} {total / wall:>13.1%} {CALLS[name]:>9}")
     print(
-        "\nphysics runs in the emulator's bus thread while the control thread waits inside the bus cycle, so the\n"
-        "two overlap; the bus cycle's own share is (bus cycle - physics)."
+        "\nin lockstep physics runs inside the bus cycle (the bus pumps the emulator after sending), so the bus\n"
+        "cycle's own share is (bus cycle - physics)."
     )
 
 

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from minitaur_hil.system.spool import Inbox
@@ -81,6 +82,13 @@ def test_two_collectors_feed_one_learner(setup: dict[str, object]) -> None:
         out = stop(learner)
     assert learner.returncode == 0, out
     assert received(setup) == {"emu-a": [0, 1, 2], "emu-b": [0, 1, 2]}
+    inbox = Inbox(Path(str(setup["tmp"])) / "learner" / "replay")
+    first = {}
+    for position in range(len(inbox)):
+        env = inbox.read(position)
+        if env["seq"] == 0:
+            first[env["collector_id"]] = env["action"]
+    assert not np.array_equal(first["emu-a"], first["emu-b"])  # two robots never explore identically
 
 
 @pytest.mark.slow

@@ -168,7 +168,25 @@ def test_curve_peer_without_allowed_key_gets_nothing(tmp_path: Path) -> None:
                 bad.service(0.02)
             assert not bad.connected and len(store.inbox) == 0
             assert server.stats.auth_failures >= 1
+            server.publish_weights({"kind": "weights", "cfg_hash": "h", "policy_version": 1, "w": np.ones(2)})
+            time.sleep(0.3)
+            assert bad.poll_weights() is None  # no key, no weights either
         with CollectorClient(eps, "robot", "h", Spool(tmp_path / "s2"), keys=client_keys(robot_secret)) as good:
             good.send_episode(0, make_episode().to_envelope("h"))
             pump(server, good, lambda: len(good.spool) == 0)
         assert len(store.inbox) == 1
+
+
+def test_restarted_collector_takes_over_a_half_open_id(tmp_path: Path) -> None:
+    """A robot that lost power never closed its connection: the restarted process must still get through."""
+    eps = ipc_endpoints(tmp_path)
+    store = Store(tmp_path / "inbox")
+    with LearnerServer(eps, "h", store) as server:
+        old = CollectorClient(eps, "robot-1", "h", Spool(tmp_path / "old"))
+        pump(server, old, lambda: old.connected)  # connected, then never heard from again (not closed)
+        with CollectorClient(eps, "robot-1", "h", Spool(tmp_path / "new")) as new:
+            new.send_episode(0, make_episode().to_envelope("h"))
+            pump(server, new, lambda: len(new.spool) == 0)
+        assert server.stats.takeovers == 1
+        old.close()
+    assert len(store.inbox) == 1

@@ -14,18 +14,18 @@ from minitaur_hil.mocap.natnet_server import NatNetServer
 from minitaur_hil.mocap.sample import RigidBodyPose
 from minitaur_hil.system.learner_job import fill_mocap_from_stream
 from minitaur_hil.system.mocap_job import stream_mocap
-from minitaur_hil.system.pose_store import PoseStore
+from minitaur_hil.system.pose_store import PoseStore, PoseStores
 from minitaur_hil.system.zmq_link import LearnerEndpoints, LearnerServer
 
 
 def test_poses_stream_from_natnet_to_learner(tmp_path: Path) -> None:
     eps = LearnerEndpoints(f"ipc://{tmp_path}/e", f"ipc://{tmp_path}/w", f"ipc://{tmp_path}/p")
-    store = PoseStore(tmp_path / "poses.bin")
+    stores = PoseStores(tmp_path / "mocap")
     received: list[dict[str, Any]] = []
 
     def on_pose(p: dict[str, Any]) -> None:
         received.append(p)
-        store.add(p)
+        stores.add(p)
 
     x = {"value": 0.0}
 
@@ -51,11 +51,14 @@ def test_poses_stream_from_natnet_to_learner(tmp_path: Path) -> None:
     xs = np.array([p["pos"][0] for p in received])
     assert np.all(np.diff(t) > 0) and np.all(np.diff(xs) > 0)  # Z-up x advances as the server moved it
     assert abs(t[-1] - time.time()) < 5.0  # on the common (wall) clock
-    envelope: dict[str, Any] = {"t": t[5:15].copy(), "mocap_t": np.zeros(0)}
-    fill_mocap_from_stream(envelope, store)
+    envelope: dict[str, Any] = {"t": t[5:15].copy(), "mocap_t": np.zeros(0), "mocap_body": "minitaur"}
+    fill_mocap_from_stream(envelope, stores)
     assert len(envelope["mocap_t"]) >= 10 and envelope["mocap_tracked"].all()
-    store.close()
-    assert len(PoseStore(tmp_path / "poses.bin")) == len(received)
+    other: dict[str, Any] = {"t": t[5:15].copy(), "mocap_t": np.zeros(0), "mocap_body": "robot-2"}
+    fill_mocap_from_stream(other, stores)  # another robot's body: none of these poses are its own
+    assert len(other["mocap_t"]) == 0
+    stores.close()
+    assert len(PoseStore(tmp_path / "mocap" / "poses-minitaur.bin")) == len(received)
 
 
 def test_pose_store_drops_a_torn_record(tmp_path: Path) -> None:
@@ -67,3 +70,8 @@ def test_pose_store_drops_a_torn_record(tmp_path: Path) -> None:
     again = PoseStore(tmp_path / "p.bin")
     assert len(again) == 1
     assert again.track(0.0, 2.0).pos[0].tolist() == pytest.approx([1.0, 2.0, 3.0])
+    again.add({"t": 2.0, "pos": np.array([4.0, 5.0, 6.0]), "tracked": True})  # after the torn tail was cut
+    again.close()
+    third = PoseStore(tmp_path / "p.bin")
+    assert third.track(0.0, 3.0).t.tolist() == [1.0, 2.0]
+    assert third.track(1.5, 3.0).pos[0].tolist() == pytest.approx([4.0, 5.0, 6.0])

@@ -182,6 +182,7 @@ def learn(
     from minitaur_hil.system.keys import CurveKeyError, CurveKeys, load_keypair
     from minitaur_hil.system.learner_job import serve_learner
     from minitaur_hil.system.rundir import RunDir
+    from minitaur_hil.system.trainer import TrainerError
     from minitaur_hil.system.zmq_link import LearnerEndpoints
 
     robot_cfg, train_cfg = _load(robot, config, seed=seed)
@@ -197,15 +198,21 @@ def learn(
             RunDir(_default_run_dir(run_dir)), robot_cfg, train_cfg, config_hash(robot_cfg), endpoints,
             keys=keys, resume=resume, stop=stop,
         )  # fmt: skip
-    except (CurveKeyError, FileExistsError, FileNotFoundError) as exc:
+    except (CurveKeyError, FileExistsError, FileNotFoundError, ValueError) as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from exc
+    except TrainerError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(exc.exit_code) from exc
 
 
 def collect(
     robot: RobotOpt = None,
     run_dir: RunDirOpt = None,
-    collector_id: Annotated[str, typer.Option("--id", help="This collector's id (one per robot).")] = "robot-1",
+    collector_id: Annotated[
+        str | None,
+        typer.Option("--id", help="This collector's id, unique per robot [default: this host's name]."),
+    ] = None,
     episodes: Annotated[int | None, typer.Option("--episodes", help="Stop after N episodes [default: run on].")] = None,
     seed: SeedOpt = None,
     learner: BaseOpt = "127.0.0.1",
@@ -227,6 +234,11 @@ def collect(
     from minitaur_hil.system.zmq_link import LearnerEndpoints, LinkRefusedError
 
     robot_cfg, _ = _load(robot, None)
+    if collector_id is None:
+        import re
+        import socket
+
+        collector_id = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "robot"
     try:
         keys = _client_keys(key, server_key)
         run_collector(

@@ -118,6 +118,7 @@ class Collector:
             truncated=result.truncated,
             end_reason=result.reason.value,
             mocap=track,
+            mocap_body=self.robot.mocap.body,
             safety_events=[
                 {"reason": e.reason.value, "message": e.message, "t": float(e.t)} for e in result.events
             ],

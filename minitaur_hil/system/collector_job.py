@@ -22,7 +22,13 @@ from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Spool, check_collector_id, write_atomic
-from minitaur_hil.system.trainer import TrainerError, exploration_rng, log_attachments, open_robot_seeded
+from minitaur_hil.system.trainer import (
+    TrainerError,
+    collector_seed,
+    exploration_rng,
+    log_attachments,
+    open_robot_seeded,
+)
 from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
 
 
@@ -88,7 +94,7 @@ def run_collector(
         deadline = time.monotonic() + handshake_wait_s
         while not client.connected and time.monotonic() < deadline:
             client.service(timeout_s=0.05)
-        with operator.signals(), open_robot_seeded(robot, seed + seq) as session:
+        with operator.signals(), open_robot_seeded(robot, collector_seed(seed, collector_id) + seq) as session:
             say = console.print if console is not None else print
             flow = BenchFlow(session, operator, auto_reset, ask=input, say=say)
             collector = Collector(session, robot, collector_id, recorder, operator=operator)
@@ -101,7 +107,7 @@ def run_collector(
                     latest = client.poll_weights()
                     if latest is not None:
                         weights = latest
-                    rng = exploration_rng(seed, seq)
+                    rng = exploration_rng(seed, seq, collector_id)
                     policy: Any
                     if weights is None:
                         policy, age = UniformRandomPolicy(ACT_DIM, rng), 0.0

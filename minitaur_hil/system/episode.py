@@ -58,6 +58,7 @@ class Episode:
     truncated: bool
     end_reason: str
     mocap: MocapTrack = field(default_factory=MocapTrack.empty)
+    mocap_body: str = ""  # the robot's rigid body (robot file mocap.body), to find streamed poses
     safety_events: list[dict[str, Any]] = field(default_factory=list)
     stats: dict[str, float] = field(default_factory=dict)
 
@@ -104,6 +105,7 @@ class Episode:
             "mocap_t": self.mocap.t.astype(np.float64),
             "mocap_pos": self.mocap.pos.astype(np.float64),
             "mocap_tracked": self.mocap.tracked.astype(bool),
+            "mocap_body": self.mocap_body,
             "safety_events": self.safety_events,
             "stats": {k: float(v) for k, v in self.stats.items()},
         }
@@ -130,6 +132,7 @@ class Episode:
                 pos=require(env, "mocap_pos", np.ndarray).astype(np.float64),
                 tracked=require(env, "mocap_tracked", np.ndarray).astype(bool),
             ),
+            mocap_body=str(env.get("mocap_body", "")),
             safety_events=list(require(env, "safety_events", list)),
             stats={str(k): float(v) for k, v in require(env, "stats", dict).items()},
         )

@@ -20,7 +20,7 @@ import numpy as np
 
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.robot.mdp import episode_rewards
-from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
+from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.episode import Episode
 from minitaur_hil.system.join import interpolate_poses
@@ -91,6 +91,29 @@ UPDATE_COLUMNS = (
 )  # fmt: skip
 
 
+def check_dims(ep: Episode) -> Episode:
+    """The learner's shapes: 12-d observations, the policy's input, 8 actions (hosts on other versions)."""
+    if ep.observation.shape[1] != OBS_DIM or ep.policy_input.shape[1] != INPUT_DIM or ep.action.shape[1] != ACT_DIM:
+        raise WireError(
+            f"episode of shapes observation {ep.observation.shape}, policy input {ep.policy_input.shape}, "
+            f"action {ep.action.shape}; this learner takes {OBS_DIM}, {INPUT_DIM} and {ACT_DIM} columns"
+        )
+    return ep
+
+
+def _last_int(path: Path, column: str) -> int:
+    """The last row's ``column`` of a metrics CSV (0 when there is none)."""
+    if not path.exists():
+        return 0
+    from minitaur_hil.system.metrics import read_csv
+
+    rows = read_csv(path)
+    try:
+        return int(rows[-1][column]) if rows else 0
+    except (KeyError, ValueError):
+        return 0
+
+
 class Learner:
     """SAC on the episodes of one or more collectors.
 
@@ -122,6 +145,10 @@ class Learner:
         self._exported: dict[str, np.ndarray] | None = None
         self.last_update: dict[str, float] = {}
         self._pending_rows: list[dict[str, Any]] = []
+        self.unusable_episodes = 0
+        # After a crash, episodes past the last checkpoint are ingested again: their rows are already written.
+        self._rows_done = _last_int(run.metrics, "episode")
+        self._updates_done = _last_int(run.updates, "update")
         self.episodes_log = CsvLog(run.metrics, EPISODE_COLUMNS)
         self.updates_log = CsvLog(run.updates, UPDATE_COLUMNS)
         self.resume_extra: dict[str, Any] = {}
@@ -139,25 +166,38 @@ class Learner:
         """
         if envelope.get("v") != PROTOCOL_VERSION:
             raise WireError(f"episode of protocol {envelope.get('v')!r}, expected {PROTOCOL_VERSION}")
-        Episode.from_envelope(envelope)  # validate before anything is stored
+        check_dims(Episode.from_envelope(envelope))  # validate before anything is stored
         if (collector_id, seq) in self.inbox:
             return True
         self.inbox.accept(collector_id, seq, envelope)
         self._catch_up_inbox()
         return True
 
+    def _stored_episode(self, position: int) -> Episode | None:
+        """The stored episode at ``position``, or None (logged, counted) when it cannot be used: one bad
+        file must not keep the learner from starting."""
+        try:
+            return check_dims(Episode.from_envelope(self.inbox.read(position)))
+        except WireError as exc:
+            self.unusable_episodes += 1
+            log.error("stored episode %d of %s is unusable and left out: %s", position, self.run.replay, exc)
+            return None
+
     def _catch_up_inbox(self) -> None:
         """Add every inbox episode the replay has not seen (after a crash between the two writes, too)."""
         while self.counters["inbox_applied"] < len(self.inbox):
-            position = self.counters["inbox_applied"]
-            episode = Episode.from_envelope(self.inbox.read(position))
-            self._ingest(episode)
+            episode = self._stored_episode(self.counters["inbox_applied"])
+            if episode is not None:
+                self._ingest(episode)
             self.counters["inbox_applied"] += 1
 
     def replay_from_inbox(self, count: int) -> None:
         """Rebuild the in-memory replay from the first ``count`` stored episodes (used on resume)."""
         for position in range(count):
-            tr = episode_to_transitions(Episode.from_envelope(self.inbox.read(position)), self.robot, self.train)
+            episode = self._stored_episode(position)
+            if episode is None:
+                continue
+            tr = episode_to_transitions(episode, self.robot, self.train)
             if len(tr.actions):
                 self.replay.add_episode(tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated)
 
@@ -204,7 +244,8 @@ class Learner:
             metrics = self.agent.update(self.replay.sample(self.sac_cfg.batch_size))
             self.counters["updates"] += 1
             self.last_update = metrics
-            self.updates_log.write({"update": self.counters["updates"], **metrics})
+            if self.counters["updates"] > self._updates_done:
+                self.updates_log.write({"update": self.counters["updates"], **metrics})
         return n
 
     def finish_episode_rows(self, wall_s: float = 0.0, update_s: float = 0.0) -> list[dict[str, Any]]:
@@ -215,6 +256,12 @@ class Learner:
         return rows
 
     def _finish_row(self, row: dict[str, Any], wall_s: float, update_s: float) -> None:
+        self._fill_row(row, wall_s, update_s)
+        if int(row["episode"]) > self._rows_done:
+            self.episodes_log.write(row)
+            self._rows_done = int(row["episode"])
+
+    def _fill_row(self, row: dict[str, Any], wall_s: float, update_s: float) -> None:
         u = self.last_update
         row.update(
             updates=self.counters["updates"], alpha=self.agent.alpha, entropy=u.get("entropy", float("nan")),
@@ -222,7 +269,6 @@ class Learner:
             alpha_loss=u.get("alpha_loss", float("nan")), q1=u.get("q1", float("nan")), wall_s=wall_s,
             update_s=update_s,
         )  # fmt: skip
-        self.episodes_log.write(row)
 
     # -- weights and checkpoints -----------------------------------------------------------------------------
     def export_weights(self, cfg_hash: str) -> tuple[int, dict[str, np.ndarray]]:

@@ -21,7 +21,7 @@ from minitaur_hil.config import RobotConfig
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.learner import Learner
-from minitaur_hil.system.pose_store import PoseStore
+from minitaur_hil.system.pose_store import PoseStores
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.zmq_link import LearnerEndpoints, LearnerServer
 
@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 
 UPDATE_CHUNK = 50
 REPUBLISH_S = 3.0
+# While data arrive faster than the updates they owe, new weights and a checkpoint still go out this often.
+PUBLISH_EVERY_S = 30.0
 
 
 @dataclass
@@ -41,12 +43,13 @@ class LearnerJobStatus:
     link: dict[str, Any]
 
 
-def fill_mocap_from_stream(envelope: dict[str, Any], poses: PoseStore, margin_s: float = 0.2) -> None:
-    """Give an episode recorded without mocap the streamed poses of its time span."""
+def fill_mocap_from_stream(envelope: dict[str, Any], poses: PoseStores, margin_s: float = 0.2) -> None:
+    """Give an episode recorded without mocap the streamed poses of its robot's body over its time span."""
     if len(envelope.get("mocap_t", ())) or not len(envelope.get("t", ())):
         return
     t = np.asarray(envelope["t"], dtype=np.float64)
-    track = poses.track(float(t[0]) - margin_s, float(t[-1]) + margin_s)
+    store = poses.store(str(envelope.get("mocap_body", "")))
+    track = store.track(float(t[0]) - margin_s, float(t[-1]) + margin_s)
     envelope["mocap_t"], envelope["mocap_pos"], envelope["mocap_tracked"] = track.t, track.pos, track.tracked
 
 
@@ -62,10 +65,13 @@ def serve_learner(
     on_status: Callable[[LearnerJobStatus], None] | None = None,
 ) -> Learner:
     """Serve until ``stop`` is set (or forever). Returns the learner (closed) for inspection."""
+    from minitaur_hil.system.trainer import write_run_config
+
     stop = stop or threading.Event()
     run.create()
+    write_run_config(run, robot, train, resume)  # the same run identity rules as `train`
     learner = Learner(run, robot, train, resume=resume)
-    poses = PoseStore(run.root / "mocap_poses.bin")
+    poses = PoseStores(run.root / "mocap")
 
     def on_episode(collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
         fill_mocap_from_stream(envelope, poses)
@@ -85,7 +91,7 @@ def serve_learner(
             if learner.update(max_updates=UPDATE_CHUNK):
                 dirty = True
             now = time.monotonic()
-            if dirty and learner.updates_owed() == 0:
+            if dirty and (learner.updates_owed() == 0 or now - published_at > PUBLISH_EVERY_S):
                 learner.checkpoint({})
                 last_weights = learner.weights_envelope(cfg_hash)
                 server.publish_weights(last_weights)
@@ -101,6 +107,8 @@ def serve_learner(
                     )
                 )
     finally:
+        if dirty:
+            learner.checkpoint({})  # a clean stop (SIGTERM, Ctrl-C) keeps every update made
         server.close()
         poses.close()
         learner.close()

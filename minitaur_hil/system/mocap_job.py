@@ -15,8 +15,9 @@ from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.zmq_link import PosePublisher
 
 
-def pose_message(sample: MocapSample) -> dict[str, object]:
+def pose_message(sample: MocapSample, body_key: str) -> dict[str, object]:
     return {
+        "body_key": body_key,  # the robot file's mocap.body this stream is for
         "t": monotonic_to_common(sample.t_local),
         "t_mocap": sample.t_mocap if sample.t_mocap is not None else float("nan"),
         "frame": sample.frame,
@@ -48,7 +49,7 @@ def stream_mocap(
                 for sample in source.drain():
                     if wanted not in (sample.body_id, sample.name):
                         continue
-                    message = pose_message(sample)
+                    message = pose_message(sample, body)
                     publisher.publish(message)
                     sent += 1
                     if on_pose is not None:

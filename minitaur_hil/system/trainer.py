@@ -10,6 +10,7 @@ and stops after its checkpoint; ``--resume`` continues where it stopped.
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,9 +51,15 @@ class TrainSummary:
         )
 
 
-def exploration_rng(seed: int, episode_index: int) -> np.random.Generator:
-    """One generator per episode, derived from the seed: a resumed run explores as an uninterrupted one."""
-    return np.random.default_rng([seed, episode_index, 0x5AC])
+def exploration_rng(seed: int, episode_index: int, collector_id: str = COLLECTOR_ID) -> np.random.Generator:
+    """One generator per (collector, episode), derived from the seed: a resumed run explores as an
+    uninterrupted one, and two robots on the same seed never share a noise sequence."""
+    return np.random.default_rng([seed, episode_index, zlib.crc32(collector_id.encode())])
+
+
+def collector_seed(seed: int, collector_id: str) -> int:
+    """The emulator seed of one collector: the run's seed mixed with the collector's id."""
+    return (seed + zlib.crc32(collector_id.encode())) % 2**31
 
 
 def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool) -> str:

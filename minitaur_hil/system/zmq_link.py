@@ -13,6 +13,7 @@ so a collector whose learner is away keeps spooling. Any endpoint off loopback n
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,6 +48,17 @@ class LearnerEndpoints:
         return (self.episodes, self.weights, self.poses)
 
 
+HEARTBEAT_IVL_MS = 1000
+HEARTBEAT_TIMEOUT_MS = 5000
+
+
+def _apply_heartbeats(sock: zmq.Socket[bytes]) -> None:
+    """ZMTP heartbeats: a peer silent for HEARTBEAT_TIMEOUT_MS is dropped, so a dead link is noticed."""
+    sock.heartbeat_ivl = HEARTBEAT_IVL_MS
+    sock.heartbeat_timeout = HEARTBEAT_TIMEOUT_MS
+    sock.heartbeat_ttl = HEARTBEAT_TIMEOUT_MS
+
+
 def _apply_server_curve(sock: zmq.Socket[bytes], keys: CurveKeys | None) -> None:
     if keys is None:
         return
@@ -72,6 +84,7 @@ class LearnerLinkStats:
     refused_peers: int = 0
     malformed: int = 0
     auth_failures: int = 0
+    takeovers: int = 0
     poses: int = 0
     weights_published: int = 0
     refusals: list[str] = field(default_factory=list)
@@ -112,6 +125,10 @@ class LearnerServer:
         self._router = self._ctx.socket(zmq.ROUTER)
         self._router.linger = 0
         self._router.router_mandatory = False
+        # A collector restarted after a power cut reconnects under its id while the learner still holds the
+        # dead, half-open connection: hand the id over to the new one, and let heartbeats reap the old.
+        self._router.router_handover = True
+        _apply_heartbeats(self._router)
         _apply_server_curve(self._router, keys)
         self._router.bind(endpoints.episodes)
         self._monitor = self._router.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_AUTH)
@@ -125,6 +142,7 @@ class LearnerServer:
         _apply_server_curve(self._poses, keys)
         self._poses.bind(endpoints.poses)
         self._peers: set[bytes] = set()
+        self._sessions: dict[bytes, str] = {}
         self._poller = zmq.Poller()
         for sock in (self._router, self._poses, self._monitor):
             self._poller.register(sock, zmq.POLLIN)
@@ -184,6 +202,15 @@ class LearnerServer:
                 },
             )
             return
+        session = str(msg.get("session", ""))
+        previous = self._sessions.get(identity)
+        if previous is not None and previous != session:
+            self.stats.takeovers += 1
+            log.warning(
+                "collector %r reconnected from a new process (session %s, was %s): a restart, or two robots "
+                "sharing one --id (each robot needs its own)", msg.get("collector_id"), session, previous
+            )
+        self._sessions[identity] = session
         self._peers.add(identity)
         self._reply(identity, {"v": PROTOCOL_VERSION, "kind": "welcome", "cfg_hash": self.cfg_hash})
 
@@ -287,6 +314,7 @@ class CollectorClient:
         for endpoint in (endpoints.episodes, endpoints.weights):
             require_curve_off_loopback(endpoint, keys)
         self.collector_id = check_collector_id(collector_id)
+        self.session = os.urandom(8).hex()  # tells a restarted (or a second) process with this id apart
         self.cfg_hash = cfg_hash
         self.spool = spool
         self.stats = CollectorLinkStats()
@@ -294,6 +322,7 @@ class CollectorClient:
         self._ctx = zmq.Context()
         self._dealer = self._ctx.socket(zmq.DEALER)
         self._dealer.linger = 0
+        _apply_heartbeats(self._dealer)
         self._dealer.immediate = True
         self._dealer.sndhwm = 64
         self._dealer.identity = collector_id.encode()
@@ -349,7 +378,10 @@ class CollectorClient:
         """Handshake, read acks, (re)send spooled episodes; waits at most ``timeout_s`` for replies."""
         now = time.monotonic()
         if not self.connected and now - self._hello_sent_at > 1.0:
-            hello = {"v": PROTOCOL_VERSION, "kind": "hello", "cfg_hash": self.cfg_hash, "collector_id": self.collector_id}
+            hello = {
+                "v": PROTOCOL_VERSION, "kind": "hello", "cfg_hash": self.cfg_hash,
+                "collector_id": self.collector_id, "session": self.session,
+            }  # fmt: skip
             if self._send(pack(hello)):
                 self._hello_sent_at = now
         if timeout_s > 0:
