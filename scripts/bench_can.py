@@ -61,12 +61,16 @@ def codec_rows(repeats: int) -> list[tuple[str, float]]:
 
     n = 20000
     return [
-        ("host: pack_command (clamp, float32 truncation)", per_call_us(
-            lambda: codec.pack_command(0.3, 0.1, 5.0, 0.2, 0.5), n, repeats)),
+        (
+            "host: pack_command (clamp, float32 truncation)",
+            per_call_us(lambda: codec.pack_command(0.3, 0.1, 5.0, 0.2, 0.5), n, repeats),
+        ),
         ("host: reply decode (unpack + SI)", per_call_us(host_decode, n, repeats)),
         ("device: unpack_command (float32)", per_call_us(lambda: codec.unpack_command(cmd), n, repeats)),
-        ("device: pack_reply (float32, wrap)", per_call_us(
-            lambda: codec.pack_reply(8, 0.3, 0.1, 0.5, 30, 0), n, repeats)),
+        (
+            "device: pack_reply (float32, wrap)",
+            per_call_us(lambda: codec.pack_reply(8, 0.3, 0.1, 0.5, 30, 0), n, repeats),
+        ),
         ("baseline: cantools encode (strict)", per_call_us(lambda: cmd_msg.encode(values), n, repeats)),
         ("baseline: cantools decode", per_call_us(lambda: rep_msg.decode(reply), n, repeats)),
     ]
@@ -133,8 +137,9 @@ class EchoResponder:
             self.poll(0.05)
 
 
-def bench_in_process(cycles: int, transport: str, threaded: bool) -> tuple[tuple[float, float], tuple[float, float],
-                                                                         int, float]:
+def bench_in_process(
+    cycles: int, transport: str, threaded: bool
+) -> tuple[tuple[float, float], tuple[float, float], int, float]:
     channel = f"bench-{uuid.uuid4().hex[:8]}"
     dev_time: list[float] = []
     with DemoRobot(channel=channel, threaded=threaded, transport=transport) as robot:  # type: ignore[arg-type]
@@ -145,15 +150,18 @@ def bench_in_process(cycles: int, transport: str, threaded: bool) -> tuple[tuple
             robot.host.poll(0.0)
             dev_time.append(time.perf_counter() - t)
 
-        motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=0.05, imu=Imu(),
-                          after_send=None if threaded else pump)
+        motors = MotorBus(
+            bus, robot.motor_configs, reply_timeout_s=0.05, imu=Imu(), after_send=None if threaded else pump
+        )
         motors.enable()
         samples, missing = time_cycles(motors, cycles)
         assert motors.imu is not None and motors.imu.latest().fresh, "IMU sample not fresh after the run"
         motors.close()
         bus.shutdown()
     # host-side software time (lockstep only): the cycle minus the devices' and physics' share
-    host_only = (statistics.median(samples) - statistics.median(dev_time[-cycles:])) * 1e6 if dev_time else 0.0
+    host_only = (
+        (statistics.median(samples) - statistics.median(dev_time[-cycles:])) * 1e6 if dev_time else 0.0
+    )
     base_bus = open_bus(f"{transport}:{channel}-echo")
     far = open_bus(f"{transport}:{channel}-echo")
     echo = EchoResponder(far)
@@ -173,7 +181,9 @@ def bench_in_process(cycles: int, transport: str, threaded: bool) -> tuple[tuple
 def bench_socketcand(cycles: int) -> tuple[tuple[float, float], tuple[float, float], int]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "minitaur_hil", "bus", "serve", "--port", "0", "--duration-s", "600"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
     )
     try:
         assert proc.stdout is not None
@@ -208,8 +218,16 @@ def main() -> None:
     console.print(t)
 
     t = Table(title=f"cycle(): 8 motors + IMU, {args.cycles} cycles, µs")
-    for col in ("transport", "median", "p99", "baseline median", "baseline p99", "ratio", "missing",
-                "host software"):
+    for col in (
+        "transport",
+        "median",
+        "p99",
+        "baseline median",
+        "baseline p99",
+        "ratio",
+        "missing",
+        "host software",
+    ):
         t.add_column(col, justify="right" if col != "transport" else "left")
     for label, transport, threaded in (
         ("virtual, device thread", "virtual", True),
@@ -218,14 +236,32 @@ def main() -> None:
         ("inproc, lockstep (one thread)", "inproc", False),
     ):
         (m, p), (bm, bp), miss, host = bench_in_process(args.cycles, transport, threaded)
-        t.add_row(label, f"{m:.0f}", f"{p:.0f}", f"{bm:.0f}", f"{bp:.0f}", f"{m / bm:.2f}", str(miss),
-                  f"{host:.0f}" if not threaded else "-")
+        t.add_row(
+            label,
+            f"{m:.0f}",
+            f"{p:.0f}",
+            f"{bm:.0f}",
+            f"{bp:.0f}",
+            f"{m / bm:.2f}",
+            str(miss),
+            f"{host:.0f}" if not threaded else "-",
+        )
     (m, p), (bm, bp), miss = bench_socketcand(args.cycles)
-    t.add_row("socketcand, cross-process", f"{m:.0f}", f"{p:.0f}", f"{bm:.0f}", f"{bp:.0f}", f"{m / bm:.2f}",
-              str(miss), "-")
-    t.caption = ("baseline: bare python-can, 8 commands out and 8 replies back, against an echo responder "
-                 "(in process) or the same served device models (socketcand); host software = lockstep cycle "
-                 "minus the device models' and physics' time")
+    t.add_row(
+        "socketcand, cross-process",
+        f"{m:.0f}",
+        f"{p:.0f}",
+        f"{bm:.0f}",
+        f"{bp:.0f}",
+        f"{m / bm:.2f}",
+        str(miss),
+        "-",
+    )
+    t.caption = (
+        "baseline: bare python-can, 8 commands out and 8 replies back, against an echo responder "
+        "(in process) or the same served device models (socketcand); host software = lockstep cycle "
+        "minus the device models' and physics' time"
+    )
     console.print(t)
 
 

@@ -53,7 +53,9 @@ def instrument() -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=50_000)
     parser.add_argument("--run-dir", type=Path, default=None)
     parser.add_argument("--seed", type=int, default=0)
@@ -80,7 +82,9 @@ def main() -> None:
     wall = time.perf_counter() - t0
 
     rows = read_csv(run_dir / "metrics.csv")
-    print(f"\n{summary.text()}\nwall {wall:.0f} s = {wall / max(summary.env_steps, 1) * 1e3:.2f} ms per control step")
+    print(
+        f"\n{summary.text()}\nwall {wall:.0f} s = {wall / max(summary.env_steps, 1) * 1e3:.2f} ms per control step"
+    )
     print(f"\n{'steps':>8} {'episodes':>9} {'mean speed m/s':>15} {'best speed m/s':>15} {'mean return':>12}")
     bins: dict[int, list[dict[str, str]]] = defaultdict(list)
     for r in rows:

@@ -66,7 +66,9 @@ def test_wrong_motor_id_in_byte_0(rig: Any) -> None:
     states = motors.cycle(LIMP)
     assert motors.stats.wrong_motor_id == 1 and not states[2].fresh
     # a reply naming a motor that exists but arriving on another motor's reply ID is not accepted either
-    injector.send(can.Message(arbitration_id=0x123, data=bytes([8, 0, 0, 0, 0, 0, 0, 0]), is_extended_id=False))
+    injector.send(
+        can.Message(arbitration_id=0x123, data=bytes([8, 0, 0, 0, 0, 0, 0, 0]), is_extended_id=False)
+    )
     motors.cycle(LIMP)
     assert motors.stats.unknown_id == 1
 
@@ -98,9 +100,13 @@ def test_burst_of_random_frames_never_crashes_or_corrupts_state(rig: Any) -> Non
                 # reply on a wire without CRC errors; a real bus's CRC rejects random corruption before it
                 # reaches the host. Those are covered by test_random_reply_bytes_rejected.
                 data = bytes((0x55,)) + data[1:]
-            injector.send(can.Message(
-                arbitration_id=rng.choice([0, 0, 5, 8, 9, 0x11, 0x22, 0x32, rng.randint(0, 0x7FF)]),
-                data=data, is_extended_id=False))
+            injector.send(
+                can.Message(
+                    arbitration_id=rng.choice([0, 0, 5, 8, 9, 0x11, 0x22, 0x32, rng.randint(0, 0x7FF)]),
+                    data=data,
+                    is_extended_id=False,
+                )
+            )
         states = motors.cycle(LIMP)
         assert [st.q for st in states] == pytest.approx(truth(robot), abs=1e-3)
     assert motors.stats.bad_input() > 0 and motors.stats.implausible == 0
@@ -175,8 +181,11 @@ def test_socketcand_server_survives_malformed_clients() -> None:
         assert raw.recv(64) == b"< ok >"
         raw.sendall(b"< rawmode >")
         assert raw.recv(64) == b"< ok >"
-        raw.sendall(b"garbage < send zz 8 1 >< send 008 9 0 0 0 0 0 0 0 0 0 >< send 008 2 1 >< bogus >"
-                    + b"<" + b"x" * 5000)
+        raw.sendall(
+            b"garbage < send zz 8 1 >< send 008 9 0 0 0 0 0 0 0 0 0 >< send 008 2 1 >< bogus >"
+            + b"<"
+            + b"x" * 5000
+        )
         time.sleep(0.2)
         assert server.counters.malformed >= 4 and server.counters.unknown_commands == 1
         raw.close()

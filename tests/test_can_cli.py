@@ -104,11 +104,18 @@ def test_bus_monitor_decodes_through_the_dbc() -> None:
         assert name in out
 
 
-@pytest.mark.parametrize(("rate", "expect_code", "expect"), [
-    ("100", 0, "25.8%"),      # 16 x 135 bits x 100 Hz = 21.6 % + IMU 100 Hz x (95 + 2 x 115 + 95 bits) = 4.2 %
-    ("400", 0, "warning"),    # 86.4 % + 4.2 % = 90.6 %: above the 70 % ceiling
-    ("1000", 1, "overloaded"),
-])
+@pytest.mark.parametrize(
+    ("rate", "expect_code", "expect"),
+    [
+        (
+            "100",
+            0,
+            "25.8%",
+        ),  # 16 x 135 bits x 100 Hz = 21.6 % + IMU 100 Hz x (95 + 2 x 115 + 95 bits) = 4.2 %
+        ("400", 0, "warning"),  # 86.4 % + 4.2 % = 90.6 %: above the 70 % ceiling
+        ("1000", 1, "overloaded"),
+    ],
+)
 def test_bus_budget(rate: str, expect_code: int, expect: str) -> None:
     code, out = run("bus", "budget", "--rate-hz", rate, "--imu-rate-hz", "100")
     assert code == expect_code, out

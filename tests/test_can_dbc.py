@@ -19,8 +19,16 @@ from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
 from minitaur_hil.resources import read_data_text
 
-LSB = {"p_des": 25 / 65535, "v_des": 100 / 4095, "kp": 500 / 4095, "kd": 5 / 4095, "t_ff": 36 / 4095,
-       "position": 25 / 65535, "velocity": 100 / 4095, "torque": 36 / 4095}
+LSB = {
+    "p_des": 25 / 65535,
+    "v_des": 100 / 4095,
+    "kp": 500 / 4095,
+    "kd": 5 / 4095,
+    "t_ff": 36 / 4095,
+    "position": 25 / 65535,
+    "velocity": 100 / 4095,
+    "torque": 36 / 4095,
+}
 
 
 @pytest.fixture(autouse=True)
@@ -47,9 +55,13 @@ def drain(bus: can.BusABC) -> list[can.Message]:
 def motor_side(cfg: MotorConfig, c: MotorCommand) -> dict[str, float]:
     r, d = cfg.ranges, cfg.direction
     clamp = lambda x, lo, hi: min(max(x, lo), hi)
-    return {"p_des": clamp(d * c.q + cfg.offset, r.p_min, r.p_max), "v_des": clamp(d * c.qd, r.v_min, r.v_max),
-            "kp": clamp(c.kp, r.kp_min, r.kp_max), "kd": clamp(c.kd, r.kd_min, r.kd_max),
-            "t_ff": clamp(d * c.tau, r.t_min, r.t_max)}
+    return {
+        "p_des": clamp(d * c.q + cfg.offset, r.p_min, r.p_max),
+        "v_des": clamp(d * c.qd, r.v_min, r.v_max),
+        "kp": clamp(c.kp, r.kp_min, r.kp_max),
+        "kd": clamp(c.kd, r.kd_min, r.kd_max),
+        "t_ff": clamp(d * c.tau, r.t_min, r.t_max),
+    }
 
 
 def test_every_frame_sent_decodes_within_one_lsb() -> None:
@@ -59,7 +71,9 @@ def test_every_frame_sent_decodes_within_one_lsb() -> None:
     # no dynamics: the devices hold what is set here, so each reply can be checked against it
     with DemoRobot(step_s=None, zero_silence_s=0.01, physics=False) as robot:
         for m in robot.motors:
-            m.set_measured(rng.uniform(-12, 12), rng.uniform(-40, 40), rng.uniform(-15, 15), rng.uniform(20, 60))
+            m.set_measured(
+                rng.uniform(-12, 12), rng.uniform(-40, 40), rng.uniform(-15, 15), rng.uniform(20, 60)
+            )
         robot.imu.set_measured(0.2, -0.1, 0.5, -0.5, 3.0)
         bus, sniffer = open_bus(robot.spec), open_bus(robot.spec)
         configs = robot.motor_configs
@@ -90,7 +104,9 @@ def test_every_frame_sent_decodes_within_one_lsb() -> None:
                     q, qd, tau, temp = dev.measured
                     # the reply is packed before the command applies: the state at reception, in the
                     # motor's zeroed frame; its values are within one LSB of the device's
-                    assert decoded["position"] == pytest.approx(q - dev.zero_offset, abs=LSB["position"] * 1.01)
+                    assert decoded["position"] == pytest.approx(
+                        q - dev.zero_offset, abs=LSB["position"] * 1.01
+                    )
                     assert decoded["velocity"] == pytest.approx(qd, abs=LSB["velocity"] * 1.01)
                     assert decoded["torque"] == pytest.approx(tau, abs=LSB["torque"] * 1.01)
                     assert decoded["temperature"] == pytest.approx(temp, abs=0.51)
@@ -106,8 +122,16 @@ def test_every_frame_sent_decodes_within_one_lsb() -> None:
             motors.enable()
             check(drain(sniffer), None)
             for _ in range(60):
-                cmds = [MotorCommand(q=rng.uniform(-14, 14), qd=rng.uniform(-60, 60), kp=rng.uniform(-1, 600),
-                                     kd=rng.uniform(-0.5, 6), tau=rng.uniform(-20, 20)) for _ in configs]
+                cmds = [
+                    MotorCommand(
+                        q=rng.uniform(-14, 14),
+                        qd=rng.uniform(-60, 60),
+                        kp=rng.uniform(-1, 600),
+                        kd=rng.uniform(-0.5, 6),
+                        tau=rng.uniform(-20, 20),
+                    )
+                    for _ in configs
+                ]
                 motors.cycle(cmds)
                 robot.host.send_imu()
                 check(drain(sniffer), cmds)
@@ -154,7 +178,9 @@ def test_mixed_ranges_share_a_reply_id_through_multiplexing() -> None:
     codec_b = MitCodec(fast)
     d = db.decode_message(0, codec_b.pack_reply(9, 1.0, 70.0, -11.0, 40, 0))
     assert d["motor_id"] == 9
-    assert d["velocity_9"] == pytest.approx(70.0, abs=152 / 4095) and d["torque_9"] == pytest.approx(-11.0, abs=0.006)
+    assert d["velocity_9"] == pytest.approx(70.0, abs=152 / 4095) and d["torque_9"] == pytest.approx(
+        -11.0, abs=0.006
+    )
 
 
 def test_default_dbc_matches_default_configs() -> None:

@@ -69,8 +69,9 @@ def test_pd_law_and_feedforward_filter() -> None:
     m2.handle(ENTER_MOTOR_MODE)
     m2.handle(CODEC.pack_command(0.0, 0.0, 0.0, 0.0, 2.0))
     # one 25 µs tick of the 0.9/0.1 low-pass: 10 % of the new feed-forward
-    assert m2.torque(0.0, 0.0, dt=25e-6) == pytest.approx(0.1 * CODEC.unpack_command(
-        CODEC.pack_command(0.0, 0.0, 0.0, 0.0, 2.0))[4] + 0.0 * 0.9, rel=1e-6)
+    assert m2.torque(0.0, 0.0, dt=25e-6) == pytest.approx(
+        0.1 * CODEC.unpack_command(CODEC.pack_command(0.0, 0.0, 0.0, 0.0, 2.0))[4] + 0.0 * 0.9, rel=1e-6
+    )
 
 
 def test_watchdog_goes_limp_but_stays_enabled() -> None:
@@ -137,7 +138,12 @@ def test_imu_frames_quantised_and_saturated() -> None:
     imu = EmulatedImu()
     imu.set_measured(math.radians(10.0), math.radians(-200.0), 1.0, 100.0, 1.2345)
     st, eu, rt, status = imu.frames()
-    assert (st.arbitration_id, eu.arbitration_id, rt.arbitration_id, status.arbitration_id) == (5, 0x22, 0x32, 0x11)
+    assert (st.arbitration_id, eu.arbitration_id, rt.arbitration_id, status.arbitration_id) == (
+        5,
+        0x22,
+        0x32,
+        0x11,
+    )
     assert struct.unpack(">I", st.data)[0] == 12345
     roll, pitch, _ = struct.unpack(">hhh", eu.data)
     assert roll == 1280 and pitch == -25600  # 10° * 128; -200° * 128 = -25600 (inside int16)
@@ -159,7 +165,11 @@ def test_host_full_set_event_and_callback_errors_do_not_kill_it() -> None:
         host.on_after_frame(events.append)
         host.on_after_frame(lambda ev: 1 / 0)  # type: ignore[func-returns-value]
         for i in (0, 0, 1):
-            a.send(can.Message(arbitration_id=8 + i, data=CODEC.pack_command(0, 0, 0, 0, 0), is_extended_id=False))
+            a.send(
+                can.Message(
+                    arbitration_id=8 + i, data=CODEC.pack_command(0, 0, 0, 0, 0), is_extended_id=False
+                )
+            )
         a.send(can.Message(arbitration_id=0x300, data=b"", is_extended_id=False))
         assert host.poll(0.5) == 4
         assert [e.full_set for e in events] == [False, False, True, False]
@@ -183,7 +193,11 @@ def test_wire_model_serialises_replies_at_the_bit_rate() -> None:
 
         t0 = time.monotonic()
         for i in range(8):
-            a.send(can.Message(arbitration_id=8 + i, data=CODEC.pack_command(0, 0, 0, 0, 0), is_extended_id=False))
+            a.send(
+                can.Message(
+                    arbitration_id=8 + i, data=CODEC.pack_command(0, 0, 0, 0, 0), is_extended_id=False
+                )
+            )
         got = [a.recv(2.0) for _ in range(8)]
         elapsed = time.monotonic() - t0
         host.close()

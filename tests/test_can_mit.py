@@ -69,7 +69,14 @@ def test_reply_vector_8_and_6_bytes() -> None:
     assert CODEC.pack_reply(8, 0.0, 0.0, 0.0, 30, 2).hex().upper() == "087FFF7FF7FF1E02"
     assert CODEC.pack_reply(8, 0.0, 0.0, 0.0).hex().upper() == "087FFF7FF7FF"
     r = CODEC.unpack_reply(bytes.fromhex("087FFF7FF7FF1E02"))
-    assert (r.motor_id, r.p_raw, r.v_raw, r.t_raw, r.temperature_raw, r.error) == (8, 0x7FFF, 0x7FF, 0x7FF, 30, 2)
+    assert (r.motor_id, r.p_raw, r.v_raw, r.t_raw, r.temperature_raw, r.error) == (
+        8,
+        0x7FFF,
+        0x7FF,
+        0x7FF,
+        30,
+        2,
+    )
     r6 = CODEC.unpack_reply(bytes.fromhex("0A0000FFF000"))
     assert (r6.motor_id, r6.p_raw, r6.v_raw, r6.t_raw, r6.temperature_raw) == (10, 0, 0xFFF, 0, None)
 
@@ -87,7 +94,7 @@ def test_firmware_unpack_of_hand_packed_command() -> None:
 
 def test_raw_packing_layout() -> None:
     # one distinct nibble pattern per field shows where each bit lands
-    assert pack_command_raw(0x1234, 0x567, 0x89A, 0xBCD, 0xEF0).hex().upper() == "1234567" "89ABCDEF0"
+    assert pack_command_raw(0x1234, 0x567, 0x89A, 0xBCD, 0xEF0).hex().upper() == "123456789ABCDEF0"
 
 
 def test_special_frames() -> None:

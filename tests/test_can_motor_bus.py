@@ -90,8 +90,13 @@ def test_enable_hold_disable(rig: Rig) -> None:
 def test_enable_sends_limp_first_so_a_stale_command_cannot_kick(rig: Rig) -> None:
     # Leave a stiff command stored in a disabled motor (the STM32 firmware unpacks commands in rest mode).
     codec = MitCodec(rig.robot.motor_configs[0].ranges)
-    rig.motors.bus.send(can.Message(arbitration_id=rig.robot.motor_configs[0].can_id,
-                                    data=codec.pack_command(5.0, 0.0, 200.0, 1.0, 0.0), is_extended_id=False))
+    rig.motors.bus.send(
+        can.Message(
+            arbitration_id=rig.robot.motor_configs[0].can_id,
+            data=codec.pack_command(5.0, 0.0, 200.0, 1.0, 0.0),
+            is_extended_id=False,
+        )
+    )
     deadline = time.monotonic() + 2.0
     while rig.robot.motors[0].command.kp == 0.0 and time.monotonic() < deadline:
         time.sleep(0.001)

@@ -48,8 +48,20 @@ def test_parse_forms() -> None:
     assert str(parse_bus_spec("socketcand:h:5")) == "socketcand:h:5:can0"
 
 
-@pytest.mark.parametrize("bad", ["", "virtual", "virtual:", "pcan:usb1", "socketcand:host", "socketcand:h:x",
-                                 "socketcand::5", "socketcand:h:70000", "socketcand:a:1:b:c"])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "",
+        "virtual",
+        "virtual:",
+        "pcan:usb1",
+        "socketcand:host",
+        "socketcand:h:x",
+        "socketcand::5",
+        "socketcand:h:70000",
+        "socketcand:a:1:b:c",
+    ],
+)
 def test_parse_errors_name_the_accepted_forms(bad: str) -> None:
     with pytest.raises(BusSpecError, match="socketcand"):
         parse_bus_spec(bad)
@@ -174,12 +186,16 @@ def test_cross_process_socketcand() -> None:
     """A separate process serves the device models; this one drives them through python-can's client."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "minitaur_hil", "bus", "serve", "--port", "0", "--duration-s", "60"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
-        assert "serving" in line and "socketcand:127.0.0.1:" in line, line + (proc.stderr.read() if proc.stderr else "")
+        assert "serving" in line and "socketcand:127.0.0.1:" in line, line + (
+            proc.stderr.read() if proc.stderr else ""
+        )
         bus = open_bus(line.strip().rsplit(" as ", 1)[-1])
         try:
             motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.2, imu=Imu())

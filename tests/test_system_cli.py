@@ -59,6 +59,8 @@ def test_auto_reset_refused_on_hardware(tmp_path: Path) -> None:
         f'mode = "hardware"\ncalibration = "{calibration}"\n[bus]\nspec = "socketcand:127.0.0.1:1"\n'
         '[mocap]\nurl = "natnet://127.0.0.1"\n'
     )
-    result = runner.invoke(app, ["train", "--robot", str(robot), "--auto-reset", "--run-dir", str(tmp_path / "r")])
+    result = runner.invoke(
+        app, ["train", "--robot", str(robot), "--auto-reset", "--run-dir", str(tmp_path / "r")]
+    )
     assert result.exit_code == 2, result.output
     assert "emulator only" in result.output

@@ -46,10 +46,14 @@ def setup(tmp_path: Path) -> dict[str, object]:
 def learner_proc(s: dict[str, object], resume: bool = False) -> subprocess.Popen[bytes]:
     args = ["learn", "--robot", str(s["robot"]), "--config", str(s["train"]), "--port", str(s["port"]),
             "--run-dir", str(Path(str(s["tmp"])) / "learner")]  # fmt: skip
-    return subprocess.Popen(cli(*args, *(["--resume"] if resume else [])), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        cli(*args, *(["--resume"] if resume else [])), stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
 
 
-def collector_proc(s: dict[str, object], cid: str, episodes: int, robot: Path | None = None) -> subprocess.Popen[bytes]:
+def collector_proc(
+    s: dict[str, object], cid: str, episodes: int, robot: Path | None = None
+) -> subprocess.Popen[bytes]:
     args = ["collect", "--robot", str(robot or s["robot"]), "--id", cid, "--episodes", str(episodes),
             "--port", str(s["port"]), "--run-dir", str(Path(str(s["tmp"])) / cid)]  # fmt: skip
     return subprocess.Popen(cli(*args), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -115,7 +119,9 @@ def test_collector_kill9_then_restart_delivers_spool(setup: dict[str, object]) -
         out = stop(learner)
     assert learner.returncode == 0, out
     got = received(setup)["emu-k"]
-    assert got == list(range(len(spooled) + 1))  # every spooled episode, then the new one; no gap, no duplicate
+    assert got == list(
+        range(len(spooled) + 1)
+    )  # every spooled episode, then the new one; no gap, no duplicate
     assert not list((tmp / "emu-k" / "spool" / "emu-k").glob("*.msgpack"))
 
 

@@ -18,7 +18,9 @@ from minitaur_hil.system.rundir import RunDir
 SMALL_SAC = {"hidden_sizes": [32, 32], "batch_size": 16, "learning_starts": 20, "replay_capacity": 10_000}
 
 
-def synthetic_episode(seq: int, steps: int = 30, speed: float = 0.3, gap: tuple[float, float] | None = None) -> Episode:
+def synthetic_episode(
+    seq: int, steps: int = 30, speed: float = 0.3, gap: tuple[float, float] | None = None
+) -> Episode:
     rng = np.random.default_rng(seq)
     t = 0.02 * np.arange(steps + 1) + 100.0
     mt = np.arange(t[0] - 0.01, t[-1] + 0.02, 1 / 120)

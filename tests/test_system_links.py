@@ -63,7 +63,10 @@ def pump(server: LearnerServer, client: CollectorClient, until: Any, timeout_s: 
 def test_episodes_delivered_once_and_acked(tmp_path: Path) -> None:
     eps = ipc_endpoints(tmp_path)
     store = Store(tmp_path / "inbox")
-    with LearnerServer(eps, "h1", store) as server, CollectorClient(eps, "robot-1", "h1", Spool(tmp_path / "spool")) as client:
+    with (
+        LearnerServer(eps, "h1", store) as server,
+        CollectorClient(eps, "robot-1", "h1", Spool(tmp_path / "spool")) as client,
+    ):
         for seq in range(3):
             client.send_episode(seq, make_episode(seq=seq).to_envelope("h1"))
         pump(server, client, lambda: len(client.spool) == 0)
@@ -93,9 +96,10 @@ def test_collector_spools_while_learner_is_away(tmp_path: Path) -> None:
 def test_config_hash_mismatch_refused_with_both_hashes(tmp_path: Path) -> None:
     eps = ipc_endpoints(tmp_path)
     store = Store(tmp_path / "inbox")
-    with LearnerServer(eps, "learner-hash", store) as server, CollectorClient(
-        eps, "robot-9", "robot-hash", Spool(tmp_path / "spool")
-    ) as client:
+    with (
+        LearnerServer(eps, "learner-hash", store) as server,
+        CollectorClient(eps, "robot-9", "robot-hash", Spool(tmp_path / "spool")) as client,
+    ):
         client.send_episode(0, make_episode().to_envelope("robot-hash"))
         with pytest.raises(LinkRefusedError) as err:
             pump(server, client, lambda: False)
@@ -106,13 +110,16 @@ def test_config_hash_mismatch_refused_with_both_hashes(tmp_path: Path) -> None:
 
 def test_weights_latest_only(tmp_path: Path) -> None:
     eps = ipc_endpoints(tmp_path)
-    with LearnerServer(eps, "h", Store(tmp_path / "i")) as server, CollectorClient(
-        eps, "r", "h", Spool(tmp_path / "s")
-    ) as client:
+    with (
+        LearnerServer(eps, "h", Store(tmp_path / "i")) as server,
+        CollectorClient(eps, "r", "h", Spool(tmp_path / "s")) as client,
+    ):
         pump(server, client, lambda: client.connected)
         time.sleep(0.2)  # let the SUB finish subscribing
         for version in range(20):
-            server.publish_weights({"kind": "weights", "cfg_hash": "h", "policy_version": version, "w": np.ones(3)})
+            server.publish_weights(
+                {"kind": "weights", "cfg_hash": "h", "policy_version": version, "w": np.ones(3)}
+            )
         time.sleep(0.2)
         latest = client.poll_weights()
         assert latest is not None and latest["policy_version"] == 19
@@ -160,7 +167,9 @@ def test_curve_peer_without_allowed_key_gets_nothing(tmp_path: Path) -> None:
         return CurveKeys(public=pub, secret=sec, server_public=load_public_key(keys / "learner.key"))
 
     with LearnerServer(eps, "h", store, keys=server_keys) as server:
-        with CollectorClient(eps, "intruder", "h", Spool(tmp_path / "s1"), keys=client_keys(intruder_secret)) as bad:
+        with CollectorClient(
+            eps, "intruder", "h", Spool(tmp_path / "s1"), keys=client_keys(intruder_secret)
+        ) as bad:
             bad.send_episode(0, make_episode().to_envelope("h"))
             deadline = time.monotonic() + 2
             while time.monotonic() < deadline:
@@ -171,7 +180,9 @@ def test_curve_peer_without_allowed_key_gets_nothing(tmp_path: Path) -> None:
             server.publish_weights({"kind": "weights", "cfg_hash": "h", "policy_version": 1, "w": np.ones(2)})
             time.sleep(0.3)
             assert bad.poll_weights() is None  # no key, no weights either
-        with CollectorClient(eps, "robot", "h", Spool(tmp_path / "s2"), keys=client_keys(robot_secret)) as good:
+        with CollectorClient(
+            eps, "robot", "h", Spool(tmp_path / "s2"), keys=client_keys(robot_secret)
+        ) as good:
             good.send_episode(0, make_episode().to_envelope("h"))
             pump(server, good, lambda: len(good.spool) == 0)
         assert len(store.inbox) == 1

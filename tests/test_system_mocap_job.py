@@ -34,9 +34,10 @@ def test_poses_stream_from_natnet_to_learner(tmp_path: Path) -> None:
         return [RigidBodyPose(1, "minitaur", (x["value"], 0.0, 0.2), (0.0, 0.0, 0.0, 1.0))]
 
     stop = threading.Event()
-    with NatNetServer(rate_hz=120.0, pose_provider=provider) as server, LearnerServer(
-        eps, "h", lambda *a: True, on_pose=on_pose
-    ) as learner:
+    with (
+        NatNetServer(rate_hz=120.0, pose_provider=provider) as server,
+        LearnerServer(eps, "h", lambda *a: True, on_pose=on_pose) as learner,
+    ):
         job = threading.Thread(
             target=stream_mocap, args=(server.url, "minitaur", eps.poses), kwargs={"stop": stop}, daemon=True
         )

@@ -40,7 +40,9 @@ def test_gaussian_policy_matches_the_torch_actor() -> None:
 
 def test_gaussian_policy_explores_and_uniform_covers_the_box() -> None:
     agent = SACAgent(112, 8, seed=1)
-    policy = GaussianNumpyPolicy(policy_arrays(agent, {"dim": 112}, {"dim": 8}, "h"), np.random.default_rng(5), 1)
+    policy = GaussianNumpyPolicy(
+        policy_arrays(agent, {"dim": 112}, {"dim": 8}, "h"), np.random.default_rng(5), 1
+    )
     obs = np.zeros(112)
     actions = np.array([policy(obs) for _ in range(200)])
     assert np.all(np.abs(actions) < 1.0) and actions.std(axis=0).min() > 0.05

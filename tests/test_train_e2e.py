@@ -73,7 +73,9 @@ def test_train_resume_in_emulator(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_prompted_resets_continue_rerun_preflight_and_stop(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_prompted_resets_continue_rerun_preflight_and_stop(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Without --auto-reset the trainer asks between episodes: Enter continues, r re-runs the pre-flight, s stops."""
     from minitaur_hil.config import load_robot_config
     from minitaur_hil.system.config import load_train_config

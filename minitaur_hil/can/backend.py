@@ -47,8 +47,14 @@ class MotorBackend(Protocol):
         """Damp, then leave the active mode; never raises; return the motors that did not confirm."""
         ...
 
-    def zero(self, names: Sequence[str] | None = None, *, timeout_s: float = ..., tolerance_rad: float = ...,
-             poll_s: float = ...) -> dict[str, float]:
+    def zero(
+        self,
+        names: Sequence[str] | None = None,
+        *,
+        timeout_s: float = ...,
+        tolerance_rad: float = ...,
+        poll_s: float = ...,
+    ) -> dict[str, float]:
         """Set the current position as zero, only while disabled, verified."""
         ...
 

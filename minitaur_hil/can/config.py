@@ -121,7 +121,9 @@ def default_motor_configs(ranges: MitRanges | None = None, reply_len: Literal[6,
     ]
 
 
-def check_unique_ids(motors: list[MotorConfig] | tuple[MotorConfig, ...], imu: ImuConfig | None = None) -> None:
+def check_unique_ids(
+    motors: list[MotorConfig] | tuple[MotorConfig, ...], imu: ImuConfig | None = None
+) -> None:
     """Raise ValueError if two devices on one bus would transmit or listen on the same identifier."""
     seen: dict[int, str] = {}
     for m in motors:

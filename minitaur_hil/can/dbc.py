@@ -35,8 +35,19 @@ def _num(x: float) -> str:
     return repr(float(x)) if x != int(x) else str(int(x))
 
 
-def _sig(name: str, start: int, length: int, signed: bool, scale: float, offset: float,
-         lo: float, hi: float, unit: str, receiver: str, big_endian: bool = True) -> str:
+def _sig(
+    name: str,
+    start: int,
+    length: int,
+    signed: bool,
+    scale: float,
+    offset: float,
+    lo: float,
+    hi: float,
+    unit: str,
+    receiver: str,
+    big_endian: bool = True,
+) -> str:
     order = "0" if big_endian else "1"
     sign = "-" if signed else "+"
     return (
@@ -56,14 +67,51 @@ def mit_dbc_text(motors: Sequence[MotorConfig], *, reply_len: int | None = None)
         r = m.ranges
         out.append(f"BO_ {m.can_id} MIT_CMD_{_ident(m.name)}: 8 HOST\n")
         out.append(_sig("p_des", 7, 16, False, r.p_span / 0xFFFF, r.p_min, r.p_min, r.p_max, "rad", "MOTOR"))
-        out.append(_sig("v_des", 23, 12, False, (r.v_max - r.v_min) / 0xFFF, r.v_min, r.v_min, r.v_max,
-                        "rad/s", "MOTOR"))
-        out.append(_sig("kp", 27, 12, False, (r.kp_max - r.kp_min) / 0xFFF, r.kp_min, r.kp_min, r.kp_max,
-                        "Nm/rad", "MOTOR"))
-        out.append(_sig("kd", 47, 12, False, (r.kd_max - r.kd_min) / 0xFFF, r.kd_min, r.kd_min, r.kd_max,
-                        "Nms/rad", "MOTOR"))
-        out.append(_sig("t_ff", 51, 12, False, (r.t_max - r.t_min) / 0xFFF, r.t_min, r.t_min, r.t_max,
-                        "Nm", "MOTOR"))
+        out.append(
+            _sig(
+                "v_des",
+                23,
+                12,
+                False,
+                (r.v_max - r.v_min) / 0xFFF,
+                r.v_min,
+                r.v_min,
+                r.v_max,
+                "rad/s",
+                "MOTOR",
+            )
+        )
+        out.append(
+            _sig(
+                "kp",
+                27,
+                12,
+                False,
+                (r.kp_max - r.kp_min) / 0xFFF,
+                r.kp_min,
+                r.kp_min,
+                r.kp_max,
+                "Nm/rad",
+                "MOTOR",
+            )
+        )
+        out.append(
+            _sig(
+                "kd",
+                47,
+                12,
+                False,
+                (r.kd_max - r.kd_min) / 0xFFF,
+                r.kd_min,
+                r.kd_min,
+                r.kd_max,
+                "Nms/rad",
+                "MOTOR",
+            )
+        )
+        out.append(
+            _sig("t_ff", 51, 12, False, (r.t_max - r.t_min) / 0xFFF, r.t_min, r.t_min, r.t_max, "Nm", "MOTOR")
+        )
         out.append("\n")
     by_reply: dict[int, list[MotorConfig]] = {}
     for m in motors:
@@ -74,33 +122,87 @@ def mit_dbc_text(motors: Sequence[MotorConfig], *, reply_len: int | None = None)
         length = reply_len or max(m.reply_len for m in group)
         name = "MIT_REPLY" if reply_id == 0 else f"MIT_REPLY_{reply_id:X}"
         out.append(f"BO_ {reply_id} {name}: {length} MOTOR\n")
-        same = all(m.ranges == group[0].ranges and m.temperature_scale == group[0].temperature_scale
-                   and m.temperature_offset == group[0].temperature_offset for m in group)
+        same = all(
+            m.ranges == group[0].ranges
+            and m.temperature_scale == group[0].temperature_scale
+            and m.temperature_offset == group[0].temperature_offset
+            for m in group
+        )
         variants = [("", "", group[0])] if same else [(f"_{m.can_id}", f"m{m.can_id}", m) for m in group]
         mux = "" if same else " M"
-        out.append(f" SG_ motor_id{mux} : 7|8@0+ (1,0) [0|255] \"\" HOST\n")
+        out.append(f' SG_ motor_id{mux} : 7|8@0+ (1,0) [0|255] "" HOST\n')
         for suffix, tag, m in variants:
             r = m.ranges
             t = f" {tag}" if tag else ""
-            out.append(_sig(f"position{suffix}{t}", 15, 16, False, r.p_span / 0xFFFF, r.p_min, r.p_min,
-                            r.p_max, "rad", "HOST"))
-            out.append(_sig(f"velocity{suffix}{t}", 31, 12, False, (r.v_max - r.v_min) / 0xFFF, r.v_min,
-                            r.v_min, r.v_max, "rad/s", "HOST"))
-            out.append(_sig(f"torque{suffix}{t}", 35, 12, False, (r.t_max - r.t_min) / 0xFFF, r.t_min,
-                            r.t_min, r.t_max, "Nm", "HOST"))
+            out.append(
+                _sig(
+                    f"position{suffix}{t}",
+                    15,
+                    16,
+                    False,
+                    r.p_span / 0xFFFF,
+                    r.p_min,
+                    r.p_min,
+                    r.p_max,
+                    "rad",
+                    "HOST",
+                )
+            )
+            out.append(
+                _sig(
+                    f"velocity{suffix}{t}",
+                    31,
+                    12,
+                    False,
+                    (r.v_max - r.v_min) / 0xFFF,
+                    r.v_min,
+                    r.v_min,
+                    r.v_max,
+                    "rad/s",
+                    "HOST",
+                )
+            )
+            out.append(
+                _sig(
+                    f"torque{suffix}{t}",
+                    35,
+                    12,
+                    False,
+                    (r.t_max - r.t_min) / 0xFFF,
+                    r.t_min,
+                    r.t_min,
+                    r.t_max,
+                    "Nm",
+                    "HOST",
+                )
+            )
             if length == 8:
                 ts, to = m.temperature_scale, m.temperature_offset
-                out.append(_sig(f"temperature{suffix}{t}", 55, 8, False, ts, to, min(to, to + 255 * ts),
-                                max(to, to + 255 * ts), "degC", "HOST"))
+                out.append(
+                    _sig(
+                        f"temperature{suffix}{t}",
+                        55,
+                        8,
+                        False,
+                        ts,
+                        to,
+                        min(to, to + 255 * ts),
+                        max(to, to + 255 * ts),
+                        "degC",
+                        "HOST",
+                    )
+                )
                 error_signals.append((reply_id, f"error{suffix}"))
                 out.append(_sig(f"error{suffix}{t}", 63, 8, False, 1, 0, 0, 255, "", "HOST"))
         out.append("\n")
         comments.append(
             f'CM_ BO_ {reply_id} "Reply of motors {", ".join(m.name for m in group)}: state at reception, '
-            f'packed before the command is applied; byte 0 = the replying motor\'s CAN ID.";\n'
+            f"packed before the command is applied; byte 0 = the replying motor's CAN ID.\";\n"
         )
     for m in motors:
-        comments.append(f'CM_ BO_ {m.can_id} "MIT impedance command to motor {m.name} (motor side units).";\n')
+        comments.append(
+            f'CM_ BO_ {m.can_id} "MIT impedance command to motor {m.name} (motor side units).";\n'
+        )
     out.extend(comments)
     errors = "".join(
         f'VAL_ {reply_id} {sig} 0 "NO_ERROR" 1 "OVER_TEMPERATURE" 2 "OVER_CURRENT" 3 "OVER_VOLTAGE" '

@@ -119,14 +119,21 @@ class DemoRobot:
 
     def _publish(self) -> None:
         for i, m in enumerate(self.motors):
-            m.set_measured(self._q[i], self._qd[i], 0.0 if not m.enabled else m.torque(self._q[i], self._qd[i]))
+            m.set_measured(
+                self._q[i], self._qd[i], 0.0 if not m.enabled else m.torque(self._q[i], self._qd[i])
+            )
         self._publish_imu()
 
     def _publish_imu(self) -> None:
         t = self.sim_time if self.step_s is not None else time.monotonic() - self._t_start
         w = 2 * math.pi * 0.5
-        self.imu.set_measured(0.03 * math.sin(w * t), 0.02 * math.cos(w * t), 0.03 * w * math.cos(w * t),
-                              -0.02 * w * math.sin(w * t), t)
+        self.imu.set_measured(
+            0.03 * math.sin(w * t),
+            0.02 * math.cos(w * t),
+            0.03 * w * math.cos(w * t),
+            -0.02 * w * math.sin(w * t),
+            t,
+        )
 
     def start_imu_stream(self, rate_hz: float) -> None:
         """Publish IMU samples at ``rate_hz`` from a thread (wall-clock mode), as a free-running device does."""

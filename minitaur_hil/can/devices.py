@@ -378,11 +378,17 @@ class DeviceHost:
                     c.callback_errors += 1
                     self.last_callback_error = exc
                     if c.callback_errors <= 3 or c.callback_errors % 1000 == 0:  # no log flood at 500 Hz
-                        log.exception("device host: after-frame callback failed (%d so far)", c.callback_errors)
+                        log.exception(
+                            "device host: after-frame callback failed (%d so far)", c.callback_errors
+                        )
 
     def _reply(self, motor: EmulatedMotor, data: bytes) -> bool:
         f, k = motor.faults, motor.counters
-        if f.silent or f.drop_next > 0 or (f.drop_probability > 0 and motor.rng.random() < f.drop_probability):
+        if (
+            f.silent
+            or f.drop_next > 0
+            or (f.drop_probability > 0 and motor.rng.random() < f.drop_probability)
+        ):
             if f.drop_next > 0:
                 f.drop_next -= 1
             k.dropped += 1

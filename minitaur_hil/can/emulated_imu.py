@@ -69,9 +69,15 @@ class EmulatedImu:
         status = 0x1 | (0x2 if self.filter_valid else 0)
         return [
             _std(c.sample_time_id, self._u32.pack(ticks)),
-            _std(c.euler_id, self._s3.pack(_i16(self.roll * deg), _i16(self.pitch * deg), _i16(self.yaw * deg))),
-            _std(c.rate_id, self._s3.pack(
-                _i16(self.roll_rate * rad), _i16(self.pitch_rate * rad), _i16(self.yaw_rate * rad))),
+            _std(
+                c.euler_id, self._s3.pack(_i16(self.roll * deg), _i16(self.pitch * deg), _i16(self.yaw * deg))
+            ),
+            _std(
+                c.rate_id,
+                self._s3.pack(
+                    _i16(self.roll_rate * rad), _i16(self.pitch_rate * rad), _i16(self.yaw_rate * rad)
+                ),
+            ),
             _std(c.status_id, self._u32.pack(status)),
         ]
 

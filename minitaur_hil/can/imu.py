@@ -161,8 +161,17 @@ class Imu:
             and self._filter_valid is not False
         )
         return ImuSample(
-            self._roll, self._pitch, self._roll_rate, self._pitch_rate, self._t_sample, age, fresh,
-            self._yaw, self._yaw_rate, self._filter_valid, self._t_rx,
+            self._roll,
+            self._pitch,
+            self._roll_rate,
+            self._pitch_rate,
+            self._t_sample,
+            age,
+            fresh,
+            self._yaw,
+            self._yaw_rate,
+            self._filter_valid,
+            self._t_rx,
         )
 
     def poll(self, timeout: float = 0.0) -> int:

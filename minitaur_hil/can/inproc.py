@@ -53,9 +53,16 @@ class InProcessBus(can.BusABC):
         if not self._open:
             raise can.CanOperationError("Cannot operate on a closed bus")
         frame = can.Message(
-            timestamp=time.time(), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-            is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel=self._name,
-            dlc=msg.dlc, data=bytes(msg.data), is_fd=msg.is_fd, is_rx=True,
+            timestamp=time.time(),
+            arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id,
+            is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame,
+            channel=self._name,
+            dlc=msg.dlc,
+            data=bytes(msg.data),
+            is_fd=msg.is_fd,
+            is_rx=True,
         )
         for peer in self._peers:
             if peer is not self or self.receive_own_messages:

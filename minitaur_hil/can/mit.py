@@ -111,7 +111,9 @@ class MitCodec:
 
     # -- host → motor --------------------------------------------------------------------------------------
 
-    def command_raw(self, p: float, v: float, kp: float, kd: float, t: float) -> tuple[int, int, int, int, int]:
+    def command_raw(
+        self, p: float, v: float, kp: float, kd: float, t: float
+    ) -> tuple[int, int, int, int, int]:
         """Clamp in SI units, then convert like the firmware (float32, truncation). Inputs must be finite."""
         r = self.ranges
         p = r.p_min if p < r.p_min else min(p, r.p_max)
@@ -127,22 +129,25 @@ class MitCodec:
         dkp, dkd, dt = (kp - r.kp_min) * k[2], (kd - r.kd_min) * k[3], (t - r.t_min) * k[4]
         ip, iv, ikp, ikd, it = int(dp), int(dv), int(dkp), int(dkd), int(dt)
         # (a field at exactly its minimum is 0 on both paths: zero gains stay on the fast path)
-        if not ((_SAFE_LO < dp - ip < _SAFE_HI or dp == 0.0) and (_SAFE_LO < dv - iv < _SAFE_HI or dv == 0.0)
-                and (_SAFE_LO < dkp - ikp < _SAFE_HI or dkp == 0.0)
-                and (_SAFE_LO < dkd - ikd < _SAFE_HI or dkd == 0.0)
-                and (_SAFE_LO < dt - it < _SAFE_HI or dt == 0.0)):
+        if not (
+            (_SAFE_LO < dp - ip < _SAFE_HI or dp == 0.0)
+            and (_SAFE_LO < dv - iv < _SAFE_HI or dv == 0.0)
+            and (_SAFE_LO < dkp - ikp < _SAFE_HI or dkp == 0.0)
+            and (_SAFE_LO < dkd - ikd < _SAFE_HI or dkd == 0.0)
+            and (_SAFE_LO < dt - it < _SAFE_HI or dt == 0.0)
+        ):
             ip, iv, ikp, ikd, it = self._command_raw_f32(p, v, kp, kd, t)
         ip &= 0xFFFF
         return (min(ip, P_MAX_RAW), iv & 0xFFF, ikp & 0xFFF, ikd & 0xFFF, it & 0xFFF)
 
-    def _command_raw_f32(self, p: float, v: float, kp: float, kd: float, t: float) -> tuple[int, int, int, int, int]:
+    def _command_raw_f32(
+        self, p: float, v: float, kp: float, kd: float, t: float
+    ) -> tuple[int, int, int, int, int]:
         """The firmware's float32 sequence, one rounding per C operation, five fields side by side."""
         x32 = _F5.unpack(_F5.pack(p, v, kp, kd, t))
         mins, spans = self._fmin, self._fspan
         d = _F5.unpack(_F5.pack(*(x - m for x, m in zip(x32, mins, strict=True))))
-        s = _F5.unpack(
-            _F5.pack(d[0] * 65535.0, d[1] * 4095.0, d[2] * 4095.0, d[3] * 4095.0, d[4] * 4095.0)
-        )
+        s = _F5.unpack(_F5.pack(d[0] * 65535.0, d[1] * 4095.0, d[2] * 4095.0, d[3] * 4095.0, d[4] * 4095.0))
         q = _F5.unpack(_F5.pack(*(a / b for a, b in zip(s, spans, strict=True))))
         return (int(q[0]), int(q[1]), int(q[2]), int(q[3]), int(q[4]))
 
@@ -157,13 +162,19 @@ class MitCodec:
         b = data
         sp = self._fspan
         m = self._fmin
-        prod = _F5.unpack(_F5.pack(
-            float(b[0] << 8 | b[1]) * sp[0], float(b[2] << 4 | b[3] >> 4) * sp[1],
-            float((b[3] & 0xF) << 8 | b[4]) * sp[2], float(b[5] << 4 | b[6] >> 4) * sp[3],
-            float((b[6] & 0xF) << 8 | b[7]) * sp[4],
-        ))
+        prod = _F5.unpack(
+            _F5.pack(
+                float(b[0] << 8 | b[1]) * sp[0],
+                float(b[2] << 4 | b[3] >> 4) * sp[1],
+                float((b[3] & 0xF) << 8 | b[4]) * sp[2],
+                float(b[5] << 4 | b[6] >> 4) * sp[3],
+                float((b[6] & 0xF) << 8 | b[7]) * sp[4],
+            )
+        )
         div = _F5.unpack(
-            _F5.pack(prod[0] / 65535.0, prod[1] / 4095.0, prod[2] / 4095.0, prod[3] / 4095.0, prod[4] / 4095.0)
+            _F5.pack(
+                prod[0] / 65535.0, prod[1] / 4095.0, prod[2] / 4095.0, prod[3] / 4095.0, prod[4] / 4095.0
+            )
         )
         out = _F5.unpack(_F5.pack(div[0] + m[0], div[1] + m[1], div[2] + m[2], div[3] + m[3], div[4] + m[4]))
         return (out[0], out[1], out[2], out[3], out[4])

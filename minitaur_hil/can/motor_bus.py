@@ -65,11 +65,24 @@ class _Throttle:
         else:
             self._last[key] = (last, suppressed + 1)
 
+
 class _Slot:
     """Per-motor bookkeeping: codec, unwrap state, latest accepted reply."""
 
-    __slots__ = ("cfg", "codec", "fault", "p_motor", "qd_motor", "raw_last", "rejects", "t_rx", "tau_motor",
-                 "temperature", "turns", "v_limit")
+    __slots__ = (
+        "cfg",
+        "codec",
+        "fault",
+        "p_motor",
+        "qd_motor",
+        "raw_last",
+        "rejects",
+        "t_rx",
+        "tau_motor",
+        "temperature",
+        "turns",
+        "v_limit",
+    )
 
     def __init__(self, cfg: MotorConfig) -> None:
         self.cfg = cfg
@@ -155,17 +168,32 @@ class MotorBus:
         for i, s in enumerate(self._slots):
             cfg = s.cfg
             d = cfg.direction
-            out.append(MotorState(
-                cfg.name, d * (s.p_motor - cfg.offset), d * s.qd_motor, d * s.tau_motor, s.temperature,
-                s.fault, now - s.t_rx, i in self._fresh, s.p_motor, s.t_rx,
-            ))
+            out.append(
+                MotorState(
+                    cfg.name,
+                    d * (s.p_motor - cfg.offset),
+                    d * s.qd_motor,
+                    d * s.tau_motor,
+                    s.temperature,
+                    s.fault,
+                    now - s.t_rx,
+                    i in self._fresh,
+                    s.p_motor,
+                    s.t_rx,
+                )
+            )
         return out
 
     def _encode(self, i: int, c: MotorCommand) -> bytes:
         cfg = self._slots[i].cfg
         q, qd, kp, kd, tau = c.q, c.qd, c.kp, c.kd, c.tau
-        if not (math.isfinite(q) and math.isfinite(qd) and math.isfinite(kp) and math.isfinite(kd)
-                and math.isfinite(tau)):
+        if not (
+            math.isfinite(q)
+            and math.isfinite(qd)
+            and math.isfinite(kp)
+            and math.isfinite(kd)
+            and math.isfinite(tau)
+        ):
             # A NaN must not reach the truncating cast; damp if the damping gain is usable, else go limp.
             self.stats.invalid_commands += 1
             q, qd, kp, tau = 0.0, 0.0, 0.0, 0.0
@@ -265,14 +293,23 @@ class MotorBus:
         i = self._by_id.get(data[0]) if len(data) > 0 else None
         if i is None or self._slots[i].cfg.reply_id != aid:
             stats.wrong_motor_id += 1
-            self._warn.warn("motor-id", "motor bus: reply on %#x names no configured motor (byte 0 = %s)",
-                            aid, data[0] if len(data) else None)
+            self._warn.warn(
+                "motor-id",
+                "motor bus: reply on %#x names no configured motor (byte 0 = %s)",
+                aid,
+                data[0] if len(data) else None,
+            )
             return
         s = self._slots[i]
         if len(data) != s.cfg.reply_len:
             stats.bad_dlc += 1
-            self._warn.warn("dlc", "motor bus: %s replied with %d bytes, expected %d", s.cfg.name, len(data),
-                            s.cfg.reply_len)
+            self._warn.warn(
+                "dlc",
+                "motor bus: %s replied with %d bytes, expected %d",
+                s.cfg.name,
+                len(data),
+                s.cfg.reply_len,
+            )
             return
         if i in self._pending:
             late = False
@@ -295,8 +332,13 @@ class MotorBus:
             # was the outlier (or the motor really moved during a gap): take it.
             s.rejects += 1
             stats.implausible += 1
-            self._warn.warn("jump", "motor bus: %s reply rejected: position %.3f rad is out of reach of %.3f",
-                            s.cfg.name, p, s.p_motor)
+            self._warn.warn(
+                "jump",
+                "motor bus: %s reply rejected: position %.3f rad is out of reach of %.3f",
+                s.cfg.name,
+                p,
+                s.p_motor,
+            )
             return
         s.raw_last, s.turns, s.rejects = p_raw, turns, 0
         s.p_motor = p

@@ -9,8 +9,13 @@ import math
 from dataclasses import dataclass, field
 
 FAULT_NAMES = {
-    0: "ok", 1: "over-temperature", 2: "over-current", 3: "over-voltage", 4: "under-voltage",
-    5: "encoder fault", 6: "phase-current unbalance",
+    0: "ok",
+    1: "over-temperature",
+    2: "over-current",
+    3: "over-voltage",
+    4: "under-voltage",
+    5: "encoder fault",
+    6: "phase-current unbalance",
 }
 
 
@@ -95,5 +100,11 @@ class MotorBusStats:
 
     def bad_input(self) -> int:
         """All frames that were rejected or unexpected."""
-        return (self.bad_dlc + self.wrong_motor_id + self.implausible + self.unknown_id + self.error_frames
-                + self.duplicate)
+        return (
+            self.bad_dlc
+            + self.wrong_motor_id
+            + self.implausible
+            + self.unknown_id
+            + self.error_frames
+            + self.duplicate
+        )

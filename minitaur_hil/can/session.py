@@ -52,8 +52,12 @@ def resolve_target(robot: Path | None, bus: str | None) -> CanTarget:
         parse_bus_spec(bus)
     if robot is None:
         if bus is None:
-            return CanTarget(None, default_motor_configs(), ImuConfig(),
-                             description="no robot configured: the built-in device models on a virtual bus")
+            return CanTarget(
+                None,
+                default_motor_configs(),
+                ImuConfig(),
+                description="no robot configured: the built-in device models on a virtual bus",
+            )
         return CanTarget(bus, default_motor_configs(), ImuConfig(), description=f"{bus} (default motor IDs)")
     from minitaur_hil.config import load_robot_config
 

@@ -48,7 +48,11 @@ def format_frame(msg: can.Message) -> str:
     usec = int((ts - sec) * 1e6)
     if msg.is_error_frame:
         return f"< error {msg.arbitration_id & 0x1FFFFFFF:08X} {sec}.{usec:06d} >"
-    ident = f"{msg.arbitration_id & 0x1FFFFFFF:08X}" if msg.is_extended_id else f"{msg.arbitration_id & 0x7FF:03X}"
+    ident = (
+        f"{msg.arbitration_id & 0x1FFFFFFF:08X}"
+        if msg.is_extended_id
+        else f"{msg.arbitration_id & 0x7FF:03X}"
+    )
     return f"< frame {ident} {sec}.{usec:06d} {bytes(msg.data).hex().upper()} >"
 
 
@@ -151,7 +155,9 @@ class SocketcandServer:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             client = _Client(sock, f"{addr[0]}:{addr[1]}")
             self.counters.clients += 1
-            t = threading.Thread(target=self._client_loop, args=(client,), name="socketcand-client", daemon=True)
+            t = threading.Thread(
+                target=self._client_loop, args=(client,), name="socketcand-client", daemon=True
+            )
             t.start()
             self._threads.append(t)
 
@@ -234,8 +240,9 @@ class SocketcandServer:
                     return
                 self.counters.bus_errors += 1
                 if self.counters.bus_errors <= 3 or self.counters.bus_errors % 1000 == 0:
-                    log.warning("socketcand server: bus receive failed (%d so far): %s",
-                                self.counters.bus_errors, exc)
+                    log.warning(
+                        "socketcand server: bus receive failed (%d so far): %s", self.counters.bus_errors, exc
+                    )
                 self._stop.wait(0.05)
                 continue
             self._fan_out("".join(texts), exclude=None, frames=len(texts))

@@ -103,16 +103,24 @@ def open_bus(spec: str, *, receive_own_messages: bool = False) -> can.BusABC:
     """Open the python-can bus named by ``spec`` (every parameter explicit, no config files)."""
     s = parse_bus_spec(spec)
     if s.kind == "virtual":
-        return can.Bus(interface="virtual", channel=s.channel, ignore_config=True,
-                       receive_own_messages=receive_own_messages)
+        return can.Bus(
+            interface="virtual",
+            channel=s.channel,
+            ignore_config=True,
+            receive_own_messages=receive_own_messages,
+        )
     if s.kind == "inproc":
         from minitaur_hil.can.inproc import InProcessBus
 
         return InProcessBus(s.channel, receive_own_messages=receive_own_messages)
     if s.kind == "socketcan":
         try:
-            return can.Bus(interface="socketcan", channel=s.channel, ignore_config=True,
-                           receive_own_messages=receive_own_messages)
+            return can.Bus(
+                interface="socketcan",
+                channel=s.channel,
+                ignore_config=True,
+                receive_own_messages=receive_own_messages,
+            )
         except OSError as exc:
             if exc.errno == errno.EAFNOSUPPORT:
                 raise BusSpecError(
@@ -133,7 +141,13 @@ def open_bus(spec: str, *, receive_own_messages: bool = False) -> can.BusABC:
     except OSError as exc:
         raise BusSpecError(f"{spec}: cannot reach a socketcand server at {s.host}:{s.port}: {exc}") from exc
     try:
-        return can.Bus(interface="socketcand", channel=s.channel, host=s.host, port=s.port, tcp_tune=True,
-                       ignore_config=True)
+        return can.Bus(
+            interface="socketcand",
+            channel=s.channel,
+            host=s.host,
+            port=s.port,
+            tcp_tune=True,
+            ignore_config=True,
+        )
     except (TimeoutError, ConnectionError, can.CanError) as exc:
         raise BusSpecError(f"{spec}: cannot reach a socketcand server at {s.host}:{s.port}: {exc}") from exc

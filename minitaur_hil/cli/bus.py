@@ -51,9 +51,12 @@ def _decode(messages: dict[int, Any], specials: dict[int, Any], msg: "can.Messag
 def monitor(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    duration_s: Annotated[float, typer.Option(min=0.0, help="How long to watch, in seconds "
-                                              "(default 10; Ctrl-C stops).")] = 10.0,
-    count: Annotated[int, typer.Option(min=0, help="Stop after this many frames (default 0 = no limit).")] = 0,
+    duration_s: Annotated[
+        float, typer.Option(min=0.0, help="How long to watch, in seconds (default 10; Ctrl-C stops).")
+    ] = 10.0,
+    count: Annotated[
+        int, typer.Option(min=0, help="Stop after this many frames (default 0 = no limit).")
+    ] = 0,
 ) -> None:
     """Live table of every CAN ID seen: message name, count, rate (Hz), last data, decoded signals."""
     from rich.console import Console
@@ -88,8 +91,13 @@ def monitor(
                         name, decoded = _decode(messages, specials, msg)
                         key = (msg.arbitration_id, name)
                         old = rows.get(key)
-                        rows[key] = [(old[0] + 1) if old else 1, old[1] if old else now, now,
-                                     bytes(msg.data).hex(" "), decoded]
+                        rows[key] = [
+                            (old[0] + 1) if old else 1,
+                            old[1] if old else now,
+                            now,
+                            bytes(msg.data).hex(" "),
+                            decoded,
+                        ]
                     if now - last_draw > 0.2:
                         live.update(table())
                         last_draw = now
@@ -101,17 +109,29 @@ def monitor(
 
 def budget(
     robot: RobotOpt = None,
-    rate_hz: Annotated[float, typer.Option(min=1.0, max=10000.0, help="Bus cycle rate, Hz (default 200).")] = 200.0,
-    bitrate: Annotated[int | None, typer.Option(min=10_000, max=1_000_000, help="Bit rate, bit/s "
-                                                "(default: the robot file's, else 1000000).")] = None,
-    motors: Annotated[int | None, typer.Option(min=1, max=64, help="Motors on the bus (default: the robot "
-                                               "file's, else 8).")] = None,
-    reply_len: Annotated[int | None, typer.Option(min=6, max=8, help="Reply DLC, 6 or 8 bytes (default: the "
-                                                  "robot file's, else 8).")] = None,
-    imu_rate_hz: Annotated[float, typer.Option(min=0.0, max=2000.0, help="IMU output rate, Hz; 0 = no IMU "
-                                               "on this bus (default 100).")] = 100.0,
-    ceiling: Annotated[float, typer.Option(min=0.05, max=1.0, help="Warn above this bus load, as a "
-                                           "fraction (default 0.7).")] = 0.7,
+    rate_hz: Annotated[
+        float, typer.Option(min=1.0, max=10000.0, help="Bus cycle rate, Hz (default 200).")
+    ] = 200.0,
+    bitrate: Annotated[
+        int | None,
+        typer.Option(
+            min=10_000, max=1_000_000, help="Bit rate, bit/s (default: the robot file's, else 1000000)."
+        ),
+    ] = None,
+    motors: Annotated[
+        int | None, typer.Option(min=1, max=64, help="Motors on the bus (default: the robot file's, else 8).")
+    ] = None,
+    reply_len: Annotated[
+        int | None,
+        typer.Option(min=6, max=8, help="Reply DLC, 6 or 8 bytes (default: the robot file's, else 8)."),
+    ] = None,
+    imu_rate_hz: Annotated[
+        float,
+        typer.Option(min=0.0, max=2000.0, help="IMU output rate, Hz; 0 = no IMU on this bus (default 100)."),
+    ] = 100.0,
+    ceiling: Annotated[
+        float, typer.Option(min=0.05, max=1.0, help="Warn above this bus load, as a fraction (default 0.7).")
+    ] = 0.7,
 ) -> None:
     """Frames per cycle, bus load and the highest cycle rate for a rate and bit rate (worst-case stuffing).
 
@@ -131,33 +151,55 @@ def budget(
     for col in ("traffic", "frames/s", "bits/frame", "kbit/s", "load"):
         table.add_column(col, justify="left" if col == "traffic" else "right")
     for line in b.lines:
-        table.add_row(line.what, f"{line.frames_per_s:g}", str(line.bits_per_frame),
-                      f"{line.bits_per_s / 1e3:.1f}", f"{line.bits_per_s / rate_bits:.1%}")
+        table.add_row(
+            line.what,
+            f"{line.frames_per_s:g}",
+            str(line.bits_per_frame),
+            f"{line.bits_per_s / 1e3:.1f}",
+            f"{line.bits_per_s / rate_bits:.1%}",
+        )
     style = "red" if b.load > 1.0 else "yellow" if b.over(ceiling) else "green"
-    table.add_row("[b]total[/b]", "", "", f"{b.load * rate_bits / 1e3:.1f}", f"[{style}]{b.load:.1%}[/{style}]")
+    table.add_row(
+        "[b]total[/b]", "", "", f"{b.load * rate_bits / 1e3:.1f}", f"[{style}]{b.load:.1%}[/{style}]"
+    )
     console = Console()
     console.print(table)
-    console.print(f"{2 * n} frames per cycle, {b.cycle_time_s * 1e3:.2f} ms of bus time per cycle; "
-                  f"highest cycle rate at {ceiling:.0%} load: {b.max_rate_hz(ceiling):.0f} Hz")
+    console.print(
+        f"{2 * n} frames per cycle, {b.cycle_time_s * 1e3:.2f} ms of bus time per cycle; "
+        f"highest cycle rate at {ceiling:.0%} load: {b.max_rate_hz(ceiling):.0f} Hz"
+    )
     if b.load > 1.0:
-        typer.secho(f"bus overloaded ({b.load:.0%}): lower the rate or split the motors over two buses",
-                    fg=typer.colors.RED, err=True)
+        typer.secho(
+            f"bus overloaded ({b.load:.0%}): lower the rate or split the motors over two buses",
+            fg=typer.colors.RED,
+            err=True,
+        )
         raise typer.Exit(1)
     if b.over(ceiling):
-        typer.secho(f"warning: bus load {b.load:.0%} is above {ceiling:.0%}; leave headroom for latency "
-                    "and retransmissions", fg=typer.colors.YELLOW, err=True)
+        typer.secho(
+            f"warning: bus load {b.load:.0%} is above {ceiling:.0%}; leave headroom for latency "
+            "and retransmissions",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
 
 
 def serve(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    host: Annotated[str, typer.Option(help="Address to bind (default 127.0.0.1). The protocol has no "
-                                      "authentication: bind another address only on a trusted network.")]
-    = "127.0.0.1",
-    port: Annotated[int, typer.Option(min=0, max=65535, help="TCP port (default 29536; 0 = any free port).")]
-    = 29536,
-    duration_s: Annotated[float, typer.Option(min=0.0, help="Serve this long, seconds (default 0 = until "
-                                              "Ctrl-C).")] = 0.0,
+    host: Annotated[
+        str,
+        typer.Option(
+            help="Address to bind (default 127.0.0.1). The protocol has no "
+            "authentication: bind another address only on a trusted network."
+        ),
+    ] = "127.0.0.1",
+    port: Annotated[
+        int, typer.Option(min=0, max=65535, help="TCP port (default 29536; 0 = any free port).")
+    ] = 29536,
+    duration_s: Annotated[
+        float, typer.Option(min=0.0, help="Serve this long, seconds (default 0 = until Ctrl-C).")
+    ] = 0.0,
 ) -> None:
     """Serve the bus (default: the device models) over the socketcand protocol for other processes.
 
@@ -171,7 +213,9 @@ def serve(
         try:
             server = SocketcandServer(conn.bus, host=host, port=port).start()
         except OSError as err:
-            typer.secho(f"error: cannot listen on {host}:{port}: {err.strerror}", fg=typer.colors.RED, err=True)
+            typer.secho(
+                f"error: cannot listen on {host}:{port}: {err.strerror}", fg=typer.colors.RED, err=True
+            )
             raise typer.Exit(1) from None
         typer.secho(f"serving {target.description} as {server.spec}", fg=typer.colors.GREEN)
         t_end = time.monotonic() + duration_s if duration_s > 0 else float("inf")
@@ -186,8 +230,9 @@ def serve(
 
 def register(app: typer.Typer) -> None:
     """Add the ``bus`` command group to the root app."""
-    sub = typer.Typer(help="The CAN bus: live decoded view, load budget, socketcand server.",
-                      no_args_is_help=True)
+    sub = typer.Typer(
+        help="The CAN bus: live decoded view, load budget, socketcand server.", no_args_is_help=True
+    )
     for fn in (monitor, budget, serve):
         sub.command()(fn)
     app.add_typer(sub, name="bus")

@@ -17,8 +17,11 @@ if TYPE_CHECKING:
 from minitaur_hil.cli.motors import BusOpt, RobotOpt, _target
 
 REQUIRED = ("python-can", "cantools", "numpy", "typer", "rich", "pydantic", "msgpack", "pyzmq", "mcap")
-OPTIONAL = {"torch": "training (extra [train])", "gymnasium": "gymnasium envs (extra [train])",
-            "pybullet": "the pybullet emulator (extra [sim])"}
+OPTIONAL = {
+    "torch": "training (extra [train])",
+    "gymnasium": "gymnasium envs (extra [train])",
+    "pybullet": "the pybullet emulator (extra [sim])",
+}
 
 
 def _version(dist: str) -> str | None:
@@ -51,8 +54,10 @@ def _bus_check(target: "CanTarget") -> tuple[bool, str]:
     from minitaur_hil.can.spec import BusSpecError
 
     try:
-        with connect(target) as conn, MotorBus(conn.bus, target.motors, reply_timeout_s=0.05,
-                                               imu=Imu(target.imu)) as mb:
+        with (
+            connect(target) as conn,
+            MotorBus(conn.bus, target.motors, reply_timeout_s=0.05, imu=Imu(target.imu)) as mb,
+        ):
             states = mb.cycle([MotorCommand.limp()] * len(target.motors))
             conn.bus.recv(timeout=0.05)
             answered = sum(s.fresh for s in states)
@@ -64,8 +69,13 @@ def _bus_check(target: "CanTarget") -> tuple[bool, str]:
 def doctor(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    probe: Annotated[bool, typer.Option("--probe/--no-probe", help="Send one limp command to each configured "
-                                        "motor to see that it answers (default: on).")] = True,
+    probe: Annotated[
+        bool,
+        typer.Option(
+            "--probe/--no-probe",
+            help="Send one limp command to each configured motor to see that it answers (default: on).",
+        ),
+    ] = True,
 ) -> None:
     """Check Python, the installed packages, kernel CAN support and the configured bus."""
     from rich.console import Console
@@ -84,10 +94,21 @@ def doctor(
         rows.append((dist, None, v or f"not installed; needed for {why}"))
     has_can, why = kernel_has_can()
     ifaces = _can_interfaces()
-    rows.append(("kernel CAN (AF_CAN)", None, why + ("" if has_can else
-                 "; use virtual: in one process or socketcand: across processes")))
-    rows.append(("CAN interfaces", None, ", ".join(ifaces) or "none (for vcan: modprobe vcan; "
-                 "ip link add dev vcan0 type vcan; ip link set up vcan0)"))
+    rows.append(
+        (
+            "kernel CAN (AF_CAN)",
+            None,
+            why + ("" if has_can else "; use virtual: in one process or socketcand: across processes"),
+        )
+    )
+    rows.append(
+        (
+            "CAN interfaces",
+            None,
+            ", ".join(ifaces)
+            or "none (for vcan: modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0)",
+        )
+    )
     target = _target(robot, bus)
     if probe:
         ok, detail = _bus_check(target)

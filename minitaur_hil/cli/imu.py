@@ -27,26 +27,35 @@ def sample_table(sample: "ImuSample", counters: "ImuCounters") -> "Table":
     table.add_column("value", justify="right")
     table.add_column("unit")
     rows = [
-        ("roll", math.degrees(sample.roll), "deg"), ("pitch", math.degrees(sample.pitch), "deg"),
-        ("roll rate", sample.roll_rate, "rad/s"), ("pitch rate", sample.pitch_rate, "rad/s"),
+        ("roll", math.degrees(sample.roll), "deg"),
+        ("pitch", math.degrees(sample.pitch), "deg"),
+        ("roll rate", sample.roll_rate, "rad/s"),
+        ("pitch rate", sample.pitch_rate, "rad/s"),
     ]
     for name, value, unit in rows:
         table.add_row(name, f"{value:+.3f}", unit)
     table.add_row("sample time", "-" if sample.t_sample is None else f"{sample.t_sample:.4f}", "s")
     table.add_row("age", "never" if sample.age_s == math.inf else f"{sample.age_s * 1e3:.1f}", "ms")
-    table.add_row("filter valid", {None: "unknown", True: "yes", False: "[red]no[/red]"}[sample.filter_valid], "")
+    table.add_row(
+        "filter valid", {None: "unknown", True: "yes", False: "[red]no[/red]"}[sample.filter_valid], ""
+    )
     table.add_row("fresh", "[green]yes[/green]" if sample.fresh else "[red]no[/red]", "")
-    table.caption = (f"frames {counters.frames}  bad DLC {counters.bad_dlc}  device errors "
-                     f"{counters.device_errors}")
+    table.caption = (
+        f"frames {counters.frames}  bad DLC {counters.bad_dlc}  device errors {counters.device_errors}"
+    )
     return table
 
 
 def status(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    duration_s: Annotated[float, typer.Option(min=0.0, help="How long to show the live view, in seconds "
-                                              "(default 10; Ctrl-C stops).")] = 10.0,
-    once: Annotated[bool, typer.Option("--once", help="Wait for one sample (up to 1 s), print it, exit.")] = False,
+    duration_s: Annotated[
+        float,
+        typer.Option(min=0.0, help="How long to show the live view, in seconds (default 10; Ctrl-C stops)."),
+    ] = 10.0,
+    once: Annotated[
+        bool, typer.Option("--once", help="Wait for one sample (up to 1 s), print it, exit.")
+    ] = False,
 ) -> None:
     """Live view of roll, pitch (deg), roll and pitch rate (rad/s), sample time and age. Read-only."""
     from rich.console import Console
@@ -79,6 +88,8 @@ def status(
 
 def register(app: typer.Typer) -> None:
     """Add the ``imu`` command group to the root app."""
-    sub = typer.Typer(help="The CAN IMU (the device model when no robot is configured).", no_args_is_help=True)
+    sub = typer.Typer(
+        help="The CAN IMU (the device model when no robot is configured).", no_args_is_help=True
+    )
     sub.command()(status)
     app.add_typer(sub, name="imu")

@@ -21,18 +21,32 @@ if TYPE_CHECKING:
 
 RobotOpt = Annotated[
     Path | None,
-    typer.Option("--robot", help="Robot TOML file (its [bus] and [[motors]]). Default: none, i.e. the "
-                 "built-in device models on a virtual bus.", exists=True, dir_okay=False),
+    typer.Option(
+        "--robot",
+        help="Robot TOML file (its [bus] and [[motors]]). Default: none, i.e. the "
+        "built-in device models on a virtual bus.",
+        exists=True,
+        dir_okay=False,
+    ),
 ]
 BusOpt = Annotated[
     str | None,
-    typer.Option("--bus", envvar="MINITAUR_HIL_BUS", help="Bus spec, overrides the robot file: "
-                 "virtual:NAME, socketcan:can0, socketcand:127.0.0.1:PORT. Default: from --robot, else the "
-                 "device models."),
+    typer.Option(
+        "--bus",
+        envvar="MINITAUR_HIL_BUS",
+        help="Bus spec, overrides the robot file: "
+        "virtual:NAME, socketcan:can0, socketcand:127.0.0.1:PORT. Default: from --robot, else the "
+        "device models.",
+    ),
 ]
 ReplyTimeoutOpt = Annotated[
-    float, typer.Option("--reply-timeout-ms", min=0.1, max=1000.0, help="Deadline for all replies of one "
-                        "bus cycle, in milliseconds (default 20).")
+    float,
+    typer.Option(
+        "--reply-timeout-ms",
+        min=0.1,
+        max=1000.0,
+        help="Deadline for all replies of one bus cycle, in milliseconds (default 20).",
+    ),
 ]
 YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")]
 
@@ -95,12 +109,21 @@ def state_table(
         age = "never" if s.age_s == float("inf") else f"{s.age_s * 1e3:.1f}"
         temp = "-" if s.temperature is None else f"{s.temperature:.0f}"
         fault = s.fault_name if s.fault else "ok"
-        table.add_row(s.name, f"{s.q:+.4f}", f"{s.qd:+.3f}", f"{s.tau:+.3f}", temp,
-                      f"[red]{fault}[/red]" if s.fault else fault, age,
-                      "[green]yes[/green]" if s.fresh else "[red]no[/red]")
+        table.add_row(
+            s.name,
+            f"{s.q:+.4f}",
+            f"{s.qd:+.3f}",
+            f"{s.tau:+.3f}",
+            temp,
+            f"[red]{fault}[/red]" if s.fault else fault,
+            age,
+            "[green]yes[/green]" if s.fresh else "[red]no[/red]",
+        )
     if stats is not None:
-        table.caption = (f"cycles {stats.cycles}  missing {stats.missing}  late {stats.late}  "
-                         f"bad frames {stats.bad_input()}  round trip {stats.last_round_trip_s * 1e3:.2f} ms")
+        table.caption = (
+            f"cycles {stats.cycles}  missing {stats.missing}  late {stats.late}  "
+            f"bad frames {stats.bad_input()}  round trip {stats.last_round_trip_s * 1e3:.2f} ms"
+        )
     return table
 
 
@@ -109,8 +132,9 @@ def _motor_bus(conn: "Connection", reply_timeout_ms: float) -> "MotorBus":
     from minitaur_hil.can.motor_bus import MotorBus
 
     # The IMU shares the bus: give the bus's one reader its decoder, so IMU frames are not counted as bad.
-    return MotorBus(conn.bus, conn.target.motors, reply_timeout_s=reply_timeout_ms / 1e3,
-                    imu=Imu(conn.target.imu))
+    return MotorBus(
+        conn.bus, conn.target.motors, reply_timeout_s=reply_timeout_ms / 1e3, imu=Imu(conn.target.imu)
+    )
 
 
 def scan(
@@ -134,16 +158,20 @@ def scan(
 
     target = _target(robot, bus)
     if not yes:
-        typer.confirm(f"Send limp commands to CAN IDs {first}..{last}? Enabled motors will go limp.",
-                      abort=True)
+        typer.confirm(
+            f"Send limp commands to CAN IDs {first}..{last}? Enabled motors will go limp.", abort=True
+        )
     configured = {m.can_id: m for m in target.motors}
     found: dict[int, tuple[int, int, float]] = {}
     with _connect(target) as conn:
         for can_id in range(first, last + 1):
             ranges = configured[can_id].ranges if can_id in configured else MitRanges()
             codec = MitCodec(ranges)
-            conn.bus.send(can.Message(arbitration_id=can_id, data=codec.pack_command(0, 0, 0, 0, 0),
-                                      is_extended_id=False))
+            conn.bus.send(
+                can.Message(
+                    arbitration_id=can_id, data=codec.pack_command(0, 0, 0, 0, 0), is_extended_id=False
+                )
+            )
             deadline = time.monotonic() + reply_timeout_ms / 1e3
             while (remaining := deadline - time.monotonic()) > 0:
                 msg = conn.bus.recv(timeout=remaining)
@@ -151,7 +179,11 @@ def scan(
                     break
                 data = bytes(msg.data)
                 if len(data) in (6, 7, 8) and data[0] == can_id and not msg.is_error_frame:
-                    found[can_id] = (msg.arbitration_id, len(data), codec.position(codec.unpack_reply(data).p_raw))
+                    found[can_id] = (
+                        msg.arbitration_id,
+                        len(data),
+                        codec.position(codec.unpack_reply(data).p_raw),
+                    )
                     break
     table = Table(title=f"motor scan {first}..{last}")
     for col in ("CAN ID", "name", "reply ID", "DLC", "position (rad, motor side)", "status"):
@@ -161,8 +193,14 @@ def scan(
         name = configured[can_id].name if can_id in configured else "-"
         if can_id in found:
             rid, dlc, pos = found[can_id]
-            table.add_row(f"{can_id:#04x}", name, f"{rid:#05x}", str(dlc), f"{pos:+.4f}",
-                          "[green]configured[/green]" if can_id in configured else "[yellow]not configured[/yellow]")
+            table.add_row(
+                f"{can_id:#04x}",
+                name,
+                f"{rid:#05x}",
+                str(dlc),
+                f"{pos:+.4f}",
+                "[green]configured[/green]" if can_id in configured else "[yellow]not configured[/yellow]",
+            )
         else:
             missing.append(name)
             table.add_row(f"{can_id:#04x}", name, "-", "-", "-", "[red]no reply[/red]")
@@ -175,8 +213,10 @@ def scan(
 def status(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    duration_s: Annotated[float, typer.Option(min=0.0, help="How long to show the live table, in seconds "
-                                              "(default 10; Ctrl-C stops).")] = 10.0,
+    duration_s: Annotated[
+        float,
+        typer.Option(min=0.0, help="How long to show the live table, in seconds (default 10; Ctrl-C stops)."),
+    ] = 10.0,
     rate_hz: Annotated[float, typer.Option(min=0.5, max=500.0, help="Poll rate in Hz (default 20).")] = 20.0,
     once: Annotated[bool, typer.Option("--once", help="Print one table and exit.")] = False,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
@@ -216,12 +256,24 @@ def status(
 def enable(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    hold_s: Annotated[float, typer.Option(min=0.0, help="Hold the pose this long, in seconds, then "
-                                          "disable again (default 3).")] = 3.0,
-    kp: Annotated[float, typer.Option(min=0.0, max=50.0, help="Holding stiffness, N·m/rad (default 2).")] = 2.0,
-    kd: Annotated[float, typer.Option(min=0.0, max=5.0, help="Holding damping, N·m·s/rad (default 0.1).")] = 0.1,
-    rate_hz: Annotated[float, typer.Option(min=50.0, max=1000.0, help="Bus rate while holding, Hz "
-                                           "(default 200; the motors' watchdog needs > 40 Hz).")] = 200.0,
+    hold_s: Annotated[
+        float,
+        typer.Option(min=0.0, help="Hold the pose this long, in seconds, then disable again (default 3)."),
+    ] = 3.0,
+    kp: Annotated[
+        float, typer.Option(min=0.0, max=50.0, help="Holding stiffness, N·m/rad (default 2).")
+    ] = 2.0,
+    kd: Annotated[
+        float, typer.Option(min=0.0, max=5.0, help="Holding damping, N·m·s/rad (default 0.1).")
+    ] = 0.1,
+    rate_hz: Annotated[
+        float,
+        typer.Option(
+            min=50.0,
+            max=1000.0,
+            help="Bus rate while holding, Hz (default 200; the motors' watchdog needs > 40 Hz).",
+        ),
+    ] = 200.0,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
     yes: YesOpt = False,
 ) -> None:
@@ -237,8 +289,11 @@ def enable(
 
     target = _target(robot, bus)
     if not yes:
-        typer.confirm(f"Enable {len(target.motors)} motors and hold the current pose (kp={kp}, kd={kd}) "
-                      f"for {hold_s} s?", abort=True)
+        typer.confirm(
+            f"Enable {len(target.motors)} motors and hold the current pose (kp={kp}, kd={kd}) "
+            f"for {hold_s} s?",
+            abort=True,
+        )
     tripped: list[str] = []
     with _connect(target) as conn, _motor_bus(conn, reply_timeout_ms) as mb:
         try:
@@ -273,9 +328,13 @@ def enable(
 def disable(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    kd: Annotated[float, typer.Option(min=0.0, max=5.0, help="Damping first, N·m·s/rad (default 0.5).")] = 0.5,
-    damp_s: Annotated[float, typer.Option(min=0.0, max=10.0, help="How long to damp before the exit, in "
-                                          "seconds (default 0.5).")] = 0.5,
+    kd: Annotated[
+        float, typer.Option(min=0.0, max=5.0, help="Damping first, N·m·s/rad (default 0.5).")
+    ] = 0.5,
+    damp_s: Annotated[
+        float,
+        typer.Option(min=0.0, max=10.0, help="How long to damp before the exit, in seconds (default 0.5)."),
+    ] = 0.5,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
 ) -> None:
     """Damping (kp = 0), a physical-zero command, then exit motor mode. Exit 1 if a motor does not confirm."""
@@ -291,12 +350,22 @@ def disable(
 def zero(
     robot: RobotOpt = None,
     bus: BusOpt = None,
-    motor: Annotated[list[str] | None, typer.Option("--motor", "-m", help="Motor name to zero (repeat for "
-                                                    "several). Default: all.")] = None,
-    timeout_s: Annotated[float, typer.Option(min=0.1, max=30.0, help="How long to wait for each motor to "
-                                             "come back after its flash write, seconds (default 3).")] = 3.0,
-    tolerance_rad: Annotated[float, typer.Option(min=0.0, max=0.5, help="Largest |position| accepted "
-                                                 "after zeroing, rad (default 0.02).")] = 0.02,
+    motor: Annotated[
+        list[str] | None,
+        typer.Option("--motor", "-m", help="Motor name to zero (repeat for several). Default: all."),
+    ] = None,
+    timeout_s: Annotated[
+        float,
+        typer.Option(
+            min=0.1,
+            max=30.0,
+            help="How long to wait for each motor to come back after its flash write, seconds (default 3).",
+        ),
+    ] = 3.0,
+    tolerance_rad: Annotated[
+        float,
+        typer.Option(min=0.0, max=0.5, help="Largest |position| accepted after zeroing, rad (default 0.02)."),
+    ] = 0.02,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
     yes: YesOpt = False,
 ) -> None:
@@ -316,8 +385,11 @@ def zero(
     names = motor or [m.name for m in target.motors]
     unknown = [n for n in names if n not in {m.name for m in target.motors}]
     if unknown:
-        typer.secho(f"error: unknown motor(s) {unknown}; configured: {[m.name for m in target.motors]}",
-                    fg=typer.colors.RED, err=True)
+        typer.secho(
+            f"error: unknown motor(s) {unknown}; configured: {[m.name for m in target.motors]}",
+            fg=typer.colors.RED,
+            err=True,
+        )
         raise typer.Exit(2)
 
     def confirm(message: str) -> bool:
@@ -328,8 +400,12 @@ def zero(
 
     with _connect(target) as conn, _motor_bus(conn, reply_timeout_ms) as mb:
         try:
-            reports = safe_zero(mb, names, confirm=confirm,
-                                settings=ZeroSettings(timeout_s=timeout_s, tolerance_rad=tolerance_rad))
+            reports = safe_zero(
+                mb,
+                names,
+                confirm=confirm,
+                settings=ZeroSettings(timeout_s=timeout_s, tolerance_rad=tolerance_rad),
+            )
         except CalibrationRefusedError as err:
             typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
             raise typer.Exit(1) from None
@@ -345,8 +421,10 @@ def zero(
 
 def register(app: typer.Typer) -> None:
     """Add the ``motors`` command group to the root app."""
-    sub = typer.Typer(help="MIT-mode motors on the CAN bus (the device models when no robot is configured).",
-                      no_args_is_help=True)
+    sub = typer.Typer(
+        help="MIT-mode motors on the CAN bus (the device models when no robot is configured).",
+        no_args_is_help=True,
+    )
     for fn in (scan, status, enable, disable, zero):
         sub.command()(fn)
     app.add_typer(sub, name="motors")

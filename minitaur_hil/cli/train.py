@@ -22,17 +22,22 @@ ConfigOpt = Annotated[
                  exists=True, dir_okay=False),
 ]  # fmt: skip
 StepsOpt = Annotated[int | None, typer.Option("--steps", help="Control steps to collect [default: 160000].")]
-SeedOpt = Annotated[int | None, typer.Option("--seed", help="Seed of agent, replay and emulator [default: 0].")]
+SeedOpt = Annotated[
+    int | None, typer.Option("--seed", help="Seed of agent, replay and emulator [default: 0].")
+]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --run-dir where it stopped.")]
 BaseOpt = Annotated[
-    str, typer.Option("--learner", help="Learner host (bind address for `learn`, connect address for `collect`).")
+    str,
+    typer.Option("--learner", help="Learner host (bind address for `learn`, connect address for `collect`)."),
 ]
 PortOpt = Annotated[int, typer.Option("--port", help="First of three TCP ports: episodes, weights, poses.")]
 KeyOpt = Annotated[
-    Path | None, typer.Option("--key", help="This host's CURVE secret key (NAME.key_secret); required off loopback.")
+    Path | None,
+    typer.Option("--key", help="This host's CURVE secret key (NAME.key_secret); required off loopback."),
 ]
 ServerKeyOpt = Annotated[
-    Path | None, typer.Option("--server-key", help="The learner's CURVE public key (learner.key), for clients.")
+    Path | None,
+    typer.Option("--server-key", help="The learner's CURVE public key (learner.key), for clients."),
 ]
 AllowOpt = Annotated[
     Path | None, typer.Option("--allow-dir", help="Learner: directory of the client public keys it accepts.")
@@ -99,13 +104,17 @@ def train(
     resume: ResumeOpt = False,
     env: Annotated[
         str | None,
-        typer.Option("--env", help="Train a gymnasium task instead of the robot, e.g. gymnasium:Pendulum-v1."),
+        typer.Option(
+            "--env", help="Train a gymnasium task instead of the robot, e.g. gymnasium:Pendulum-v1."
+        ),
     ] = None,
     auto_reset: Annotated[
         bool | None,
-        typer.Option("--auto-reset/--prompt-reset",
-                     help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
-                          "emulator, prompt on the robot]."),
+        typer.Option(
+            "--auto-reset/--prompt-reset",
+            help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
+            "emulator, prompt on the robot].",
+        ),
     ] = None,
 ) -> None:
     """Train the robot with SAC (the paper's Algorithm 1): collect an episode, park the robot safely, run
@@ -123,7 +132,12 @@ def train(
     run = _default_run_dir(run_dir)
     try:
         summary = train_in_process(
-            robot_cfg, train_cfg, run, resume=resume, auto_reset=_auto_reset(auto_reset, robot_cfg), console=console
+            robot_cfg,
+            train_cfg,
+            run,
+            resume=resume,
+            auto_reset=_auto_reset(auto_reset, robot_cfg),
+            console=console,
         )
     except TrainerError as exc:
         console.print(f"[red]{exc}[/red]")
@@ -133,7 +147,9 @@ def train(
         raise typer.Exit(3)
 
 
-def _train_gymnasium(env: str, run_dir: Path | None, config: Path | None, steps: int | None, seed: int | None) -> None:
+def _train_gymnasium(
+    env: str, run_dir: Path | None, config: Path | None, steps: int | None, seed: int | None
+) -> None:
     from minitaur_hil.rl.gym_trainer import train_gymnasium
     from minitaur_hil.system.config import TrainConfigError, load_train_config
 
@@ -213,7 +229,9 @@ def collect(
         str | None,
         typer.Option("--id", help="This collector's id, unique per robot [default: this host's name]."),
     ] = None,
-    episodes: Annotated[int | None, typer.Option("--episodes", help="Stop after N episodes [default: run on].")] = None,
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", help="Stop after N episodes [default: run on].")
+    ] = None,
     seed: SeedOpt = None,
     learner: BaseOpt = "127.0.0.1",
     port: PortOpt = 5555,
@@ -221,9 +239,11 @@ def collect(
     server_key: ServerKeyOpt = None,
     auto_reset: Annotated[
         bool | None,
-        typer.Option("--auto-reset/--prompt-reset",
-                     help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
-                          "emulator, prompt on the robot]."),
+        typer.Option(
+            "--auto-reset/--prompt-reset",
+            help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
+            "emulator, prompt on the robot].",
+        ),
     ] = None,
 ) -> None:
     """Run the data-collection job on the robot's computer: episodes with the latest weights, spooled to
@@ -258,13 +278,19 @@ def collect(
 
 
 def mocap_stream(
-    source: Annotated[str, typer.Option("--source", help="natnet://HOST, natnet+multicast://GROUP?... or vicon://.")],
-    body: Annotated[str, typer.Option("--body", help="Rigid body name or streaming id of the robot's base.")] = "minitaur",
+    source: Annotated[
+        str, typer.Option("--source", help="natnet://HOST, natnet+multicast://GROUP?... or vicon://.")
+    ],
+    body: Annotated[
+        str, typer.Option("--body", help="Rigid body name or streaming id of the robot's base.")
+    ] = "minitaur",
     learner: BaseOpt = "127.0.0.1",
     port: PortOpt = 5555,
     key: KeyOpt = None,
     server_key: ServerKeyOpt = None,
-    count: Annotated[int | None, typer.Option("--count", help="Stop after N poses [default: run on].")] = None,
+    count: Annotated[
+        int | None, typer.Option("--count", help="Stop after N poses [default: run on].")
+    ] = None,
 ) -> None:
     """Run the mocap job: read the mocap system, put every pose of BODY on the common clock and push it to
     the learner (port + 2), which uses them for episodes recorded without mocap of their own."""

@@ -61,7 +61,8 @@ class BenchFlow:
         """Apply the end-of-episode rules; returns False when the run should stop (operator's choice)."""
         if result.safe_stop is None or not result.safe_stop.confirmed:
             raise RunStopError(
-                "SafeStop could NOT confirm every motor disabled: cut motor power before touching the robot", 3
+                "SafeStop could NOT confirm every motor disabled: cut motor power before touching the robot",
+                3,
             )
         if self.operator.requested and self.operator.reason in {"ctrl-c", "sigterm"}:
             self.say(reset_prompt(result, None))

@@ -51,7 +51,9 @@ def load_run_checkpoint(learner: Learner) -> dict[str, Any]:
     counters = {str(k): int(v) for k, v in info.counters.items()}
     applied = counters.get("inbox_applied", -1)
     if not 0 <= applied <= len(learner.inbox):
-        raise ValueError(f"checkpoint has seen {applied} episodes but the durable replay holds {len(learner.inbox)}")
+        raise ValueError(
+            f"checkpoint has seen {applied} episodes but the durable replay holds {len(learner.inbox)}"
+        )
     learner.replay_from_inbox(applied)
     if info.replay_state is not None:
         learner.replay.load_state_dict(info.replay_state)

@@ -43,7 +43,9 @@ def load_next_seq(run: RunDir, collector_id: str, spool: Spool) -> int:
         try:
             floor = int(json.loads(path.read_text())["next_seq"])
         except (ValueError, KeyError, TypeError) as exc:
-            raise TrainerError(f"{path} is damaged ({exc}); move it away to start the sequence from the spool") from exc
+            raise TrainerError(
+                f"{path} is damaged ({exc}); move it away to start the sequence from the spool"
+            ) from exc
     return spool.next_seq(floor)
 
 
@@ -94,7 +96,10 @@ def run_collector(
         deadline = time.monotonic() + handshake_wait_s
         while not client.connected and time.monotonic() < deadline:
             client.service(timeout_s=0.05)
-        with operator.signals(), open_robot_seeded(robot, collector_seed(seed, collector_id) + seq) as session:
+        with (
+            operator.signals(),
+            open_robot_seeded(robot, collector_seed(seed, collector_id) + seq) as session,
+        ):
             say = console.print if console is not None else print
             flow = BenchFlow(session, operator, auto_reset, ask=input, say=say)
             collector = Collector(session, robot, collector_id, recorder, operator=operator)
@@ -140,4 +145,3 @@ def run_collector(
         client.close()
         recorder.close()
     return collected
-

@@ -33,14 +33,19 @@ class TrainConfig(BaseModel):
         default=1.0, gt=0.0, le=10_000.0, description="multiplies every reward before it enters the replay"
     )
     mocap_max_gap_s: float = Field(
-        default=0.05, gt=0.0, le=1.0, description="longest gap between two mocap samples bridged by interpolation, s"
+        default=0.05,
+        gt=0.0,
+        le=1.0,
+        description="longest gap between two mocap samples bridged by interpolation, s",
     )
     checkpoint_keep_every: int = Field(
         default=50, ge=1, description="keep a numbered checkpoint every N episodes (latest is always kept)"
     )
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     torch_threads: int | None = Field(default=None, ge=1, le=256, description="torch intra-op threads")
-    sac: dict[str, Any] = Field(default_factory=dict, description="overrides of minitaur_hil.rl.config.SACConfig")
+    sac: dict[str, Any] = Field(
+        default_factory=dict, description="overrides of minitaur_hil.rl.config.SACConfig"
+    )
 
     def sac_config(self) -> Any:
         from minitaur_hil.rl.config import SACConfig
@@ -78,7 +83,10 @@ NOT_HASHED = frozenset({"total_steps", "torch_threads", "device"})
 def run_config_hash(robot: RobotConfig, train: TrainConfig) -> str:
     """The run's identity: robot and training settings as canonical JSON, less :data:`NOT_HASHED`."""
     blob = json.dumps(
-        {"robot": robot.model_dump(mode="json"), "train": train.model_dump(mode="json", exclude=set(NOT_HASHED))},
+        {
+            "robot": robot.model_dump(mode="json"),
+            "train": train.model_dump(mode="json", exclude=set(NOT_HASHED)),
+        },
         sort_keys=True,
         separators=(",", ":"),
     )

@@ -72,7 +72,9 @@ class Episode:
         if self.t.shape != (n + 1,):
             raise WireError(f"episode t has shape {self.t.shape}, expected ({n + 1},)")
         if self.policy_input.ndim != 2 or self.policy_input.shape[0] != n + 1:
-            raise WireError(f"episode policy_input has shape {self.policy_input.shape}, expected ({n + 1}, D)")
+            raise WireError(
+                f"episode policy_input has shape {self.policy_input.shape}, expected ({n + 1}, D)"
+            )
         if self.observation.ndim != 2 or self.observation.shape[0] != n + 1:
             raise WireError(f"episode observation has shape {self.observation.shape}, expected ({n + 1}, 12)")
         if self.action.ndim != 2:

@@ -93,7 +93,11 @@ UPDATE_COLUMNS = (
 
 def check_dims(ep: Episode) -> Episode:
     """The learner's shapes: 12-d observations, the policy's input, 8 actions (hosts on other versions)."""
-    if ep.observation.shape[1] != OBS_DIM or ep.policy_input.shape[1] != INPUT_DIM or ep.action.shape[1] != ACT_DIM:
+    if (
+        ep.observation.shape[1] != OBS_DIM
+        or ep.policy_input.shape[1] != INPUT_DIM
+        or ep.action.shape[1] != ACT_DIM
+    ):
         raise WireError(
             f"episode of shapes observation {ep.observation.shape}, policy input {ep.policy_input.shape}, "
             f"action {ep.action.shape}; this learner takes {OBS_DIM}, {INPUT_DIM} and {ACT_DIM} columns"
@@ -155,7 +159,9 @@ class Learner:
         if resume:
             self._resume()
         elif len(self.inbox):
-            raise FileExistsError(f"{run.root} already holds a run; pass --resume or choose another --run-dir")
+            raise FileExistsError(
+                f"{run.root} already holds a run; pass --resume or choose another --run-dir"
+            )
         self._catch_up_inbox()
 
     # -- data ----------------------------------------------------------------------------------------------
@@ -199,7 +205,9 @@ class Learner:
                 continue
             tr = episode_to_transitions(episode, self.robot, self.train)
             if len(tr.actions):
-                self.replay.add_episode(tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated)
+                self.replay.add_episode(
+                    tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated
+                )
 
     def _ingest(self, ep: Episode) -> None:
         tr = episode_to_transitions(ep, self.robot, self.train)
@@ -210,27 +218,32 @@ class Learner:
         if tr.stale_steps:
             log.warning("episode %d of %s: %d steps without a fresh tracked pose got no reward",
                         ep.index, ep.collector_id, tr.stale_steps)  # fmt: skip
-        self._pending_rows.append({
-            "episode": self.counters["episodes"],
-            "collector": ep.collector_id,
-            "seq": ep.seq,
-            "steps": ep.steps,
-            "total_steps": self.counters["env_steps"],
-            "return": tr.reward_sum,
-            "forward_m": tr.forward_m,
-            "speed_m_s": tr.forward_m / max(ep.t[-1] - ep.t[0], 1e-9) if ep.steps else 0.0,
-            "stale_steps": tr.stale_steps,
-            "end_reason": ep.end_reason,
-            "terminated": int(ep.terminated),
-            "policy_version": ep.policy_version,
-            "policy_age_s": ep.policy_age_s,
-            "collect_s": ep.stats.get("wall_s", 0.0),
-        })
+        self._pending_rows.append(
+            {
+                "episode": self.counters["episodes"],
+                "collector": ep.collector_id,
+                "seq": ep.seq,
+                "steps": ep.steps,
+                "total_steps": self.counters["env_steps"],
+                "return": tr.reward_sum,
+                "forward_m": tr.forward_m,
+                "speed_m_s": tr.forward_m / max(ep.t[-1] - ep.t[0], 1e-9) if ep.steps else 0.0,
+                "stale_steps": tr.stale_steps,
+                "end_reason": ep.end_reason,
+                "terminated": int(ep.terminated),
+                "policy_version": ep.policy_version,
+                "policy_age_s": ep.policy_age_s,
+                "collect_s": ep.stats.get("wall_s", 0.0),
+            }
+        )
 
     # -- learning ------------------------------------------------------------------------------------------
     def updates_owed(self) -> int:
         """Gradient steps owed by the schedule: UTD x collected steps, once past learning_starts."""
-        if self.counters["env_steps"] < self.sac_cfg.learning_starts or len(self.replay) < self.sac_cfg.batch_size:
+        if (
+            self.counters["env_steps"] < self.sac_cfg.learning_starts
+            or len(self.replay) < self.sac_cfg.batch_size
+        ):
             return 0
         owed = int(self.sac_cfg.utd_ratio) * (self.counters["env_steps"] - int(self.sac_cfg.learning_starts))
         return max(0, owed - self.counters["updates"])
@@ -309,7 +322,11 @@ class Learner:
 
         if not self.run.checkpoint_latest.exists():
             # Killed before its first checkpoint: every stored episode is replayed into a fresh agent.
-            log.warning("%s has no checkpoint yet; resuming from its %d stored episodes", self.run.root, len(self.inbox))
+            log.warning(
+                "%s has no checkpoint yet; resuming from its %d stored episodes",
+                self.run.root,
+                len(self.inbox),
+            )
             return
         self.resume_extra = load_run_checkpoint(self)
 

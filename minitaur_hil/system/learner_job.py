@@ -102,8 +102,12 @@ def serve_learner(
             if on_status is not None:
                 on_status(
                     LearnerJobStatus(
-                        learner.counters["episodes"], learner.counters["env_steps"], learner.counters["updates"],
-                        learner.counters["policy_version"], learner.updates_owed(), vars(server.stats),
+                        learner.counters["episodes"],
+                        learner.counters["env_steps"],
+                        learner.counters["updates"],
+                        learner.counters["policy_version"],
+                        learner.updates_owed(),
+                        vars(server.stats),
                     )
                 )
     finally:

@@ -59,7 +59,9 @@ class GaussianNumpyPolicy:
         n = len(meta["hidden_sizes"])
 
         def layer(name: str) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-            return policy[f"{name}.weight"].astype(np.float64).T.copy(), policy[f"{name}.bias"].astype(np.float64)
+            return policy[f"{name}.weight"].astype(np.float64).T.copy(), policy[f"{name}.bias"].astype(
+                np.float64
+            )
 
         self._trunk = [layer(f"trunk.{k}") for k in range(n)]
         self._mean = layer("mean")

@@ -28,7 +28,9 @@ class PoseStore:
             raw = path.read_bytes()
             usable = len(raw) - len(raw) % _RECORD.itemsize
             if usable != len(raw):
-                os.truncate(path, usable)  # a torn last record from a crash: cut it, or every later one shifts
+                os.truncate(
+                    path, usable
+                )  # a torn last record from a crash: cut it, or every later one shifts
             if usable:
                 self._chunks.append(np.frombuffer(raw[:usable], dtype=_RECORD).copy())
         self._fh = path.open("ab")
@@ -36,7 +38,9 @@ class PoseStore:
 
     def add(self, pose: dict[str, Any]) -> None:
         pos = np.asarray(pose.get("pos", (np.nan, np.nan, np.nan)), dtype=np.float64).reshape(3)
-        rec = np.array([(float(pose["t"]), pos[0], pos[1], pos[2], float(bool(pose.get("tracked"))))], _RECORD)
+        rec = np.array(
+            [(float(pose["t"]), pos[0], pos[1], pos[2], float(bool(pose.get("tracked"))))], _RECORD
+        )
         self._fh.write(rec.tobytes())
         self._fh.flush()
         self._chunks.append(rec)
@@ -53,7 +57,9 @@ class PoseStore:
         m = self._merged
         sel = m[(m["t"] >= t0) & (m["t"] <= t1)]
         return MocapTrack(
-            t=sel["t"].copy(), pos=np.stack([sel["x"], sel["y"], sel["z"]], axis=1), tracked=sel["tracked"] > 0.5
+            t=sel["t"].copy(),
+            pos=np.stack([sel["x"], sel["y"], sel["z"]], axis=1),
+            tracked=sel["tracked"] > 0.5,
         )
 
     def close(self) -> None:

@@ -1,14 +1,14 @@
 """The run directory (DESIGN §9)::
 
-    runs/<name>/
-      config.toml        the effective robot and training config, with the run's config hash
-      calibration.toml   the calibration in force
-      episodes/          one MCAP log per episode (written by the collector)
-      replay/            the durable replay: every accepted episode, one msgpack envelope each
-      checkpoints/       latest.pt (+ every N episodes), loaded weights-only
-      policy/            latest.npz, the exported actor the collectors run
-      metrics.csv        one row per episode; updates.csv one row per gradient step
-      spool/<collector>/ episodes a collector has not yet had acknowledged
+runs/<name>/
+  config.toml        the effective robot and training config, with the run's config hash
+  calibration.toml   the calibration in force
+  episodes/          one MCAP log per episode (written by the collector)
+  replay/            the durable replay: every accepted episode, one msgpack envelope each
+  checkpoints/       latest.pt (+ every N episodes), loaded weights-only
+  policy/            latest.npz, the exported actor the collectors run
+  metrics.csv        one row per episode; updates.csv one row per gradient step
+  spool/<collector>/ episodes a collector has not yet had acknowledged
 """
 
 from __future__ import annotations

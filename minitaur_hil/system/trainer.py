@@ -84,7 +84,9 @@ def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume
                 exit_code=2,
             )
         if not resume:
-            raise TrainerError(f"{run.root} already holds a run: pass --resume or choose another --run-dir", 2)
+            raise TrainerError(
+                f"{run.root} already holds a run: pass --resume or choose another --run-dir", 2
+            )
         run.config.write_text(tomli_w.dumps(doc))  # e.g. a longer total_steps
     else:
         if resume:
@@ -142,7 +144,9 @@ def train_in_process(
         run.calibration.write_bytes(attachments["calibration.toml"])
     # On the robot the encoding and disk writes get a process of their own, off the control loop's GIL.
     recorder = open_recorder(
-        run.episodes, attachments, {"config_hash": run_hash, "robot": robot.name},
+        run.episodes,
+        attachments,
+        {"config_hash": run_hash, "robot": robot.name},
         writer="thread" if robot.is_emulated else "process",
     )
     operator = OperatorStop()
@@ -172,7 +176,11 @@ def train_in_process(
                     with split.measure("reset"):
                         flow.reset_before_episode()
                     collected = collector.run_episode(
-                        policy, episode_index=index, seq=index, policy_version=policy.version, policy_age_s=0.0
+                        policy,
+                        episode_index=index,
+                        seq=index,
+                        policy_version=policy.version,
+                        policy_age_s=0.0,
                     )
                     split.add_collect(collected.result, collected.wall_s)
                     with split.measure("learner_ingest"):
@@ -189,7 +197,9 @@ def train_in_process(
                     more = learner.counters["env_steps"] < train.total_steps and (
                         max_episodes is None or episodes_this_run < max_episodes
                     )
-                    stopped = not flow.after_episode(collected.result, learner.counters["episodes"], more) and more
+                    stopped = (
+                        not flow.after_episode(collected.result, learner.counters["episodes"], more) and more
+                    )
             finally:
                 collector.close()
         if learner.counters["updates"]:
@@ -217,4 +227,3 @@ def open_robot_seeded(robot: RobotConfig, seed: int) -> Any:
         return open_robot(robot)
     except (OSError, ValueError, RuntimeError) as exc:
         raise TrainerError(f"cannot open the robot {robot.name!r}: {exc}") from exc
-

@@ -208,7 +208,10 @@ class LearnerServer:
             self.stats.takeovers += 1
             log.warning(
                 "collector %r reconnected from a new process (session %s, was %s): a restart, or two robots "
-                "sharing one --id (each robot needs its own)", msg.get("collector_id"), session, previous
+                "sharing one --id (each robot needs its own)",
+                msg.get("collector_id"),
+                session,
+                previous,
             )
         self._sessions[identity] = session
         self._peers.add(identity)
