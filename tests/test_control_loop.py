@@ -188,3 +188,17 @@ def test_trip_record_carries_the_safety_message(
     assert last["/safety"]["reason"] == "fall_tilt" and last["/safety"]["level"] == "trip"
     jsonschema.validate({**last["/safety"], "timestamp": timestamp(0)}, CHANNELS["/safety"].schema)
     assert records[-1].step == result.steps and records[-1].action is None
+
+
+def test_brisk_first_action_with_a_faster_bus_is_not_a_rate_trip(
+    rig_loop: Callable[..., tuple[StandRig, ControlLoop]],
+) -> None:
+    """The first policy target after the stand-up ramp is held for a policy period like every later one: with
+    a 200 Hz bus under a 50 Hz policy, a step the shaper allows must not read as a 4x too fast command."""
+    _rig, loop = rig_loop(fast_config(rates={"bus_multiple": 4}, legs={"smoothing_episodes": 0}))
+
+    def full_swing(_: np.ndarray) -> np.ndarray:
+        return np.array([1.0, -1.0, 1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
+
+    result = loop.run_episode(full_swing, max_steps=5)
+    assert result.reason is ReasonCode.TIME_LIMIT, result.event

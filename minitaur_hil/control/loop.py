@@ -261,7 +261,12 @@ class ControlLoop:
                 self._publish(mode, episode, -1, cycle, q, cycle.event)
             if cycle.event is not None:
                 return cycle.event
-        self.supervisor.note_command(self.nominal, self.clock.now())
+        # The first policy target goes out one bus cycle after the ramp's last, then is held for a whole policy
+        # period like every later one, and the shaper limited it for that period: rate-check it the same way
+        # (with bus_multiple > 1 the bare bus period made every brisk first action a command_rate trip).
+        self.supervisor.note_command(
+            self.nominal, self.clock.now() - (self.policy_period_s - self.bus_period_s)
+        )
         return None
 
     def _steps(
