@@ -137,3 +137,14 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
     path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])  # cut short, as by a full disk
     with pytest.raises(ValueError, match="not a loadable run checkpoint"):
         make_learner(tmp_path / "run", resume=True)
+
+
+def test_a_fall_without_a_last_pose_is_counted(tmp_path: Path) -> None:
+    robot = load_robot_config(None)
+    ep = synthetic_episode(1, gap=(0.55, 1.0))  # terminated (seq 1); the markers vanish for the last steps
+    tr = episode_to_transitions(ep, robot, TrainConfig())
+    assert ep.terminated and not tr.terminated.any()
+    learner = make_learner(tmp_path / "run")
+    learner.accept("emu", 1, ep.to_envelope("h"))
+    learner.finish_episode_rows()
+    assert read_csv(tmp_path / "run" / "metrics.csv")[0]["terminal_dropped"] == "1"

@@ -82,7 +82,7 @@ def episode_to_transitions(ep: Episode, robot: RobotConfig, train: TrainConfig) 
 
 EPISODE_COLUMNS = (
     "episode", "collector", "seq", "steps", "total_steps", "return", "forward_m", "speed_m_s", "stale_steps",
-    "end_reason", "terminated", "policy_version", "policy_age_s", "updates", "alpha", "entropy",
+    "end_reason", "terminated", "terminal_dropped", "policy_version", "policy_age_s", "updates", "alpha", "entropy",
     "critic_loss", "actor_loss", "alpha_loss", "q1", "wall_s", "collect_s", "update_s",
 )  # fmt: skip
 UPDATE_COLUMNS = (
@@ -231,6 +231,8 @@ class Learner:
                 "stale_steps": tr.stale_steps,
                 "end_reason": ep.end_reason,
                 "terminated": int(ep.terminated),
+                # A fall whose last step had no fresh pose loses its transition, and with it the terminal flag.
+                "terminal_dropped": int(ep.terminated and not bool(tr.terminated.any())),
                 "policy_version": ep.policy_version,
                 "policy_age_s": ep.policy_age_s,
                 "collect_s": ep.stats.get("wall_s", 0.0),
