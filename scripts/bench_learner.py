@@ -185,6 +185,7 @@ def main() -> None:
             for base in ("sb3", "sb3+malloc")
         }
         rows.append((device, threads, med, per_rep, rates))
+        print(f"{device}/{threads} threads done: medians {med}, per-rep ratios {per_rep}", flush=True)
     print(f"SAC update throughput: obs {OBS}, act {ACT}, batch {BATCH}, 2x256, torch {torch.__version__}")
     print("sb3 = SB3 as shipped (own process); sb3+malloc = SB3 with our glibc malloc thresholds")
     header = (

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
@@ -109,8 +109,15 @@ def main() -> None:
     funcs = {"ours": run_ours, "sb3": run_sb3}
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = {job: pool.submit(funcs[job[0]], job[1], checkpoints) for job in jobs}
-        results = {job: f.result() for job, f in futures.items()}
+        futures = {pool.submit(funcs[job[0]], job[1], checkpoints): job for job in jobs}
+        results = {}
+        for fut in as_completed(futures):
+            job = futures[fut]
+            results[job] = fut.result()
+            returns, wall = results[job]
+            print(
+                f"done {job[0]} seed {job[1]}: {[round(r, 1) for r in returns]} in {wall:.0f} s", flush=True
+            )
     print(f"{ENV}: mean return of {EVAL_EPISODES} deterministic episodes; mean ± std over {args.seeds} seeds")
     header = (
         f"{'learner':<8}" + "".join(f"{f'{c / 1000:g}k steps':>18}" for c in checkpoints) + f"{'s/run':>8}"
