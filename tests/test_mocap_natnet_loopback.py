@@ -94,7 +94,14 @@ def test_names_come_from_model_definitions_and_follow_changes(
         return client.names == {1: "base", 9: "box"}
 
     assert _until(named)
-    assert _until(lambda: (s := client.latest("box")) is not None and s.body_id == 9)
+
+    def box_sample() -> bool:
+        # A frame decoded before the new names arrived carries no name: keep frames coming until one does.
+        server.send_frame([BASE, box])
+        s = client.latest("box")
+        return s is not None and s.body_id == 9
+
+    assert _until(box_sample)
     latest = client.latest(9)
     assert latest is not None and latest.name == "box"
 
