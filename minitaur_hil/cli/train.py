@@ -39,6 +39,14 @@ ServerKeyOpt = Annotated[
     Path | None,
     typer.Option("--server-key", help="The learner's CURVE public key (learner.key), for clients."),
 ]
+AutoResetOpt = Annotated[
+    bool | None,
+    typer.Option(
+        "--auto-reset/--prompt-reset",
+        help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
+        "emulator, prompt on the robot].",
+    ),
+]
 AllowOpt = Annotated[
     Path | None, typer.Option("--allow-dir", help="Learner: directory of the client public keys it accepts.")
 ]
@@ -108,14 +116,7 @@ def train(
             "--env", help="Train a gymnasium task instead of the robot, e.g. gymnasium:Pendulum-v1."
         ),
     ] = None,
-    auto_reset: Annotated[
-        bool | None,
-        typer.Option(
-            "--auto-reset/--prompt-reset",
-            help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
-            "emulator, prompt on the robot].",
-        ),
-    ] = None,
+    auto_reset: AutoResetOpt = None,
 ) -> None:
     """Train the robot with SAC (the paper's Algorithm 1): collect an episode, park the robot safely, run
     as many gradient steps as steps were collected, repeat. Without --robot it trains the built-in emulator
@@ -237,14 +238,7 @@ def collect(
     port: PortOpt = 5555,
     key: KeyOpt = None,
     server_key: ServerKeyOpt = None,
-    auto_reset: Annotated[
-        bool | None,
-        typer.Option(
-            "--auto-reset/--prompt-reset",
-            help="Reset without asking (emulator only; refused on hardware) [default: auto in the "
-            "emulator, prompt on the robot].",
-        ),
-    ] = None,
+    auto_reset: AutoResetOpt = None,
 ) -> None:
     """Run the data-collection job on the robot's computer: episodes with the latest weights, spooled to
     disk and sent to the learner; never waits on the link. Without --robot: the built-in emulator."""
