@@ -10,8 +10,9 @@ from mcap.reader import make_reader
 
 from minitaur_hil.logs import channels, recorder
 from minitaur_hil.logs.episodes import episodes_in_file, iter_episode_arrays, replay_items
+from minitaur_hil.logs.queue_front import DROP_CLOSED
 from minitaur_hil.logs.reader import read_episode
-from minitaur_hil.logs.recorder import DROP_CLOSED, EpisodeRecorder
+from minitaur_hil.logs.recorder import EpisodeRecorder
 
 ATTACHMENTS = {
     "mit_motor.dbc": b'VERSION "t"\n',

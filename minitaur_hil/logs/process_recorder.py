@@ -29,7 +29,8 @@ from typing import Any, Self
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.pipe_codec import pack
-from minitaur_hil.logs.recorder import DROP_CLOSED, RecorderStats
+from minitaur_hil.logs.queue_front import QueueFront
+from minitaur_hil.logs.recorder import RecorderStats
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,7 @@ DROP_WRITER_GONE = "<writer process gone>"
 _BATCH_BYTES = 64 * 1024
 
 
-class ProcessEpisodeRecorder:
+class ProcessEpisodeRecorder(QueueFront):
     """The :class:`~minitaur_hil.logs.recorder.EpisodeRecorder` API with the writer in its own process.
 
     Takes the same parameters (they are passed on to the recorder in the writer process); ``poll_s`` and
@@ -119,32 +120,6 @@ class ProcessEpisodeRecorder:
 
     # ---- caller side: never blocks (same contract as EpisodeRecorder) ---------------------------------
 
-    def log(self, channel: str, t_ns: int, message: dict[str, Any]) -> bool:
-        if self._closed or len(self._queue) >= self._max_queue:
-            self._drop(DROP_CLOSED if self._closed else channel)
-            return False
-        self._queue.append(("m", channel, t_ns, message))
-        self._accepted += 1
-        return True
-
-    def log_can(
-        self, t_ns: int, arbitration_id: int, data: bytes, is_extended: bool = False, is_rx: bool = True
-    ) -> bool:
-        if self._closed or len(self._queue) >= self._max_queue:
-            self._drop(DROP_CLOSED if self._closed else channels.CAN)
-            return False
-        self._queue.append(
-            ("c", t_ns, arbitration_id, data if isinstance(data, bytes) else bytes(data), is_extended, is_rx)
-        )
-        self._accepted += 1
-        return True
-
-    def start_episode(self, index: int, *, t_ns: int | None = None) -> None:
-        self._control(("s", int(index), time.time_ns() if t_ns is None else t_ns))
-
-    def end_episode(self, summary: Mapping[str, Any] | None = None, *, t_ns: int | None = None) -> None:
-        self._control(("e", dict(summary or {}), time.time_ns() if t_ns is None else t_ns))
-
     def flush(self, timeout: float | None = 10.0) -> bool:
         """Block until everything queued so far is on disk in the writer process."""
         if self._closed:
@@ -213,10 +188,6 @@ class ProcessEpisodeRecorder:
     @property
     def writer_pid(self) -> int:
         return self._proc.pid
-
-    def _drop(self, reason: str, count: int = 1) -> None:
-        with self._drop_lock:
-            self._drops[reason] = self._drops.get(reason, 0) + count
 
     def _control(self, item: tuple[Any, ...]) -> None:
         if self._closed:

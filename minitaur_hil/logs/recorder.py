@@ -29,12 +29,12 @@ from typing import Any, Self
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.codec import can_frame_message, encode_message
 from minitaur_hil.logs.mcap_file import LogFileWriter, free_log_path
+from minitaur_hil.logs.queue_front import QueueFront
 from minitaur_hil.logs.recorder_api import Recorder, RecorderStats, open_recorder
 
 log = logging.getLogger(__name__)
 
 # Reasons a message can be lost, besides a full queue on a named channel.
-DROP_CLOSED = "<closed>"
 DROP_BETWEEN = "<between-episodes overflow>"
 DROP_WRITER_ERROR = "<writer error>"
 
@@ -43,7 +43,7 @@ _Item = tuple[Any, ...]
 __all__ = ["EpisodeRecorder", "Recorder", "RecorderStats", "open_recorder"]
 
 
-class EpisodeRecorder:
+class EpisodeRecorder(QueueFront):
     """Record episodes to MCAP from a writer thread; see the module docstring.
 
     :param episodes_dir: the run's ``episodes/`` folder (created if missing).
@@ -137,42 +137,6 @@ class EpisodeRecorder:
 
     # ---- caller side: never blocks -------------------------------------------------------------------
 
-    def log(self, channel: str, t_ns: int, message: dict[str, Any]) -> bool:
-        """Queue ``message`` on ``channel`` at ``t_ns`` (ns, common clock). Returns False when dropped.
-
-        The recorder takes ownership of ``message`` (and of any numpy array in it): do not change it
-        afterwards. ``timestamp`` is filled from ``t_ns`` when absent.
-        """
-        if self._closed or len(self._queue) >= self._max_queue:
-            self._drop(DROP_CLOSED if self._closed else channel)
-            return False
-        self._queue.append(("m", channel, t_ns, message))
-        self._accepted += 1
-        return True
-
-    def log_can(
-        self, t_ns: int, arbitration_id: int, data: bytes, is_extended: bool = False, is_rx: bool = True
-    ) -> bool:
-        """Queue one raw CAN frame for ``/can``. Returns False when dropped."""
-        if self._closed or len(self._queue) >= self._max_queue:
-            self._drop(DROP_CLOSED if self._closed else channels.CAN)
-            return False
-        payload = data if isinstance(data, bytes) else bytes(data)
-        self._queue.append(("c", t_ns, arbitration_id, payload, is_extended, is_rx))
-        self._accepted += 1
-        return True
-
-    def start_episode(self, index: int, *, t_ns: int | None = None) -> None:
-        """Mark the start of episode ``index``; opens a new file when the current one is full."""
-        self._control(("s", int(index), time.time_ns() if t_ns is None else t_ns))
-
-    def end_episode(self, summary: Mapping[str, Any] | None = None, *, t_ns: int | None = None) -> None:
-        """Mark the end of the current episode with its ``summary`` (return, length, end reason, ...).
-
-        The file is flushed and fsynced; it is finished and renamed when it holds ``episodes_per_file``.
-        """
-        self._control(("e", dict(summary or {}), time.time_ns() if t_ns is None else t_ns))
-
     def flush(self, timeout: float | None = 10.0) -> bool:
         """Block until everything queued so far is on disk. For tests and between episodes, not the loop."""
         done = threading.Event()
@@ -221,10 +185,6 @@ class EpisodeRecorder:
             files_completed=self.completed_files,
             error=self._error,
         )
-
-    def _drop(self, reason: str) -> None:
-        with self._drop_lock:  # only on the (rare) drop path; also correct when several threads log
-            self._drops[reason] = self._drops.get(reason, 0) + 1
 
     def _control(self, item: _Item) -> None:
         if self._closed:
