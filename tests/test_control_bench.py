@@ -9,24 +9,25 @@ from typing import Any
 import numpy as np
 import pytest
 
-from minitaur_hil.config import RobotConfig, parse_robot_config
+from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.bench import BenchError, ResetChoice, parse_reset_answer, reset_prompt, run_bench
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.preflight import bus_load, run_preflight, worst_case_frame_bits
 from minitaur_hil.control.session import RobotSession, open_robot
+from tests.emulated_robot import clean, merged_config
 
 pytest.importorskip("pybullet")
 
 
+BASE: dict[str, Any] = {
+    "gains": {"stand_ramp_s": 0.1},
+    "safestop": {"damping_s": 0.1},
+    "episode": {"max_steps": 5},
+}
+
+
 def config(**sections: Any) -> RobotConfig:
-    data: dict[str, Any] = {
-        "gains": {"stand_ramp_s": 0.1},
-        "safestop": {"damping_s": 0.1},
-        "episode": {"max_steps": 5},
-    }
-    for key, value in sections.items():
-        data[key] = {**data.get(key, {}), **value}
-    return parse_robot_config(data)
+    return merged_config(BASE, **sections)
 
 
 @pytest.fixture(scope="module")
@@ -37,10 +38,7 @@ def robot() -> Iterator[RobotSession]:
 
 @pytest.fixture
 def fresh(robot: RobotSession) -> RobotSession:
-    assert robot.emulator is not None
-    robot.emulator.clear_faults()
-    robot.emulator.reset()
-    return robot
+    return clean(robot)
 
 
 def zeros(_: np.ndarray) -> np.ndarray:

@@ -16,10 +16,11 @@ import numpy as np
 import pytest
 
 from minitaur_hil.can.motor_bus import MotorBusError
-from minitaur_hil.config import RobotConfig, parse_robot_config
+from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.session import RobotSession, open_robot
 from minitaur_hil.safety.reasons import ReasonCode
+from tests.emulated_robot import clean, merged_config
 
 pytest.importorskip("pybullet")
 
@@ -31,10 +32,7 @@ BASE: dict[str, Any] = {
 
 
 def config(**sections: Any) -> RobotConfig:
-    data = {key: dict(value) for key, value in BASE.items()}
-    for key, value in sections.items():
-        data[key] = {**data.get(key, {}), **value}
-    return parse_robot_config(data)
+    return merged_config(BASE, **sections)
 
 
 @pytest.fixture(scope="module")
@@ -45,10 +43,7 @@ def robot() -> Iterator[RobotSession]:
 
 @pytest.fixture
 def fresh(robot: RobotSession) -> RobotSession:
-    assert robot.emulator is not None
-    robot.emulator.clear_faults()
-    robot.emulator.reset()
-    return robot
+    return clean(robot)
 
 
 def all_disabled(robot: RobotSession) -> bool:
