@@ -176,8 +176,25 @@ class LegConfig(_Section):
 
 
 class RewardConfig(_Section):
-    """The paper's reward r = w1 Δx − w2 |ä| − w3 |roll| − w4 Σ_front max(q̄ − q_i, 0) (DESIGN §5)."""
+    """The paper's reward r = w1 v − w2 |ä| − w3 |roll| − w4 Σ_front max(q̄ − q_i, 0), terms as in robot.mdp.
 
+    ``forward = "velocity"`` (the default) makes the forward term w1 · Δx/Δt in m/s (Δt = 1/policy_hz): at
+    the paper's weights a 0.5 m/s upright trot then earns about 0.5 per step, far above its roll and
+    action-acceleration penalties, so walking is the optimum. ``forward = "displacement"`` is the paper's
+    literal w1 · Δx per step in m; in the emulator standing still outscores a 0.56 m/s trot under it (the
+    forward term, 0.011 per step, is below the trot's roll penalty), see the README's "The MDP".
+    """
+
+    forward: Literal["velocity", "displacement"] = Field(
+        default="velocity",
+        description="forward term: 'velocity' Δx/Δt in m/s (default), 'displacement' Δx per step in m (paper)",
+    )
+    forward_clip_m_s: float = Field(
+        default=2.0,
+        gt=0.0,
+        le=100.0,
+        description="|Δx/Δt| is clipped to this before weighting, m/s (bounds a mocap glitch's reward)",
+    )
     w_forward: float = Field(default=1.0, ge=0.0, le=100.0)
     w_accel: float = Field(default=0.05, ge=0.0, le=100.0)
     w_roll: float = Field(default=0.5, ge=0.0, le=100.0)
@@ -233,10 +250,12 @@ class SafetyConfig(_Section):
         default=5, ge=1, le=1000, description="consecutive untracked poses before a trip"
     )
     workspace_x_m: tuple[float, float] = Field(
-        default=(-1.5, 4.0), description="allowed mocap x range (min, max), m"
+        default=(-1.5, 4.0),
+        description="allowed mocap x range (min, max), m; emulator default ±12 m",
     )
     workspace_y_m: tuple[float, float] = Field(
-        default=(-1.5, 1.5), description="allowed mocap y range (min, max), m"
+        default=(-1.5, 1.5),
+        description="allowed mocap y range (min, max), m; emulator default ±12 m",
     )
     overrun_streak: int = Field(
         default=5, ge=1, le=10_000, description="consecutive loop overruns before a trip"
@@ -252,6 +271,10 @@ class SafetyConfig(_Section):
             if low >= high:
                 raise ValueError(f"safety.{name}: min ({low}) must be below max ({high})")
         return self
+
+
+#: The emulator's default workspace on x and y (m): 12 m covers a 1 m/s gait for 10 s from the origin.
+EMULATOR_WORKSPACE_M = (-12.0, 12.0)
 
 
 class SafeStopConfig(_Section):
@@ -312,6 +335,20 @@ class RobotConfig(BaseModel):
         except ValueError as err:
             raise ValueError(f"motors: {err}") from None
         return self
+
+    @model_validator(mode="before")
+    @classmethod
+    def _emulator_workspace(cls, data: Any) -> Any:
+        """The emulator's floor is 200 m wide: unless the file sets one, its workspace box is
+        :data:`EMULATOR_WORKSPACE_M` on both axes, so a 1 m/s gait runs its whole 500-step episode (the
+        hardware default, −1.5..4 m, would end any episode faster than 0.4 m/s early)."""
+        if not isinstance(data, dict) or data.get("mode", "emulator") != "emulator":
+            return data
+        safety = data.get("safety", {})
+        if not isinstance(safety, dict):
+            return data  # a SafetyConfig object: the caller chose its workspace
+        defaults = {"workspace_x_m": EMULATOR_WORKSPACE_M, "workspace_y_m": EMULATOR_WORKSPACE_M}
+        return {**data, "safety": {**defaults, **safety}}
 
     @model_validator(mode="before")
     @classmethod

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from minitaur_hil.config import RewardConfig, SafetyConfig
 from minitaur_hil.robot.legs import LegModel
@@ -19,12 +20,39 @@ from minitaur_hil.safety.reasons import ReasonCode
 NOMINAL = np.full(8, 2.0)
 
 
-def test_forward_progress_only_at_rest() -> None:
+DT = 0.02  # the paper's 50 Hz policy
+
+
+def test_forward_term_is_a_velocity_by_default() -> None:
     z = np.zeros(8)
     terms = step_reward(
-        RewardConfig(), x_next=0.03, x_prev=0.01, actions=(z, z, z), roll=0.0, motor_angles=NOMINAL
+        RewardConfig(), policy_dt_s=DT, x_next=0.03, x_prev=0.01, actions=(z, z, z), roll=0.0,
+        motor_angles=NOMINAL,
+    )  # fmt: skip
+    # 2 cm in one 20 ms step is 1 m/s: the forward term is 1.0 at w1 = 1.
+    assert np.isclose(terms.total, 1.0) and terms.accel == 0 and terms.front == 0
+
+
+def test_paper_displacement_form_is_selectable() -> None:
+    z = np.zeros(8)
+    cfg = RewardConfig(forward="displacement")
+    terms = step_reward(
+        cfg, policy_dt_s=DT, x_next=0.03, x_prev=0.01, actions=(z, z, z), roll=0.0, motor_angles=NOMINAL
     )
-    assert np.isclose(terms.total, 0.02) and terms.accel == 0 and terms.front == 0
+    assert np.isclose(terms.forward, 0.02)  # w1 (x_{t+1} − x_t), m per step
+
+
+def test_forward_speed_is_clipped() -> None:
+    z = np.zeros(8)
+    cfg = RewardConfig(forward_clip_m_s=1.5)
+    jump = step_reward(
+        cfg, policy_dt_s=DT, x_next=1.0, x_prev=0.0, actions=(z, z, z), roll=0.0, motor_angles=NOMINAL
+    )  # a 1 m mocap jump in one step
+    assert np.isclose(jump.forward, 1.5)
+    back = step_reward(
+        cfg, policy_dt_s=DT, x_next=-1.0, x_prev=0.0, actions=(z, z, z), roll=0.0, motor_angles=NOMINAL
+    )
+    assert np.isclose(back.forward, -1.5)
 
 
 def test_accel_is_second_difference() -> None:
@@ -46,24 +74,26 @@ def test_front_penalty_on_negative_q() -> None:
 def test_roll_weight() -> None:
     z = np.zeros(8)
     terms = step_reward(
-        RewardConfig(), x_next=0, x_prev=0, actions=(z, z, z), roll=-0.2, motor_angles=NOMINAL
+        RewardConfig(), policy_dt_s=DT, x_next=0, x_prev=0, actions=(z, z, z), roll=-0.2, motor_angles=NOMINAL
     )
     assert np.isclose(terms.total, -0.5 * 0.2)
 
 
-def test_episode_rewards_match_step_rewards() -> None:
+@pytest.mark.parametrize("forward", ["velocity", "displacement"])
+def test_episode_rewards_match_step_rewards(forward: str) -> None:
     rng = np.random.default_rng(0)
     steps = 20
     x = np.cumsum(rng.normal(0.01, 0.005, steps + 1))
     actions = rng.uniform(-1, 1, (steps, 8))
     roll = rng.normal(0, 0.1, steps)
     motors = 2.0 + rng.normal(0, 0.4, (steps, 8))
-    cfg = RewardConfig()
-    batch = episode_rewards(cfg, x, actions, roll, motors)
+    cfg = RewardConfig(forward=forward)
+    batch = episode_rewards(cfg, x, actions, roll, motors, policy_dt_s=DT)
     padded = np.vstack([np.zeros((2, 8)), actions])
     for t in range(steps):
         terms = step_reward(
             cfg,
+            policy_dt_s=DT,
             x_next=x[t + 1],
             x_prev=x[t],
             actions=(padded[t + 2], padded[t + 1], padded[t]),

@@ -46,7 +46,9 @@ def test_rewards_use_interpolated_progress() -> None:
     assert tr.stale_steps == 0 and len(tr.rewards) == ep.steps
     x = 0.3 * (ep.t - ep.t[0])
     obs = ep.observation[1:].astype(np.float64)
-    expected = episode_rewards(robot.reward, x, ep.action.astype(np.float64), obs[:, 0], obs[:, 4:12])
+    expected = episode_rewards(
+        robot.reward, x, ep.action.astype(np.float64), obs[:, 0], obs[:, 4:12], policy_dt_s=0.02
+    )
     np.testing.assert_allclose(tr.rewards, 10.0 * expected, rtol=1e-5, atol=1e-6)
     assert tr.forward_m == pytest.approx(0.3 * ep.steps * 0.02, rel=1e-6)
     assert tr.truncated[-1] and not tr.terminated.any()

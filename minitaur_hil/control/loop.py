@@ -350,6 +350,7 @@ class ControlLoop:
     ) -> RewardTerms:
         terms = step_reward(
             self.config.reward,
+            policy_dt_s=1.0 / self.config.rates.policy_hz,
             x_next=x if x is not None else 0.0,
             x_prev=x_prev if x_prev is not None else 0.0,
             actions=(action, last_actions[0], last_actions[1]),

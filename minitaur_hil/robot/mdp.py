@@ -1,16 +1,20 @@
-"""The MDP's reward and termination (DESIGN §5, the paper), as pure functions of poses, actions and motor angles.
+"""The MDP's reward and termination (the paper's, with the forward term as a velocity), as pure functions of
+poses, actions and motor angles.
 
 Reward of transition t (action a_t taken in s_t, leading to s_{t+1})::
 
-    r_t = w1 (x_{t+1} − x_t) − w2 |ä_t| − w3 |roll_{t+1}| − w4 Σ_{i∈front} max(q̄ − q_i, 0)
+    r_t = w1 v_t − w2 |ä_t| − w3 |roll_{t+1}| − w4 Σ_{i∈front} max(q̄ − q_i, 0)
 
-* x: base position along the world x axis from mocap (m); the learner interpolates poses to step times.
+* v_t = clip((x_{t+1} − x_t) / Δt, ±forward_clip_m_s): forward speed along the world x axis from mocap, m/s,
+  with Δt = 1/policy_hz (the learner interpolates poses to step times). With ``forward = "displacement"`` the
+  term is w1 · v_t · Δt, the paper's literal w1 (x_{t+1} − x_t) in m per step (see RewardConfig for why the
+  velocity is the default).
 * ä_t = a_t − 2 a_{t−1} + a_{t−2} (finite differences of the last three raw actions; actions before the episode
   are zeros = the nominal pose it starts from); |·| is ``RewardConfig.accel_norm`` (default the mean absolute
   value, as the reference env).
 * roll and q_i are measured in s_{t+1}. q_i of the front legs FL, FR is −swing_i by default (in this leg model
-  positive swing moves the toe backward, under the body; the paper penalises the front legs folding under, see
-  minitaur_sim.md §12) or +swing_i with ``front_angle = "swing"``.
+  positive swing moves the toe backward, under the body; the paper penalises the front legs folding under) or
+  +swing_i with ``front_angle = "swing"``.
 
 Termination: an episode ends with ``terminated`` when a terminal ReasonCode tripped (a fall), with ``truncated``
 at the time limit or on any other trip (see safety.reasons).
@@ -33,6 +37,7 @@ __all__ = [
     "episode_outcome",
     "episode_rewards",
     "fall_reason",
+    "forward_term",
     "front_leg_penalty",
     "step_reward",
 ]
@@ -80,18 +85,28 @@ def front_leg_penalty(
     return float(sum(max(threshold_rad - q[i], 0.0) for i in FRONT_LEGS))
 
 
+def forward_term(config: RewardConfig, dx: FloatArray | float, policy_dt_s: float) -> FloatArray:
+    """w1 times the clipped forward speed (velocity form) or the displacement it implies (the paper's form)."""
+    speed = np.clip(
+        np.asarray(dx, dtype=np.float64) / policy_dt_s, -config.forward_clip_m_s, config.forward_clip_m_s
+    )
+    per_step = speed if config.forward == "velocity" else speed * policy_dt_s
+    return np.asarray(config.w_forward * per_step)
+
+
 def step_reward(
     config: RewardConfig,
     *,
+    policy_dt_s: float,
     x_next: float,
     x_prev: float,
     actions: tuple[FloatArray, FloatArray, FloatArray],
     roll: float,
     motor_angles: FloatArray,
 ) -> RewardTerms:
-    """The reward terms of one transition. ``actions`` is (a_t, a_{t−1}, a_{t−2})."""
+    """The reward terms of one transition. ``actions`` is (a_t, a_{t−1}, a_{t−2}); ``policy_dt_s`` = 1/policy_hz."""
     return RewardTerms(
-        forward=config.w_forward * (x_next - x_prev),
+        forward=float(forward_term(config, x_next - x_prev, policy_dt_s)),
         accel=config.w_accel * accel_penalty(*actions, norm=config.accel_norm),
         roll=config.w_roll * abs(roll),
         front=config.w_front
@@ -100,9 +115,15 @@ def step_reward(
 
 
 def episode_rewards(
-    config: RewardConfig, x: FloatArray, actions: FloatArray, roll: FloatArray, motor_angles: FloatArray
+    config: RewardConfig,
+    x: FloatArray,
+    actions: FloatArray,
+    roll: FloatArray,
+    motor_angles: FloatArray,
+    *,
+    policy_dt_s: float,
 ) -> FloatArray:
-    """Vectorised rewards of a whole episode of T steps, for the learner.
+    """Vectorised rewards of a whole episode of T steps, for the learner (``policy_dt_s`` = 1/policy_hz).
 
     :param x: (T+1,) base x at the step times 0..T (x[t+1] − x[t] is step t's progress).
     :param actions: (T, 8) raw actions a_0..a_{T−1}.
@@ -126,7 +147,7 @@ def episode_rewards(
     q = -swing if config.front_angle == "neg_swing" else swing
     front = sum(np.maximum(config.front_threshold_rad - q[:, i], 0.0) for i in FRONT_LEGS)
     return np.asarray(
-        config.w_forward * np.diff(x)
+        forward_term(config, np.diff(x), policy_dt_s)
         - config.w_accel * _norm(second_difference, config.accel_norm)
         - config.w_roll * np.abs(np.asarray(roll, dtype=np.float64))
         - config.w_front * front,

@@ -41,6 +41,12 @@ class TrainConfig(BaseModel):
     checkpoint_keep_every: int = Field(
         default=50, ge=1, description="keep a numbered checkpoint every N episodes (latest is always kept)"
     )
+    policy_snapshot_steps: int = Field(
+        default=10_000,
+        ge=0,
+        description="also keep the exported policy as policy/steps_NNNNNNN.npz each time the collected steps "
+        "pass a multiple of this (the learning curve of `evaluate --checkpoints`); 0 = never",
+    )
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     torch_threads: int | None = Field(default=None, ge=1, le=256, description="torch intra-op threads")
     sac: dict[str, Any] = Field(
@@ -77,7 +83,7 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 
 
 # Settings that may change between a run and its resume without changing what is learned.
-NOT_HASHED = frozenset({"total_steps", "torch_threads", "device"})
+NOT_HASHED = frozenset({"total_steps", "torch_threads", "device", "policy_snapshot_steps"})
 
 
 def run_config_hash(robot: RobotConfig, train: TrainConfig) -> str:

@@ -57,7 +57,12 @@ def episode_to_transitions(ep: Episode, robot: RobotConfig, train: TrainConfig) 
     x = np.where(joined.fresh, joined.pos[:, 0], 0.0)
     obs_next = ep.observation[1:].astype(np.float64)
     rewards = episode_rewards(
-        robot.reward, x, ep.action.astype(np.float64), obs_next[:, ROLL_COLUMN], obs_next[:, MOTOR_COLUMNS]
+        robot.reward,
+        x,
+        ep.action.astype(np.float64),
+        obs_next[:, ROLL_COLUMN],
+        obs_next[:, MOTOR_COLUMNS],
+        policy_dt_s=1.0 / robot.rates.policy_hz,
     )
     valid = joined.fresh[:-1] & joined.fresh[1:]
     terminated = np.zeros(n, dtype=bool)
@@ -163,6 +168,8 @@ class Learner:
                 f"{run.root} already holds a run; pass --resume or choose another --run-dir"
             )
         self._catch_up_inbox()
+        every = train.policy_snapshot_steps
+        self._snapshot_multiple = self.counters["env_steps"] // every if every else 0
 
     # -- data ----------------------------------------------------------------------------------------------
     def accept(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
@@ -305,6 +312,25 @@ class Learner:
         export_policy(self.agent, self.run.policy_latest, obs_spec, action_spec, cfg_hash)
         self._exported = policy_arrays(self.agent, obs_spec, action_spec, cfg_hash)
         return self.counters["policy_version"], self._exported
+
+    def snapshot_policy_if_due(self, cfg_hash: str) -> Path | None:
+        """Keep the current policy as ``policy/steps_NNNNNNN.npz`` when the collected steps passed another
+        multiple of ``train.policy_snapshot_steps`` since the last snapshot (once trained at all)."""
+        every = self.train.policy_snapshot_steps
+        if not every or not self.counters["updates"]:
+            return None
+        multiple = self.counters["env_steps"] // every
+        if multiple <= self._snapshot_multiple:
+            return None
+        import shutil
+
+        self.export_weights(cfg_hash)
+        target = self.run.policy_snapshot(self.counters["env_steps"])
+        tmp = target.with_name(f".tmp-{target.name}")
+        shutil.copyfile(self.run.policy_latest, tmp)
+        tmp.replace(target)
+        self._snapshot_multiple = multiple
+        return target
 
     def weights_envelope(self, cfg_hash: str) -> dict[str, Any]:
         """Weights for the link: the policy's named arrays travel as msgpack raw array bytes."""

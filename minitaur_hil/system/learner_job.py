@@ -95,6 +95,7 @@ def serve_learner(
                 learner.checkpoint({})
                 last_weights = learner.weights_envelope(cfg_hash)
                 server.publish_weights(last_weights)
+                learner.snapshot_policy_if_due(cfg_hash)
                 published_at, dirty = now, False
             elif last_weights is not None and now - published_at > REPUBLISH_S:
                 server.publish_weights(last_weights)

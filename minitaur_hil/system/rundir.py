@@ -6,7 +6,7 @@ runs/<name>/
   episodes/          one MCAP log per episode (written by the collector)
   replay/            the durable replay: every accepted episode, one msgpack envelope each
   checkpoints/       latest.pt (+ every N episodes), loaded weights-only
-  policy/            latest.npz, the exported actor the collectors run
+  policy/            latest.npz, the exported actor the collectors run; steps_NNNNNNN.npz, kept snapshots
   metrics.csv        one row per episode; updates.csv one row per gradient step
   spool/<collector>/ episodes a collector has not yet had acknowledged
 """
@@ -57,6 +57,18 @@ class RunDir:
     @property
     def policy_latest(self) -> Path:
         return self.policy_dir / "latest.npz"
+
+    def policy_snapshot(self, env_steps: int) -> Path:
+        return self.policy_dir / f"steps_{env_steps:07d}.npz"
+
+    def policy_snapshots(self) -> list[tuple[int, Path]]:
+        """The kept policy snapshots as (collected steps, file), in step order."""
+        found = []
+        for path in self.policy_dir.glob("steps_*.npz"):
+            digits = path.stem.removeprefix("steps_")
+            if digits.isdigit():
+                found.append((int(digits), path))
+        return sorted(found)
 
     @property
     def metrics(self) -> Path:

@@ -189,6 +189,7 @@ def train_in_process(
                     with split.measure("learner_update"):
                         learner.update()
                     update_s = time.monotonic() - t_update
+                    learner.snapshot_policy_if_due(link_hash)
                     rows = learner.finish_episode_rows(wall_s=collected.wall_s, update_s=update_s)
                     with split.measure("checkpoint"):
                         learner.checkpoint({"trainer": "in_process"})
