@@ -16,6 +16,7 @@ from minitaur_hil.cli import (
     calibrate,
     doctor,
     emulate,
+    evaluate,
     imu,
     keys,
     log,
@@ -52,7 +53,7 @@ def _root(
     """Teach a quadruped to walk with deep RL, on the robot or in the built-in emulator."""
 
 
-for _module in (doctor, motors, imu, bus, mocap, emulate, robot, train, log, calibrate, keys):
+for _module in (doctor, motors, imu, bus, mocap, emulate, robot, evaluate, train, log, calibrate, keys):
     _module.register(app)
 
 

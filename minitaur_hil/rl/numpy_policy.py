@@ -53,14 +53,23 @@ class NumpyPolicy:
     def load(cls, path: str | Path) -> NumpyPolicy:
         """Load an exported policy file.
 
-        :raises ValueError: for a file of another format or version, or with inconsistent layer shapes.
+        :raises ValueError: for a file that is not a readable policy (truncated, not a zip, another format or
+            version, a malformed ``meta``, inconsistent layer shapes); the message names the file.
+        :raises FileNotFoundError: when there is no file.
         """
-        with np.load(Path(path), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
+        import zipfile
+
+        try:
+            with np.load(Path(path), allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path}: not a readable policy file ({exc})") from exc
         try:
             return cls.from_arrays(arrays)
-        except (KeyError, ValueError) as exc:
-            raise ValueError(f"{path}: {exc}") from exc
+        except (KeyError, ValueError, TypeError, AttributeError, UnicodeDecodeError, IndexError) as exc:
+            raise ValueError(f"{path}: {exc!r}") from exc
 
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> NumpyPolicy:

@@ -35,6 +35,7 @@ __all__ = [
     "RewardTerms",
     "accel_penalty",
     "episode_outcome",
+    "episode_reward_terms",
     "episode_rewards",
     "fall_reason",
     "forward_term",
@@ -114,7 +115,7 @@ def step_reward(
     )
 
 
-def episode_rewards(
+def episode_reward_terms(
     config: RewardConfig,
     x: FloatArray,
     actions: FloatArray,
@@ -122,8 +123,9 @@ def episode_rewards(
     motor_angles: FloatArray,
     *,
     policy_dt_s: float,
-) -> FloatArray:
-    """Vectorised rewards of a whole episode of T steps, for the learner (``policy_dt_s`` = 1/policy_hz).
+) -> dict[str, FloatArray]:
+    """The weighted terms of every step of one episode of T steps: ``forward``, ``accel``, ``roll``, ``front``
+    (each (T,); the reward is forward − accel − roll − front). ``policy_dt_s`` = 1/policy_hz.
 
     :param x: (T+1,) base x at the step times 0..T (x[t+1] − x[t] is step t's progress).
     :param actions: (T, 8) raw actions a_0..a_{T−1}.
@@ -146,13 +148,27 @@ def episode_rewards(
     )
     q = -swing if config.front_angle == "neg_swing" else swing
     front = sum(np.maximum(config.front_threshold_rad - q[:, i], 0.0) for i in FRONT_LEGS)
-    return np.asarray(
-        forward_term(config, np.diff(x), policy_dt_s)
-        - config.w_accel * _norm(second_difference, config.accel_norm)
-        - config.w_roll * np.abs(np.asarray(roll, dtype=np.float64))
-        - config.w_front * front,
-        dtype=np.float64,
-    )
+    return {
+        "forward": forward_term(config, np.diff(x), policy_dt_s),
+        "accel": config.w_accel * _norm(second_difference, config.accel_norm),
+        "roll": config.w_roll * np.abs(np.asarray(roll, dtype=np.float64)),
+        "front": config.w_front * np.asarray(front, dtype=np.float64),
+    }
+
+
+def episode_rewards(
+    config: RewardConfig,
+    x: FloatArray,
+    actions: FloatArray,
+    roll: FloatArray,
+    motor_angles: FloatArray,
+    *,
+    policy_dt_s: float,
+) -> FloatArray:
+    """Vectorised rewards of a whole episode of T steps, for the learner (arguments as
+    :func:`episode_reward_terms`)."""
+    terms = episode_reward_terms(config, x, actions, roll, motor_angles, policy_dt_s=policy_dt_s)
+    return np.asarray(terms["forward"] - terms["accel"] - terms["roll"] - terms["front"], dtype=np.float64)
 
 
 def fall_reason(roll: float, pitch: float, base_z: float | None, config: SafetyConfig) -> ReasonCode | None:

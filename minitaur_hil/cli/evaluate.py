@@ -1,0 +1,224 @@
+"""CLI command ``evaluate``: run a trained policy deterministically and report what it does.
+
+Exit codes: 0 ok, 1 failure (pre-flight failed, the robot would not open), 2 usage or config error (no policy,
+a bad file), 3 stopped by the operator or a SafeStop that could not confirm every motor disabled.
+"""
+
+import contextlib
+import json
+import math
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+from rich import box
+from rich.console import Console
+from rich.table import Table
+
+from minitaur_hil.cli.robot import (
+    EXIT_FAILURE,
+    EXIT_SAFETY,
+    EXIT_USAGE,
+    RobotOption,
+    _ask,
+    _load,
+    _preflight_table,
+)
+
+if TYPE_CHECKING:
+    from minitaur_hil.control.evaluation import EvaluationReport
+
+
+#: Tables that fit an 80-column terminal: a rule under the header, one space between columns.
+COMPACT: dict[str, Any] = {"box": box.SIMPLE_HEAD, "padding": (0, 0, 0, 1), "pad_edge": False}
+
+
+def _fmt(value: float, spec: str) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
+
+
+def report_table(reports: "list[EvaluationReport]") -> Table:
+    """One row per policy: the means over its episodes."""
+    table = Table(
+        title="evaluation: deterministic policy, means over episodes",
+        title_justify="left",
+        **COMPACT,
+    )
+    for column in ("policy", "steps", "speed m/s", "dist m", "falls", "ends", "return", "gait Hz"):
+        table.add_column(column, justify="left" if column in ("policy", "ends") else "right")
+    for r in reports:
+        table.add_row(
+            Path(r.policy).stem,
+            "-" if r.env_steps is None else f"{r.env_steps:,}",
+            _fmt(r.mean("upright_speed_m_s"), ".3f"),
+            _fmt(r.mean("distance_m"), ".2f"),
+            f"{sum(e.fell for e in r.episodes)}/{len(r.episodes)}",
+            _ends(r),
+            _fmt(r.mean("episode_return"), "+.1f"),
+            _fmt(r.mean("gait_hz"), ".2f"),
+        )
+    table.caption = "speed: forward, over the upright steps (|roll| and |pitch| < 0.3 rad)"
+    return table
+
+
+def terms_table(reports: "list[EvaluationReport]") -> Table:
+    """The return's terms per policy (sums over an episode, means over episodes) and the posture."""
+    table = Table(
+        title="return = forward − accel − roll − front (sums per episode); posture",
+        title_justify="left",
+        **COMPACT,
+    )
+    for column in ("policy", "return", "forward", "accel", "roll", "front", "upright", "|roll|", "|pitch|"):
+        table.add_column(column, justify="left" if column == "policy" else "right")
+    for r in reports:
+        terms = r.mean_terms()
+        table.add_row(
+            Path(r.policy).stem,
+            _fmt(r.mean("episode_return"), "+.2f"),
+            *(_fmt(terms.get(k, math.nan), ".2f") for k in ("forward", "accel", "roll", "front")),
+            _fmt(100 * r.mean("upright_fraction"), ".0f") + "%",
+            _fmt(r.mean("mean_abs_roll_rad"), ".3f"),
+            _fmt(r.mean("mean_abs_pitch_rad"), ".3f"),
+        )
+    table.caption = "mean |roll| and |pitch| in rad; upright: share of steps with both < 0.3 rad"
+    return table
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """Send file descriptor 1 to stderr meanwhile: pybullet's C code prints its build time on stdout, and
+    stdout must hold only the JSON. libc's buffer is flushed before fd 1 comes back."""
+    import ctypes
+    import os
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).fflush(None)
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _ends(report: "EvaluationReport") -> str:
+    reasons = report.end_reasons
+    if len(reasons) == 1:
+        return next(iter(reasons))
+    return " ".join(f"{k}×{v}" for k, v in sorted(reasons.items()))
+
+
+def evaluate(
+    policy: Annotated[
+        Path | None,
+        typer.Option(
+            "--policy", help="Exported policy file (minitaur-hil-policy .npz, e.g. policy/latest.npz)."
+        ),
+    ] = None,
+    run_dir: Annotated[
+        Path | None,
+        typer.Option("--run-dir", help="A training run: evaluate its latest policy (policy/latest.npz)."),
+    ] = None,
+    checkpoints: Annotated[
+        bool,
+        typer.Option(
+            "--checkpoints",
+            help="With --run-dir: every kept policy snapshot (policy/steps_*.npz, one per 10k steps by "
+            "default) and the latest, in step order: the learning curve.",
+        ),
+    ] = False,
+    robot: RobotOption = None,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per policy.")] = 5,
+    max_steps: Annotated[
+        int | None,
+        typer.Option(
+            "--max-steps", min=1, help="Policy steps per episode. Default: episode.max_steps (500)."
+        ),
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the reports as JSON on stdout (the table goes to stderr).")
+    ] = False,
+    auto_reset: Annotated[
+        bool | None,
+        typer.Option(
+            "--auto-reset/--prompt-reset",
+            help="Reset without asking (emulator only; refused on hardware). "
+            "[default: auto in the emulator, prompt on the robot]",
+            show_default=False,
+        ),
+    ] = None,
+) -> None:
+    """Run a policy deterministically (numpy forward pass, past the action-smoothing schedule) for N episodes
+    and report, per policy: forward speed over the upright steps (|roll|, |pitch| < 0.3 rad) in m/s, distance
+    in m, falls and end reasons, the return and its terms, mean |roll| and |pitch| in rad, and the dominant
+    gait frequency in Hz. Without --robot it runs the built-in emulator (lockstep)."""
+    from minitaur_hil.control.evaluation import evaluate_policies, run_policy_files
+
+    console = Console(highlight=False, stderr=as_json)
+    err = Console(highlight=False, stderr=True)
+    if (policy is None) == (run_dir is None):
+        err.print("[red]give exactly one of --policy FILE or --run-dir RUN[/red]")
+        raise typer.Exit(EXIT_USAGE)
+    if checkpoints and run_dir is None:
+        err.print("[red]--checkpoints goes with --run-dir[/red]")
+        raise typer.Exit(EXIT_USAGE)
+    config = _load(robot, None)
+    if auto_reset is None:
+        auto_reset = config.is_emulated
+    if auto_reset and not config.is_emulated:
+        err.print(
+            "[red]--auto-reset exists for the emulator only; on hardware the operator resets the robot.[/red]"
+        )
+        raise typer.Exit(EXIT_USAGE)
+    if max_steps is not None:
+        config = config.model_copy(
+            update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
+        )
+    try:
+        files: list[tuple[str, int | None, Path]] = []
+        if run_dir is not None:
+            files = run_policy_files(run_dir, checkpoints)
+        elif policy is not None:
+            files = [(str(policy), None, policy)]
+        for _, _, path in files:
+            if not path.is_file():
+                raise ValueError(f"no policy file at {path}")
+        with _stdout_to_stderr() if as_json else contextlib.nullcontext():
+            reports = evaluate_policies(
+                config,
+                files,
+                episodes,
+                auto_reset=auto_reset,
+                make_ask=lambda operator: _ask(console, operator),
+                say=lambda text: None if auto_reset else console.print(text),
+                show_preflight=None
+                if auto_reset
+                else (lambda report: console.print(_preflight_table(report))),
+                on_report=lambda r: console.print(
+                    f"{Path(r.policy).name}: {r.mean('upright_speed_m_s'):.3f} m/s upright over "
+                    f"{len(r.episodes)} episode(s)"
+                ),
+            )
+    except ValueError as exc:
+        err.print(f"[red]{exc}[/red]")
+        raise typer.Exit(EXIT_USAGE) from None
+    except (OSError, RuntimeError) as exc:
+        err.print(f"[red]cannot open the robot: {exc}[/red]")
+        raise typer.Exit(EXIT_FAILURE) from None
+    console.print(report_table(reports))
+    console.print(terms_table(reports))
+    if as_json:
+        sys.stdout.write(json.dumps([r.to_dict() for r in reports], indent=2) + "\n")
+    if any(r.preflight_failed for r in reports):
+        raise typer.Exit(EXIT_FAILURE)
+    if any(r.unsafe_stop or r.stopped_by_operator for r in reports):
+        raise typer.Exit(EXIT_SAFETY)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("evaluate")(evaluate)

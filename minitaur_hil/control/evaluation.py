@@ -1,0 +1,306 @@
+"""`minitaur-hil evaluate`: run a policy deterministically for N episodes and measure what it does.
+
+Per episode (from the control loop's :class:`~minitaur_hil.control.records.EpisodeResult`, so the numbers come
+from the same mocap poses and IMU readings the learner sees):
+
+* **upright forward speed**: mocap progress along x over the steps whose start and end state are upright
+  (|roll| and |pitch| below :data:`UPRIGHT_RAD`, tighter than the fall limits), divided by their time. This is
+  the headline number: a policy that dives forward and lies there earns nothing here.
+* distance (first to last tracked pose), the end reason and whether it was a fall (terminal);
+* the return and its terms (forward, action acceleration, roll, folded front legs), recomputed from the poses
+  with the run's reward config (``robot.mdp``), and mean |roll| and |pitch|;
+* the dominant gait frequency: the peak of the power spectrum of the measured leg swing (0.5–10 Hz, summed
+  over the four legs), 0 when the legs hardly move.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from minitaur_hil.robot.mdp import episode_reward_terms
+
+if TYPE_CHECKING:
+    from minitaur_hil.config import RobotConfig
+    from minitaur_hil.control.preflight import PreflightReport
+    from minitaur_hil.control.records import EpisodeResult
+    from minitaur_hil.control.session import RobotSession
+    from minitaur_hil.safety.operator import OperatorStop
+
+__all__ = [
+    "UPRIGHT_RAD",
+    "EpisodeMetrics",
+    "EvaluationReport",
+    "dominant_frequency_hz",
+    "episode_metrics",
+    "evaluate_policies",
+]
+
+#: A state is upright while |roll| and |pitch| stay below this (rad); the fall limits default to 0.5.
+UPRIGHT_RAD = 0.3
+#: Leg swing (rad, standard deviation over the episode, detrended) below which there is no gait to name.
+STILL_SWING_RAD = 0.05
+
+FloatArray = NDArray[np.float64]
+ROLL, PITCH, MOTORS = 0, 1, slice(4, 12)  # robot.observation.OBS_NAMES
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """What one evaluation episode did. Speeds m/s, distances m, angles rad, frequencies Hz."""
+
+    index: int
+    steps: int
+    end_reason: str
+    fell: bool
+    upright_speed_m_s: float
+    upright_fraction: float
+    distance_m: float
+    episode_return: float
+    reward_terms: dict[str, float]
+    mean_abs_roll_rad: float
+    mean_abs_pitch_rad: float
+    gait_hz: float
+
+
+def dominant_frequency_hz(
+    signals: FloatArray, dt_s: float, low_hz: float = 0.5, high_hz: float = 10.0
+) -> float:
+    """The frequency with the most power in ``signals`` (T, k), summed over columns, within [low, high] Hz.
+
+    0.0 when the signals are too short or hardly move (std below :data:`STILL_SWING_RAD`).
+    """
+    x = np.asarray(signals, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.shape[0] < 16:
+        return 0.0
+    # A linear trend (the legs settling after the stand-up) is no gait: remove it before measuring.
+    t = np.arange(x.shape[0], dtype=np.float64)
+    slope, offset = np.polyfit(t, x, 1)
+    x = x - (np.outer(t, slope) + offset)
+    if float(np.max(np.std(x, axis=0))) < STILL_SWING_RAD:
+        return 0.0
+    window = np.hanning(x.shape[0])[:, None]
+    power = np.sum(np.abs(np.fft.rfft(x * window, axis=0)) ** 2, axis=1)
+    freqs = np.fft.rfftfreq(x.shape[0], dt_s)
+    band = (freqs >= low_hz) & (freqs <= high_hz)
+    if not band.any():
+        return 0.0
+    return float(freqs[band][np.argmax(power[band])])
+
+
+def episode_metrics(result: EpisodeResult, config: RobotConfig) -> EpisodeMetrics:
+    """Measure one episode of the control loop (see the module docstring for each number)."""
+    dt = 1.0 / config.rates.policy_hz
+    obs = np.asarray(result.observations, dtype=np.float64)
+    x = np.asarray(result.x, dtype=np.float64)
+    steps = result.steps
+    upright = (np.abs(obs[:, ROLL]) < UPRIGHT_RAD) & (np.abs(obs[:, PITCH]) < UPRIGHT_RAD)
+    dx = np.diff(x)
+    counted = upright[:-1] & upright[1:] & np.isfinite(dx)
+    upright_steps = int(counted.sum())
+    speed = float(dx[counted].sum() / (upright_steps * dt)) if upright_steps else 0.0
+    terms: dict[str, float] = dict.fromkeys(("forward", "accel", "roll", "front"), 0.0)
+    total = 0.0
+    if steps:
+        arrays = episode_reward_terms(
+            config.reward,
+            np.where(np.isfinite(x), x, 0.0),
+            result.actions,
+            obs[1:, ROLL],
+            obs[1:, MOTORS],
+            policy_dt_s=dt,
+        )
+        known = np.isfinite(dx)  # no pose on either side: the forward term is unknown, not zero
+        arrays["forward"] = np.where(known, arrays["forward"], 0.0)
+        terms = {name: float(values.sum()) for name, values in arrays.items()}
+        total = terms["forward"] - terms["accel"] - terms["roll"] - terms["front"]
+    m = obs[:, MOTORS]
+    swing = np.stack([(m[:, 2 * i + 1] - m[:, 2 * i]) / 2.0 for i in range(4)], axis=1)
+    return EpisodeMetrics(
+        index=result.index,
+        steps=steps,
+        end_reason=result.reason.value,
+        fell=bool(result.terminated),
+        upright_speed_m_s=speed,
+        upright_fraction=float(upright_steps / steps) if steps else 0.0,
+        distance_m=result.distance_m,
+        episode_return=total,
+        reward_terms=terms,
+        mean_abs_roll_rad=float(np.mean(np.abs(obs[:, ROLL]))),
+        mean_abs_pitch_rad=float(np.mean(np.abs(obs[:, PITCH]))),
+        gait_hz=dominant_frequency_hz(swing, dt),
+    )
+
+
+@dataclass
+class EvaluationReport:
+    """The evaluation of one policy: its episodes and their means."""
+
+    policy: str
+    env_steps: int | None = None  # the training steps behind a run's policy snapshot, when known
+    episodes: list[EpisodeMetrics] = field(default_factory=list)
+    stopped_by_operator: bool = False
+    unsafe_stop: bool = False
+    preflight_failed: bool = False
+    #: The control loop's episodes themselves (not serialised), e.g. to score them under another reward.
+    results: list[EpisodeResult] = field(default_factory=list, repr=False)
+
+    def mean(self, name: str) -> float:
+        values = [float(getattr(e, name)) for e in self.episodes]
+        return float(np.mean(values)) if values else math.nan
+
+    @property
+    def fall_rate(self) -> float:
+        return float(np.mean([e.fell for e in self.episodes])) if self.episodes else math.nan
+
+    @property
+    def end_reasons(self) -> dict[str, int]:
+        return dict(Counter(e.end_reason for e in self.episodes))
+
+    def mean_terms(self) -> dict[str, float]:
+        if not self.episodes:
+            return {}
+        return {
+            k: float(np.mean([e.reward_terms[k] for e in self.episodes]))
+            for k in self.episodes[0].reward_terms
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the means, the end reasons, and every episode."""
+        names = (
+            "upright_speed_m_s", "upright_fraction", "distance_m", "episode_return", "mean_abs_roll_rad",
+            "mean_abs_pitch_rad", "gait_hz", "steps",
+        )  # fmt: skip
+        return {
+            "policy": self.policy,
+            "env_steps": self.env_steps,
+            "episodes": len(self.episodes),
+            "mean": {name: self.mean(name) for name in names} | {"reward_terms": self.mean_terms()},
+            "fall_rate": self.fall_rate,
+            "end_reasons": self.end_reasons,
+            "per_episode": [asdict(e) for e in self.episodes],
+            "stopped_by_operator": self.stopped_by_operator,
+            "unsafe_stop": self.unsafe_stop,
+            "preflight_failed": self.preflight_failed,
+        }
+
+
+def run_policies(
+    config: RobotConfig,
+    policies: Sequence[tuple[str, int | None, Callable[[FloatArray], FloatArray]]],
+    episodes: int,
+    *,
+    auto_reset: bool,
+    make_ask: Callable[[OperatorStop], Callable[[str], str]] | None = None,
+    say: Callable[[str], None] = print,
+    show_preflight: Callable[[PreflightReport], None] | None = None,
+    on_report: Callable[[EvaluationReport], None] | None = None,
+    session: RobotSession | None = None,
+) -> list[EvaluationReport]:
+    """Evaluate each ``(name, env_steps, policy)`` for ``episodes`` episodes on one opened robot (the bench
+    workflow: pre-flight, the reset prompt unless ``auto_reset``), past the action-smoothing schedule.
+    ``make_ask`` builds the prompt reader from the loop's operator stop (default: ``input``).
+
+    Stops early when the operator stops, a pre-flight fails or a SafeStop is not confirmed.
+    """
+    from contextlib import nullcontext
+
+    from minitaur_hil.control.bench import run_bench
+    from minitaur_hil.control.loop import ControlLoop
+    from minitaur_hil.control.session import open_robot
+
+    reports: list[EvaluationReport] = []
+    opened = open_robot(config) if session is None else nullcontext(session)
+    with opened as robot:
+        loop = ControlLoop(config, robot.io, robot.clock)
+        ask = make_ask(loop.operator) if make_ask is not None else input
+        with loop.operator.signals():
+            for name, env_steps, policy in policies:
+                run = run_bench(
+                    robot, loop, policy, episodes, auto_reset=auto_reset,
+                    first_index=config.legs.smoothing_episodes, ask=ask, say=say, show_preflight=show_preflight,
+                )  # fmt: skip
+                report = EvaluationReport(
+                    policy=name,
+                    env_steps=env_steps,
+                    episodes=[episode_metrics(r, config) for r in run.results],
+                    stopped_by_operator=run.stopped_by_operator,
+                    unsafe_stop=run.unsafe_stop,
+                    preflight_failed=run.preflight_failed,
+                    results=run.results,
+                )
+                reports.append(report)
+                if on_report is not None:
+                    on_report(report)
+                if run.stopped_by_operator or run.unsafe_stop or run.preflight_failed:
+                    break
+    return reports
+
+
+def load_policy(path: Path, config: RobotConfig) -> Callable[[FloatArray], FloatArray]:
+    """A deterministic numpy policy for this robot's observation and action.
+
+    :raises ValueError: for a file that is not a policy of the right shape (the message names the file).
+    """
+    from minitaur_hil.rl.numpy_policy import NumpyPolicy
+    from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
+
+    try:
+        net = NumpyPolicy.load(path)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"cannot load policy {path}: {err}") from None
+    if net.obs_dim != INPUT_DIM or int(net.action_spec["dim"]) != ACT_DIM:
+        raise ValueError(
+            f"policy {path} maps {net.obs_dim} → {net.action_spec['dim']}, need {INPUT_DIM} → {ACT_DIM}"
+        )
+    return lambda x: np.asarray(net(x), dtype=np.float64)
+
+
+def run_policy_files(run_dir: Path, every_snapshot: bool) -> list[tuple[str, int | None, Path]]:
+    """The policies of a training run: its latest, or every kept snapshot (in step order) then the latest.
+
+    :raises ValueError: when the run holds no exported policy.
+    """
+    from minitaur_hil.system.rundir import RunDir
+
+    run = RunDir(run_dir)
+    found: list[tuple[str, int | None, Path]] = []
+    if every_snapshot:
+        found = [(str(path), steps, path) for steps, path in run.policy_snapshots()]
+    if run.policy_latest.exists():
+        found.append((str(run.policy_latest), _latest_steps(run_dir), run.policy_latest))
+    if not found:
+        raise ValueError(f"{run_dir} holds no exported policy (policy/latest.npz): has it trained yet?")
+    return found
+
+
+def _latest_steps(run_dir: Path) -> int | None:
+    """The collected steps of the run's last metrics row (what policy/latest.npz was trained on)."""
+    from minitaur_hil.system.metrics import read_csv
+
+    path = run_dir / "metrics.csv"
+    try:
+        rows = read_csv(path) if path.exists() else []
+        return int(rows[-1]["total_steps"]) if rows else None
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def evaluate_policies(
+    config: RobotConfig,
+    files: Sequence[tuple[str, int | None, Path]],
+    episodes: int,
+    **kwargs: Any,
+) -> list[EvaluationReport]:
+    """Load each policy file and evaluate it (see :func:`run_policies` for the keyword arguments)."""
+    policies = [(name, steps, load_policy(path, config)) for name, steps, path in files]
+    return run_policies(config, policies, episodes, **kwargs)

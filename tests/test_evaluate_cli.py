@@ -1,0 +1,123 @@
+"""``minitaur-hil evaluate`` through the CLI, against the built-in emulator (lockstep)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from minitaur_hil.cli.main import app
+
+pytest.importorskip("pybullet")
+REPO = Path(__file__).resolve().parent.parent
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    pytest.importorskip("torch")
+    from minitaur_hil.rl.config import SACConfig
+    from minitaur_hil.rl.export import export_policy
+    from minitaur_hil.rl.sac import SACAgent
+
+    agent = SACAgent(112, 8, SACConfig(hidden_sizes=(16, 16)), seed=0)
+    path = tmp_path_factory.mktemp("policy") / "policy.npz"
+    return export_policy(agent, path, {"dim": 112}, {"dim": 8}, "test")
+
+
+def _json(stdout: str) -> list[dict]:  # type: ignore[type-arg]
+    return json.loads(stdout)  # type: ignore[no-any-return]
+
+
+def test_json_report_of_one_policy(policy_file: Path) -> None:
+    args = ["evaluate", "--policy", str(policy_file), "--episodes", "2", "--max-steps", "30", "--json"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    (report,) = _json(result.stdout)  # stdout holds only the JSON; the tables went to stderr
+    assert report["episodes"] == 2 and len(report["per_episode"]) == 2
+    episode = report["per_episode"][0]
+    assert episode["steps"] == 30 and episode["end_reason"] == "time_limit" and not episode["fell"]
+    assert set(episode["reward_terms"]) == {"forward", "accel", "roll", "front"}
+    terms = episode["reward_terms"]
+    assert episode["episode_return"] == pytest.approx(
+        terms["forward"] - terms["accel"] - terms["roll"] - terms["front"]
+    )
+    assert report["fall_rate"] == 0.0 and report["end_reasons"] == {"time_limit": 2}
+    assert 0.0 <= report["mean"]["upright_fraction"] <= 1.0
+    assert "speed m/s" in result.stderr and "forward" in result.stderr
+
+
+def test_every_snapshot_of_a_run_in_step_order(policy_file: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    (run / "policy").mkdir(parents=True)
+    for name in ("steps_0020000.npz", "steps_0010000.npz", "latest.npz"):
+        shutil.copyfile(policy_file, run / "policy" / name)
+    (run / "metrics.csv").write_text("episode,total_steps\n1,500\n2,21000\n", encoding="utf-8")
+    args = [
+        "evaluate",
+        "--run-dir",
+        str(run),
+        "--checkpoints",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "10",
+        "--json",
+    ]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    reports = _json(result.stdout)
+    assert [r["env_steps"] for r in reports] == [10_000, 20_000, 21_000]
+    assert [Path(r["policy"]).name for r in reports] == [
+        "steps_0010000.npz",
+        "steps_0020000.npz",
+        "latest.npz",
+    ]
+    latest_only = runner.invoke(
+        app, ["evaluate", "--run-dir", str(run), "--episodes", "1", "--max-steps", "5"]
+    )
+    assert (
+        latest_only.exit_code == 0
+        and "latest" in latest_only.output
+        and "steps_0010000" not in latest_only.output
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "exactly one of --policy"),
+        (["--policy", "a.npz", "--run-dir", "runs/x"], "exactly one of --policy"),
+        (["--policy", "a.npz", "--checkpoints"], "--checkpoints goes with --run-dir"),
+        (["--run-dir", "/nonexistent/run"], "holds no exported policy"),
+        (["--policy", "/nonexistent/policy.npz"], "no policy file at /nonexistent/policy.npz"),
+    ],
+)
+def test_usage_errors_exit_2_with_a_message(args: list[str], message: str) -> None:
+    result = runner.invoke(app, ["evaluate", *args])
+    assert result.exit_code == 2 and message in result.output, result.output
+
+
+def test_a_corrupt_policy_names_the_file(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"PK\x03\x04 truncated")
+    result = runner.invoke(app, ["evaluate", "--policy", str(junk)])
+    assert result.exit_code == 2 and "cannot load policy" in result.output and "junk.npz" in result.output
+
+
+def test_auto_reset_is_refused_on_hardware(policy_file: Path) -> None:
+    robot = REPO / "examples" / "bench_robot.toml"
+    result = runner.invoke(
+        app, ["evaluate", "--robot", str(robot), "--policy", str(policy_file), "--auto-reset"]
+    )
+    assert result.exit_code == 2 and "emulator only" in result.output
+
+
+def test_help_states_units_and_defaults() -> None:
+    result = runner.invoke(app, ["evaluate", "--help"])
+    assert result.exit_code == 0
+    for needle in ("m/s", "0.3 rad", "Hz", "--checkpoints", "--json"):
+        assert needle in result.output
