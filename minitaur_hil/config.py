@@ -30,10 +30,10 @@ import hashlib
 import json
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin
 
 import annotated_types
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from minitaur_hil.can.config import ImuConfig, MotorConfig, check_unique_ids, default_motor_configs
 
@@ -238,7 +238,12 @@ class SafetyConfig(_Section):
         le=500.0,
         description="commanded motor speed beyond this trips (legs.max_rate_rad_s clamps)",
     )
-    motor_temperature_max_c: float | None = Field(default=80.0, ge=20.0, le=150.0)
+    motor_temperature_max_c: float | None = Field(
+        default=80.0,
+        ge=20.0,
+        le=150.0,
+        description='a motor reading hotter trips; "off" (None) only for motors without a temperature byte',
+    )
     can_timeout_cycles: int = Field(
         default=3, ge=1, le=1000, description="consecutive missed replies of one motor"
     )
@@ -263,6 +268,12 @@ class SafetyConfig(_Section):
     link_loss_s: float = Field(
         default=2.0, gt=0.0, le=600.0, description="learner/mocap link silent this long trips"
     )
+
+    @field_validator("motor_temperature_max_c", mode="before")
+    @classmethod
+    def _temperature_off(cls, value: Any) -> Any:
+        """TOML has no null: ``motor_temperature_max_c = "off"`` is how a file switches the check off."""
+        return None if isinstance(value, str) and value.strip().lower() == "off" else value
 
     @model_validator(mode="after")
     def _boxes_ordered(self) -> SafetyConfig:
@@ -413,6 +424,23 @@ class RobotConfig(BaseModel):
             raise ValueError("safestop.damping_s: must be > 0 on hardware (allowed 0 < x <= 10)")
         return self
 
+    @model_validator(mode="after")
+    def _temperature_watchdog_can_fire(self) -> RobotConfig:
+        """A temperature mapping whose full scale (raw byte 255) stays at or below the limit would switch the
+        over-temperature watchdog off as surely as NaN: refuse it."""
+        limit = self.safety.motor_temperature_max_c
+        if limit is None:
+            return self
+        for i, motor in enumerate(self.motors):
+            if motor.reports_temperature and motor.temperature_full_scale_c <= limit:
+                raise ValueError(
+                    f"motors.{i}.temperature_scale: motor {motor.name} reads at most "
+                    f"{motor.temperature_full_scale_c:.1f} °C (raw 255 × {motor.temperature_scale} + "
+                    f"{motor.temperature_offset}), never above safety.motor_temperature_max_c = {limit} °C, so "
+                    "the over-temperature watchdog could never trip: fix temperature_scale/temperature_offset"
+                )
+        return self
+
     @property
     def is_emulated(self) -> bool:
         return self.mode == "emulator"
@@ -440,12 +468,16 @@ def _field_info(loc: tuple[int | str, ...]) -> tuple[str, str]:
     names: list[str] = []
     for part in loc:
         names.append(str(part))
+        if isinstance(part, int) and model is not None:
+            continue  # the index into a list of tables: its items are ``model``
         if model is None or not isinstance(part, str) or part not in model.model_fields:
             model = None
             continue
         info = model.model_fields[part]
         allowed = _range_text(list(info.metadata))
         annotation = info.annotation
+        if get_origin(annotation) is list:  # [[motors]]: the next part is the index, then the item's fields
+            (annotation,) = get_args(annotation)
         model = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
     return ".".join(names), allowed
 

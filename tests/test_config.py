@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from minitaur_hil.can.config import MotorConfig
+from minitaur_hil.can.config import MotorConfig, default_motor_configs
 from minitaur_hil.config import (
     RobotConfig,
     RobotConfigError,
@@ -114,3 +116,54 @@ def test_buses() -> None:
     with pytest.raises(RobotConfigError, match="emulator serves one bus"):
         parse_robot_config({"buses": [{**two[0], "spec": "virtual:x"}, {**two[1], "spec": "virtual:y"}]})
     assert parse_robot_config({"bus": {"spec": "virtual:z"}}).bus.spec == "virtual:z"
+
+
+def _motors_with(index: int, **changes: Any) -> list[dict[str, Any]]:
+    motors = [m.model_dump() for m in default_motor_configs()]
+    motors[index] = {**motors[index], **changes}
+    return motors
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"temperature_scale": math.nan}, "motors.3.temperature_scale"),
+        ({"temperature_scale": 0.0}, "motors.3.temperature_scale"),
+        ({"temperature_scale": -1.0}, "motors.3.temperature_scale"),
+        ({"temperature_offset": math.inf}, "motors.3.temperature_offset"),
+        ({"offset": math.nan}, "motors.3.offset"),
+        ({"ranges": {"p_max": math.inf}}, "motors.3.ranges.p_max"),
+        ({"ranges": {"kd_max": math.nan}}, "motors.3.ranges.kd_max"),
+    ],
+)
+def test_motor_scales_and_limits_must_be_finite_and_in_range(changes: dict[str, Any], field: str) -> None:
+    """Issue 14.1: NaN (or 0) in a motor's conversions blinded the over-temperature watchdog."""
+    with pytest.raises(RobotConfigError) as info:
+        parse_robot_config({"motors": _motors_with(3, **changes)})
+    assert any(p.startswith(f"{field}:") for p in info.value.problems), info.value.problems
+
+
+def test_imu_staleness_must_be_finite() -> None:
+    with pytest.raises(RobotConfigError, match=r"imu\.stale_after_s"):
+        parse_robot_config({"imu": {"stale_after_s": math.inf}})
+
+
+def test_a_temperature_mapping_that_can_never_reach_the_limit_is_refused() -> None:
+    # 255 × 0.2 = 51 °C full scale: a motor could never read above the 80 °C limit.
+    with pytest.raises(
+        RobotConfigError, match=r"motors\.2\.temperature_scale: motor BL-L reads at most 51\.0"
+    ):
+        parse_robot_config({"motors": _motors_with(2, temperature_scale=0.2)})
+    # The same mapping is fine with a limit it can reach, and a 6-byte motor has no mapping to check.
+    parse_robot_config(
+        {"motors": _motors_with(2, temperature_scale=0.2), "safety": {"motor_temperature_max_c": 50}}
+    )
+    parse_robot_config({"motors": _motors_with(2, temperature_scale=0.2, reply_len=6)})
+
+
+def test_temperature_check_is_switched_off_only_explicitly(tmp_path: Path) -> None:
+    robot = tmp_path / "robot.toml"
+    robot.write_text('[safety]\nmotor_temperature_max_c = "off"\n', encoding="utf-8")
+    assert load_robot_config(robot).safety.motor_temperature_max_c is None
+    with pytest.raises(RobotConfigError, match=r"safety\.motor_temperature_max_c"):
+        parse_robot_config({"safety": {"motor_temperature_max_c": math.nan}})

@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from minitaur_hil.config import RobotConfig
+from minitaur_hil.can.config import default_motor_configs
+from minitaur_hil.config import RobotConfig, parse_robot_config
 from minitaur_hil.control.bench import BenchError, ResetChoice, parse_reset_answer, reset_prompt, run_bench
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.preflight import bus_load, run_preflight, worst_case_frame_bits
@@ -78,6 +79,28 @@ def test_preflight_bus_load_limit(fresh: RobotSession) -> None:
     tight = dataclasses.replace(fresh, config=config(bus={"max_load": 0.05}))
     row = next(r for r in run_preflight(tight).rows if r.name == "bus load")
     assert not row.ok
+
+
+def test_preflight_fails_a_motor_that_reports_no_temperature() -> None:
+    """Issue 14.1: "not reported" used to pass. A motor on 6-byte replies (no temperature byte) fails the check
+    while a limit is configured, and the row says how to proceed; with the check switched off it passes."""
+    motors = [m.model_dump() for m in default_motor_configs()]
+    motors[5]["reply_len"] = 6
+    with open_robot(parse_robot_config({**BASE, "motors": motors})) as session:
+        row = next(r for r in run_preflight(session).rows if r.name == "motor temperature")
+        assert not row.ok and "FR-R" in row.detail and 'motor_temperature_max_c = "off"' in row.detail
+        switched_off = {**BASE, "motors": motors, "safety": {"motor_temperature_max_c": "off"}}
+        off = dataclasses.replace(session, config=parse_robot_config(switched_off))
+        row = next(r for r in run_preflight(off).rows if r.name == "motor temperature")
+        assert row.ok, row.detail
+
+
+def test_preflight_names_a_hot_motor(fresh: RobotSession) -> None:
+    cool = next(r for r in run_preflight(fresh).rows if r.name == "motor temperature")
+    assert cool.ok and "limit 80.0" in cool.detail
+    strict = dataclasses.replace(fresh, config=config(safety={"motor_temperature_max_c": 20.0}))
+    row = next(r for r in run_preflight(strict).rows if r.name == "motor temperature")
+    assert not row.ok and "too hot" in row.detail and "FL-L" in row.detail
 
 
 def test_prompt_enter_rerun_preflight_then_stop(fresh: RobotSession) -> None:

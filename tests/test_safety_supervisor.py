@@ -117,6 +117,23 @@ def test_motor_temperature(caplog: pytest.LogCaptureFixture) -> None:
     assert supervisor(motor_temperature_max_c=None).check(healthy(motor_temperature=temps)) is None
 
 
+@pytest.mark.parametrize("reading", [np.nan, np.inf])
+def test_a_motor_without_a_usable_temperature_trips(reading: float, caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 14.1: a NaN temperature (e.g. temperature_scale = nan) used to be skipped, so a hot motor never
+    tripped. A motor that replied without a usable temperature now trips; one that did not reply is the CAN
+    timeout's to judge, and with the check off nothing is read at all."""
+    temps = np.full(8, 35.0)
+    temps[5] = reading
+    snap = healthy(motor_temperature=temps)
+    assert_trips(supervisor(), snap, ReasonCode.MOTOR_TEMPERATURE, caplog)
+    event = supervisor().check(snap)
+    assert event is not None and event.motor == 5 and "no usable temperature" in event.message
+    assert supervisor(motor_temperature_max_c=None).check(snap) is None
+    if np.isnan(reading):  # never heard from: not a temperature trip (an inf held from a reply still is one)
+        silent = healthy(motor_temperature=temps, motor_fresh=(*(True,) * 5, False, True, True))
+        assert supervisor().check(silent) is None
+
+
 def test_can_timeout_consecutive(caplog: pytest.LogCaptureFixture) -> None:
     sup = supervisor(can_timeout_cycles=3)
     missing = healthy(motor_fresh=(True, False, *(True,) * 6))

@@ -31,20 +31,23 @@ DEFAULT_MOTOR_IDS: tuple[int, ...] = tuple(range(0x08, 0x10))
 
 
 class MitRanges(BaseModel):
-    """Fixed-point ranges of one MIT-mode motor (rad, rad/s, N·m, N·m/rad, N·m·s/rad)."""
+    """Fixed-point ranges of one MIT-mode motor (rad, rad/s, N·m, N·m/rad, N·m·s/rad).
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    Every bound is a finite number (NaN or inf would turn every conversion into NaN); the outer limits are far
+    beyond any MIT firmware's and only catch typos."""
 
-    p_min: float = -12.5
-    p_max: float = 12.5
-    v_min: float = -50.0
-    v_max: float = 50.0
-    t_min: float = -18.0
-    t_max: float = 18.0
-    kp_min: float = 0.0
-    kp_max: float = 500.0
-    kd_min: float = 0.0
-    kd_max: float = 5.0
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    p_min: float = Field(default=-12.5, ge=-1000.0, le=1000.0)
+    p_max: float = Field(default=12.5, ge=-1000.0, le=1000.0)
+    v_min: float = Field(default=-50.0, ge=-10_000.0, le=10_000.0)
+    v_max: float = Field(default=50.0, ge=-10_000.0, le=10_000.0)
+    t_min: float = Field(default=-18.0, ge=-10_000.0, le=10_000.0)
+    t_max: float = Field(default=18.0, ge=-10_000.0, le=10_000.0)
+    kp_min: float = Field(default=0.0, ge=0.0, le=10_000.0)
+    kp_max: float = Field(default=500.0, ge=0.0, le=10_000.0)
+    kd_min: float = Field(default=0.0, ge=0.0, le=1000.0)
+    kd_max: float = Field(default=5.0, ge=0.0, le=1000.0)
 
     @model_validator(mode="after")
     def _ordered(self) -> MitRanges:
@@ -62,7 +65,7 @@ class MitRanges(BaseModel):
 class MotorConfig(BaseModel):
     """Wiring and conversions of one MIT-mode motor on a CAN bus."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     name: str = Field(min_length=1)
     #: Standard 11-bit ID the motor listens on (firmware ``CAN_ID``, 0..127).
@@ -76,15 +79,35 @@ class MotorConfig(BaseModel):
     #: 6 (mbed firmware, AK V1.x) or 8 (AK V2.x: + temperature and error bytes).
     reply_len: Literal[6, 8] = 8
     #: Temperature °C = raw byte * temperature_scale + temperature_offset. Undocumented by the vendor
-    #: (``mit_motor_can.md`` §8); the default reads the raw byte as °C, like TMCC.
-    temperature_scale: float = 1.0
-    temperature_offset: float = 0.0
+    #: (``mit_motor_can.md`` §8); the default reads the raw byte as °C, like TMCC. The scale is positive (a
+    #: hotter motor must read hotter: 0 or NaN would blind the over-temperature watchdog).
+    temperature_scale: float = Field(default=1.0, gt=0.0, le=10.0)
+    temperature_offset: float = Field(default=0.0, ge=-100.0, le=100.0)
 
     @model_validator(mode="after")
     def _reply_id_differs(self) -> MotorConfig:
         if self.reply_id == self.can_id:
             raise ValueError(f"motor {self.name}: reply_id must differ from can_id ({self.can_id})")
         return self
+
+    @model_validator(mode="after")
+    def _offset_in_position_range(self) -> MotorConfig:
+        if not self.ranges.p_min <= self.offset <= self.ranges.p_max:
+            raise ValueError(
+                f"motor {self.name}: offset {self.offset} rad lies outside the position range "
+                f"[{self.ranges.p_min}, {self.ranges.p_max}] rad"
+            )
+        return self
+
+    @property
+    def reports_temperature(self) -> bool:
+        """Whether the replies carry a temperature byte (6-byte mbed-firmware replies do not)."""
+        return self.reply_len == 8
+
+    @property
+    def temperature_full_scale_c(self) -> float:
+        """The hottest temperature the reply byte can express (raw 255), °C."""
+        return self.temperature_c(255)
 
     def temperature_c(self, raw: int) -> float:
         return raw * self.temperature_scale + self.temperature_offset
@@ -93,7 +116,7 @@ class MotorConfig(BaseModel):
 class ImuConfig(BaseModel):
     """Identifiers, byte order and staleness of the Xsens MTi-600-style CAN IMU (``can_imu.md``)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     name: str = "imu"
     euler_id: int = Field(default=0x022, ge=0, le=0x7FF)
@@ -104,7 +127,7 @@ class ImuConfig(BaseModel):
     #: Byte order is an assumption until checked on the device by tilting it (``can_imu.md`` §3).
     byte_order: Literal["big", "little"] = "big"
     #: A sample older than this (s, receive time) is reported with ``fresh = False``.
-    stale_after_s: float = Field(default=0.05, gt=0)
+    stale_after_s: float = Field(default=0.05, gt=0, le=5.0)
 
     def ids(self) -> frozenset[int]:
         return frozenset({self.euler_id, self.rate_id, self.sample_time_id, self.status_id, self.error_id})

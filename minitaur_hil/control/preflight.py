@@ -111,16 +111,7 @@ def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
     )
     faults = {names[i]: code for i, code in enumerate(readings.fault) if code}
     rows.append(CheckRow("motor faults", not faults, "none" if not faults else str(faults)))
-    limit = cfg.safety.motor_temperature_max_c
-    temps = readings.temperature
-    hottest = float(np.nanmax(temps)) if np.any(np.isfinite(temps)) else float("nan")
-    rows.append(
-        CheckRow(
-            "motor temperature",
-            limit is None or not np.isfinite(hottest) or hottest <= limit,
-            f"max {hottest:.0f} °C (limit {limit} °C)" if np.isfinite(hottest) else "not reported",
-        )
-    )
+    rows.append(_temperature_row(names, readings.temperature, cfg.safety.motor_temperature_max_c))
     margin = cfg.safety.joint_margin_rad
     low, high = cfg.legs.joint_min_rad - margin, cfg.legs.joint_max_rad + margin
     q = readings.q
@@ -162,6 +153,27 @@ def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
         )
     rows.append(_watchdog_row(session))
     return PreflightReport(tuple(rows))
+
+
+def _temperature_row(names: list[str], temps: np.ndarray, limit: float | None) -> CheckRow:
+    """Every motor below the limit. A motor without a usable temperature fails: the over-temperature watchdog
+    cannot watch it (6-byte replies carry no temperature byte; a bad temperature_scale gives NaN)."""
+    finite = np.isfinite(temps)
+    hottest = f"max {float(np.max(temps[finite])):.0f} °C" if finite.any() else "no temperature"
+    if limit is None:
+        return CheckRow("motor temperature", True, f"{hottest}; check off (safety.motor_temperature_max_c)")
+    blind = [name for name, ok in zip(names, finite, strict=True) if not ok]
+    if blind:
+        return CheckRow(
+            "motor temperature",
+            False,
+            f"no usable temperature from {blind}: use 8-byte replies (reply_len = 8) and check "
+            "temperature_scale/temperature_offset, or, for motors without a temperature sensor, set "
+            'safety.motor_temperature_max_c = "off"',
+        )
+    hot = [name for name, t in zip(names, temps, strict=True) if t > limit]
+    detail = f"{hottest} (limit {limit} °C)" + (f"; too hot: {hot}" if hot else "")
+    return CheckRow("motor temperature", not hot, detail)
 
 
 def _watchdog_row(session: RobotSession) -> CheckRow:

@@ -18,7 +18,7 @@ joint_limit               a measured angle outside legs.joint_* ± margin       
 command_limit             a command outside legs.joint_min/max_rad                LegConfig joint limits
 command_rate              \|Δq_cmd\| / Δt > max_command_rate_rad_s                max_command_rate_rad_s
 motor_fault               a reply carries a non-zero error code                   (any code)
-motor_temperature         temperature > motor_temperature_max_c (None = off)      motor_temperature_max_c
+motor_temperature         temperature > the limit, or unusable (None = off)       motor_temperature_max_c
 can_timeout               one motor misses can_timeout_cycles replies in a row    can_timeout_cycles
 imu_timeout               IMU sample older than imu_timeout_s, or none            imu_timeout_s
 mocap_stale               no pose, or one older than mocap_max_age_s              mocap_max_age_s
@@ -296,7 +296,22 @@ class Supervisor:
         if limit is None:
             return None
         temps = np.asarray(snap.motor_temperature, dtype=np.float64)
-        hot = np.flatnonzero(np.isfinite(temps) & (temps > limit))
+        # A motor that replied without a usable temperature (NaN, inf) cannot be watched: that is a trip, never
+        # a pass (a motor that did not reply at all is the CAN-timeout watchdog's).
+        fresh = np.asarray(snap.motor_fresh, dtype=bool)
+        blind = np.flatnonzero(fresh & ~np.isfinite(temps))
+        if blind.size:
+            i = int(blind[0])
+            return SafetyEvent(
+                ReasonCode.MOTOR_TEMPERATURE,
+                f"motor {i} reports no usable temperature ({temps[i]}): check its reply_len, "
+                f"temperature_scale and temperature_offset",
+                snap.t,
+                float(temps[i]),
+                limit,
+                i,
+            )
+        hot = np.flatnonzero(temps > limit)
         if not hot.size:
             return None
         i = int(hot[0])
