@@ -22,6 +22,7 @@ from minitaur_hil.cli import (
     log,
     mocap,
     motors,
+    plot,
     robot,
     train,
 )
@@ -53,7 +54,7 @@ def _root(
     """Teach a quadruped to walk with deep RL, on the robot or in the built-in emulator."""
 
 
-for _module in (doctor, motors, imu, bus, mocap, emulate, robot, evaluate, train, log, calibrate, keys):
+for _module in (doctor, motors, imu, bus, mocap, emulate, robot, evaluate, train, plot, log, calibrate, keys):
     _module.register(app)
 
 

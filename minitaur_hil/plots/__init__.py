@@ -1,0 +1,1 @@
+"""Figures of training runs and episodes for ``minitaur-hil plot`` (matplotlib, headless: PNG and SVG)."""
