@@ -132,7 +132,11 @@ class GainsConfig(_Section):
     kp: float = Field(default=2.58, ge=0.0, le=50.0, description="walking stiffness, N·m/rad")
     kd: float = Field(default=0.0258, ge=0.0, le=5.0, description="walking damping, N·m·s/rad")
     stand_ramp_s: float = Field(
-        default=1.0, ge=0.0, le=10.0, description="time to ramp from the measured pose to nominal"
+        default=1.0,
+        ge=0.1,
+        le=10.0,
+        description="shortest time to ramp from the measured pose to nominal, s; a far pose takes longer "
+        "(the ramp never moves a set-point faster than legs.max_rate_rad_s)",
     )
 
 

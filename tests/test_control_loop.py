@@ -12,7 +12,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from minitaur_hil.config import RobotConfig, parse_robot_config
+from minitaur_hil.can.devices import FrameEvent
+from minitaur_hil.config import RobotConfig, RobotConfigError, parse_robot_config
 from minitaur_hil.control.devices import RobotIO
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.records import BoundedSink, StepRecord
@@ -202,3 +203,63 @@ def test_brisk_first_action_with_a_faster_bus_is_not_a_rate_trip(
 
     result = loop.run_episode(full_swing, max_steps=5)
     assert result.reason is ReasonCode.TIME_LIMIT, result.event
+
+
+def _stiff_set_points(rig: StandRig) -> list[np.ndarray]:
+    """Every full command set the rig's motors receive with kp > 0, joint side (rad)."""
+    sent: list[np.ndarray] = []
+
+    def watch(event: FrameEvent) -> None:
+        commands = [m.command for m in rig.motors]
+        if event.full_set and all(c.enabled and c.kp > 0 for c in commands):
+            sent.append(np.array([c.q_des for c in commands]) * rig.direction)
+
+    rig.host.on_after_frame(watch)
+    return sent
+
+
+def test_stand_ramp_has_a_lower_bound() -> None:
+    """Issue 14.2: stand_ramp_s = 0 made the first stiff set-point the nominal pose."""
+    with pytest.raises(RobotConfigError, match=r"gains\.stand_ramp_s: .*0\.1 <= x <= 10\.0"):
+        fast_config(gains={"stand_ramp_s": 0.0})
+
+
+def test_stand_up_set_points_obey_the_rate_limit() -> None:
+    """Issue 14.2: from a leg at 1.40 rad the ramp used to jump to 2.0 rad as fast as stand_ramp_s allowed.
+    The ramp now lasts until no set-point, the first one included (from the measured pose), moves faster
+    than legs.max_rate_rad_s, however short stand_ramp_s is."""
+    cfg = fast_config(legs={"max_rate_rad_s": 2.0})
+    period = 1.0 / cfg.rates.bus_hz
+    rig = StandRig(period, pose=1.4)
+    io = rig.robot_io()
+    try:
+        sent = _stiff_set_points(rig)
+        loop = ControlLoop(cfg, io, rig.clock())
+        result = loop.stand(duration_s=0.0)
+        assert result.reason is ReasonCode.TIME_LIMIT, result.event
+        assert not rig.any_enabled()
+    finally:
+        io.close()
+        rig.close()
+    steps = np.abs(np.diff(np.array([np.full(8, 1.4), *sent]), axis=0)).max(axis=1)
+    resolution = 25.0 / 65535  # the MIT frame's 16-bit position over ±12.5 rad
+    assert steps.max() <= 2.0 * period + 2 * resolution, steps.max() / period
+    assert np.allclose(sent[-1], 2.0, atol=2 * resolution)
+    assert len(sent) >= 0.6 / (2.0 * period)  # 0.6 rad at 2 rad/s: 0.3 s, longer than stand_ramp_s = 0.1 s
+
+
+def test_stand_up_refuses_a_leg_resting_outside_the_command_range() -> None:
+    """A leg resting below joint_min_rad (within the measurement margin) cannot be reached without a jump at a
+    200 Hz bus: the stand-up trips command_rate before any stiff set-point is sent, and the motors end disabled."""
+    cfg = fast_config(rates={"bus_multiple": 4})
+    rig = StandRig(1.0 / cfg.rates.bus_hz, pose=0.35)  # 0.15 rad below joint_min_rad 0.5, margin 0.25
+    io = rig.robot_io()
+    try:
+        sent = _stiff_set_points(rig)
+        result = ControlLoop(cfg, io, rig.clock()).run_episode(zero_policy, max_steps=5)
+        assert result.reason is ReasonCode.COMMAND_RATE, result.event
+        assert result.event is not None and "outside the command range" in result.event.message
+        assert sent == [] and not rig.any_enabled()
+    finally:
+        io.close()
+        rig.close()

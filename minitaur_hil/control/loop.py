@@ -14,7 +14,8 @@ forward pass), shape the action into motor targets (robot.legs: smoothing, rate 
 reach the motors one bus period later (the reference env models the same 20 ms control latency at 50 Hz).
 
 An episode: ``enable`` (confirmed by every motor) → stand-up ramp from the measured pose to the nominal pose
-over ``gains.stand_ramp_s`` → policy steps until ``max_steps`` (time limit, truncated) or a trip (terminal for a
+over ``gains.stand_ramp_s`` (longer for a far pose: no set-point moves faster than ``legs.max_rate_rad_s``, each
+one rate-checked) → policy steps until ``max_steps`` (time limit, truncated) or a trip (terminal for a
 fall, truncated otherwise) → :class:`SafeStop` (damping, then disable, confirmed). The whole episode runs inside
 ``SafeStop.armed()``, so an exception anywhere (including in the policy) still stops the motors before it
 propagates. Records go to ``sink`` (a ``Callable[[StepRecord], None]`` that must not block; use
@@ -27,6 +28,7 @@ or free-running emulation as fast as the emulator answers, with step times in si
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -50,6 +52,8 @@ from minitaur_hil.safety.safestop import SafeStop, SafeStopReport
 from minitaur_hil.safety.supervisor import SafetyEvent, SafetySnapshot, Supervisor
 
 __all__ = ["ControlLoop", "LoopStatus", "Policy", "StandResult"]
+
+LOG = logging.getLogger("minitaur_hil.safety")
 
 FloatArray = NDArray[np.float64]
 #: A policy maps the 112-d input to an action in [−1, 1]^8 (``NumpyPolicy.__call__``).
@@ -241,20 +245,49 @@ class ControlLoop:
             return max(t - pose.t_mocap, 0.0)  # lockstep: mocap timestamps are sim time
         return max(self.clock.monotonic() - pose.t_receive, 0.0)
 
+    def stand_ramp_cycles(self, start: FloatArray) -> int:
+        """Bus cycles of the stand-up ramp from ``start``: at least ``gains.stand_ramp_s``, and long enough that
+        no set-point moves faster than ``legs.max_rate_rad_s`` (nor the supervisor's command-rate limit)."""
+        rate = min(self.config.legs.max_rate_rad_s, self.config.safety.max_command_rate_rad_s)
+        distance = float(np.max(np.abs(self.nominal - start))) if start.size else 0.0
+        by_time = math.ceil(self.config.gains.stand_ramp_s / self.bus_period_s - 1e-9)
+        by_rate = math.ceil(distance / (rate * self.bus_period_s) - 1e-9)
+        return max(1, by_time, by_rate)
+
     def _stand_up(self, mode: str, episode: int) -> SafetyEvent | None:
         """One damping cycle (kp = 0) to read the pose, then a linear ramp to the nominal pose with the walking
-        gains: the set-point starts at the measured angles, so enabling never kicks."""
+        gains: the set-point starts at the measured angles and every step of it is rate-checked against the
+        measured pose and the previous set-point, so enabling never kicks."""
         limp = self._bus_cycle(self.nominal, 0.0, self.config.gains.kd)
         self._finish(limp)
         if limp.event is not None:
             return limp.event
-        start = self.legs.clip_to_joint_limits(
-            np.where(np.isfinite(limp.motors.q), limp.motors.q, self.nominal)
-        )
-        n = max(1, math.ceil(self.config.gains.stand_ramp_s / self.bus_period_s))
+        measured = np.where(np.isfinite(limp.motors.q), limp.motors.q, self.nominal)
+        start = self.legs.clip_to_joint_limits(measured)
+        limit = self.config.safety.max_command_rate_rad_s
+        outside = np.flatnonzero(np.abs(start - measured) > limit * self.bus_period_s)
+        if outside.size:
+            i = int(outside[0])
+            legs = self.config.legs
+            event = self._trip(
+                ReasonCode.COMMAND_RATE,
+                f"stand-up: motor {i} rests at {measured[i]:.3f} rad, outside the command range "
+                f"[{legs.joint_min_rad}, {legs.joint_max_rad}] rad by more than one bus cycle may move it at "
+                f"safety.max_command_rate_rad_s = {limit}: move the leg inside the range, then enable again",
+                limp.t,
+            )
+            LOG.warning("safety trip %s: %s", event.reason.value, event.message)
+            return event
+        n = self.stand_ramp_cycles(start)
         gains = self.config.gains
+        # Rate-check the ramp on the bus schedule: the measured pose is the command of the cycle before the
+        # first set-point (a leg resting outside the command range further than one cycle's step trips).
+        self.supervisor.note_command(measured, limp.t - self.bus_period_s)
         for i in range(1, n + 1):
             q = start + (self.nominal - start) * (i / n)
+            event = self.supervisor.check_commands(q, limp.t + (i - 1) * self.bus_period_s)
+            if event is not None:
+                return event
             cycle = self._bus_cycle(q, gains.kp, gains.kd)
             self._finish(cycle)
             if i % self.bus_multiple == 0:
