@@ -281,13 +281,13 @@ class ControlLoop:
         n = self.stand_ramp_cycles(start)
         gains = self.config.gains
         # Rate-check the ramp on the bus schedule: the measured pose is the command of the cycle before the
-        # first set-point (a leg resting outside the command range further than one cycle's step trips).
+        # first set-point (the check above keeps the first step within the limit).
         self.supervisor.note_command(measured, limp.t - self.bus_period_s)
         for i in range(1, n + 1):
             q = start + (self.nominal - start) * (i / n)
-            event = self.supervisor.check_commands(q, limp.t + (i - 1) * self.bus_period_s)
-            if event is not None:
-                return event
+            refused = self.supervisor.check_commands(q, limp.t + (i - 1) * self.bus_period_s)
+            if refused is not None:
+                return refused
             cycle = self._bus_cycle(q, gains.kp, gains.kd)
             self._finish(cycle)
             if i % self.bus_multiple == 0:
