@@ -10,6 +10,7 @@ import pytest
 
 from minitaur_hil.can.devices import FrameEvent
 from minitaur_hil.config import SafeStopConfig
+from minitaur_hil.control.clock import LoopClock
 from minitaur_hil.control.devices import RobotIO
 from minitaur_hil.control.stand_rig import StandRig
 from minitaur_hil.safety.reasons import ReasonCode
@@ -94,3 +95,77 @@ def test_armed_runs_when_left_without_a_stop(rig: tuple[StandRig, RobotIO]) -> N
     with stop.armed():
         stop.run(ReasonCode.TIME_LIMIT)
     assert len(stop.reports) == 2  # an explicit stop is not repeated on exit
+
+
+class _FailingClock:
+    """A loop clock whose ``wait_next`` raises ``exc`` from its ``after``-th tick on (0: at once)."""
+
+    realtime = False
+    missed = 0
+
+    def __init__(self, inner: LoopClock, exc: BaseException, after: int) -> None:
+        self.inner = inner
+        self.exc = exc
+        self.after = after
+        self.ticks = 0
+
+    def start(self, period_s: float) -> float:
+        return self.inner.start(period_s)
+
+    def wait_next(self) -> tuple[float, float]:
+        if self.ticks >= self.after:
+            raise self.exc
+        self.ticks += 1
+        return self.inner.wait_next()
+
+    def now(self) -> float:
+        return self.inner.now()
+
+    def monotonic(self) -> float:
+        return self.inner.monotonic()
+
+
+@pytest.mark.parametrize("after", [0, 3])
+def test_a_raising_clock_still_ends_in_a_confirmed_disable(rig: tuple[StandRig, RobotIO], after: int) -> None:
+    """Issue 14.3: an exception from the clock while damping used to skip the disable (and, inside
+    ``armed()``, the pending flag was already cleared, so nothing else disabled either)."""
+    stand, io = enabled_rig(rig)
+    clock = _FailingClock(stand.clock(), RuntimeError("clock source gone"), after)
+    stop = SafeStop(io.motors, SafeStopConfig(damping_s=0.5), clock, PERIOD)
+    report = stop.run(ReasonCode.FALL_TILT, "test")
+    assert report.confirmed and not stand.any_enabled()
+    assert report.damping_cycles == after
+    assert any("RuntimeError: clock source gone" in e for e in report.errors), report.errors
+    assert stop.last_report is report
+
+
+def test_a_raising_clock_inside_armed_disables_once_and_lets_the_error_through(
+    rig: tuple[StandRig, RobotIO],
+) -> None:
+    stand, io = enabled_rig(rig)
+    clock = _FailingClock(stand.clock(), SystemExit(4), 2)
+    stop = SafeStop(io.motors, SafeStopConfig(damping_s=0.5), clock, PERIOD)
+    with pytest.raises(SystemExit), stop.armed():
+        stop.run(ReasonCode.TIME_LIMIT)
+    assert not stand.any_enabled()
+    assert len(stop.reports) == 1 and stop.reports[0].confirmed
+    assert stop.reports[0].damping_cycles == 2 and "SystemExit" in stop.reports[0].errors[0]
+
+
+def test_a_disable_that_raises_system_exit_still_makes_every_attempt(rig: tuple[StandRig, RobotIO]) -> None:
+    stand, io = enabled_rig(rig)
+    real_disable = io.motors.disable
+    calls = [0]
+
+    def disable() -> tuple[bool, ...]:
+        calls[0] += 1
+        if calls[0] == 1:
+            raise SystemExit(1)
+        return tuple(real_disable())
+
+    io.motors.disable = disable  # type: ignore[method-assign]
+    stop = SafeStop(io.motors, SafeStopConfig(damping_s=0.0, disable_attempts=3), stand.clock(), PERIOD)
+    with pytest.raises(SystemExit):
+        stop.run(ReasonCode.EXCEPTION)
+    assert calls[0] == 2 and not stand.any_enabled()
+    assert stop.last_report is not None and stop.last_report.confirmed

@@ -8,8 +8,8 @@ It runs on every exit path. :meth:`SafeStop.armed` is the guard the control loop
 leave motors enabled: a normal end, a trip, an exception anywhere, ``KeyboardInterrupt`` (Ctrl-C with Python's
 default handler) or ``SystemExit`` all leave through it; with ``OperatorStop.signals()`` installed, Ctrl-C and
 SIGTERM end the episode at the next cycle instead and the same path runs. A second Ctrl-C during the stop
-shortens the damping but never skips the disable. Errors during the stop (a dead bus) are recorded, not raised,
-so the disable is always attempted.
+shortens the damping but never skips the disable. Errors during the stop (a dead bus, a failing clock) are
+recorded, not raised, and the disable runs in a ``finally``: it is attempted whatever happened while damping.
 """
 
 from __future__ import annotations
@@ -79,6 +79,7 @@ class SafeStop:
         self.reports: list[SafeStopReport] = []
         #: The last measured motor angles, used as q_des while damping (kp = 0 makes it irrelevant to torque).
         self.last_q = np.full(8, np.nan)
+        self._damped = 0
 
     @property
     def last_report(self) -> SafeStopReport | None:
@@ -102,17 +103,42 @@ class SafeStop:
                 self.run(ReasonCode.EXCEPTION, "left the guarded block without a safe stop")
 
     def run(self, reason: ReasonCode, detail: str = "") -> SafeStopReport:
-        """Damp, then disable with retries. Never raises for bus errors; returns (and keeps) the report."""
+        """Damp, then disable with retries. Never raises for bus or clock errors; returns (and keeps) the report.
+
+        Whatever fails while damping (the bus, the clock, a second Ctrl-C) ends the damping early and is
+        recorded; the disable attempts always run (``finally``). A ``SystemExit`` or other non-``Exception``
+        raised while damping or disabling still propagates, after every disable attempt has been made."""
         start = time.monotonic()
         self.pending = False
         errors: list[str] = []
-        cycles = 0
+        self._damped = 0
         try:
-            cycles = self._damp(errors)
-        except KeyboardInterrupt:
-            errors.append("damping cut short by KeyboardInterrupt")
+            try:
+                self._damp(errors)
+            except KeyboardInterrupt:
+                errors.append("damping cut short by KeyboardInterrupt")
+            except Exception as exc:  # noqa: BLE001 - a failing clock or bus must not skip the disable
+                errors.append(f"damping abandoned: {type(exc).__name__}: {exc}")
+            except BaseException as exc:
+                errors.append(f"damping cut short by {type(exc).__name__}")
+                raise
+        finally:
+            disabled, attempts, deferred = self._disable(errors)
+            report = SafeStopReport(
+                reason, detail, self._damped, attempts, disabled, tuple(errors), time.monotonic() - start
+            )
+            self.reports.append(report)
+            self._log(report)
+            if deferred is not None:
+                raise deferred
+        return report
+
+    def _disable(self, errors: list[str]) -> tuple[tuple[bool, ...], int, BaseException | None]:
+        """Every disable attempt, whatever an attempt raises. Returns (confirmations, attempts, the first
+        non-``Exception`` an attempt raised, for the caller to re-raise once the report is kept)."""
         disabled: tuple[bool, ...] = ()
         attempts = 0
+        deferred: BaseException | None = None
         for attempts in range(1, self.config.disable_attempts + 1):
             try:
                 disabled = tuple(self.motors.disable())
@@ -122,31 +148,33 @@ class SafeStop:
             except Exception as exc:  # noqa: BLE001 - a dead bus must not stop the remaining attempts
                 errors.append(f"disable attempt {attempts}: {type(exc).__name__}: {exc}")
                 continue
+            except BaseException as exc:  # noqa: BLE001 - SystemExit and the like: finish the attempts first
+                errors.append(f"disable attempt {attempts}: {type(exc).__name__}")
+                deferred = deferred or exc
+                continue
             if disabled and all(disabled):
                 break
-        report = SafeStopReport(
-            reason, detail, cycles, attempts, disabled, tuple(errors), time.monotonic() - start
-        )
-        self.reports.append(report)
+        return disabled, attempts, deferred
+
+    def _log(self, report: SafeStopReport) -> None:
         log = LOG.info if report.confirmed else LOG.error
         log(
             "safe stop (%s%s): %d damping cycles, disable %s after %d attempt(s)%s",
-            reason.value,
-            f": {detail}" if detail else "",
-            cycles,
-            "confirmed" if report.confirmed else f"NOT confirmed {disabled}",
-            attempts,
-            f"; errors: {errors}" if errors else "",
+            report.reason.value,
+            f": {report.detail}" if report.detail else "",
+            report.damping_cycles,
+            "confirmed" if report.confirmed else f"NOT confirmed {report.disabled}",
+            report.attempts,
+            f"; errors: {list(report.errors)}" if report.errors else "",
         )
-        return report
 
-    def _damp(self, errors: list[str]) -> int:
+    def _damp(self, errors: list[str]) -> None:
+        """Damping cycles, counted in ``_damped`` as they complete (so a failure midway keeps the count)."""
         n = math.ceil(self.config.damping_s / self.bus_period_s - 1e-9) if self.config.damping_s > 0 else 0
         if n == 0:
-            return 0
+            return
         self.clock.start(self.bus_period_s)
         consecutive = 0
-        done = 0
         for _ in range(n):
             self.clock.wait_next()
             q = np.where(np.isfinite(self.last_q), self.last_q, 0.0)
@@ -160,6 +188,5 @@ class SafeStop:
                     break
                 continue
             consecutive = 0
-            done += 1
+            self._damped += 1
             self.last_q = np.where(np.isfinite(readings.q), readings.q, self.last_q)
-        return done
