@@ -429,6 +429,25 @@ class RobotConfig(BaseModel):
         return self
 
     @model_validator(mode="after")
+    def _emulator_names_no_hardware(self) -> RobotConfig:
+        """The emulator ignores bus specs and the mocap URL: a file that names real devices but runs the emulator
+        (``mode`` left at its default) would silently train the built-in emulator instead of the robot."""
+        if self.mode != "emulator":
+            return self
+        named = [
+            f"bus {bus.name!r} spec {bus.spec!r}" for bus in self.buses if not bus.spec.startswith("virtual:")
+        ]
+        if self.mocap.url is not None:
+            named.append(f"mocap.url {self.mocap.url!r}")
+        if named:
+            raise ValueError(
+                f"mode: this file names real hardware ({'; '.join(named)}) but mode is 'emulator' (the default "
+                "when mode is not set), which would run the built-in emulator and ignore them: set "
+                'mode = "hardware" to run the robot, or remove bus.spec and mocap.url to use the emulator'
+            )
+        return self
+
+    @model_validator(mode="after")
     def _temperature_watchdog_can_fire(self) -> RobotConfig:
         """A temperature mapping whose full scale (raw byte 255) stays at or below the limit would switch the
         over-temperature watchdog off as surely as NaN: refuse it."""

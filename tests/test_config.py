@@ -7,8 +7,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from typer.testing import CliRunner
 
 from minitaur_hil.can.config import MotorConfig, default_motor_configs
+from minitaur_hil.cli.main import app
 from minitaur_hil.config import (
     RobotConfig,
     RobotConfigError,
@@ -167,3 +169,25 @@ def test_temperature_check_is_switched_off_only_explicitly(tmp_path: Path) -> No
     assert load_robot_config(robot).safety.motor_temperature_max_c is None
     with pytest.raises(RobotConfigError, match=r"safety\.motor_temperature_max_c"):
         parse_robot_config({"safety": {"motor_temperature_max_c": math.nan}})
+
+
+@pytest.mark.parametrize(
+    ("text", "named"),
+    [
+        ('[bus]\nspec = "socketcan:can0"\n', "bus 'main' spec 'socketcan:can0'"),
+        ('mode = "emulator"\n[mocap]\nurl = "natnet://192.168.1.10:1510"\n', "mocap.url"),
+    ],
+)
+def test_a_file_naming_real_hardware_never_runs_the_emulator(tmp_path: Path, text: str, named: str) -> None:
+    """Issue 14.4: without mode = "hardware" such a file silently trained the built-in emulator."""
+    robot = tmp_path / "robot.toml"
+    robot.write_text(text, encoding="utf-8")
+    with pytest.raises(RobotConfigError) as info:
+        load_robot_config(robot)
+    (problem,) = info.value.problems
+    assert problem.startswith("mode:") and named in problem
+    assert 'set mode = "hardware"' in problem and "remove bus.spec and mocap.url" in problem
+    result = CliRunner().invoke(app, ["train", "--robot", str(robot), "--run-dir", str(tmp_path / "run")])
+    assert result.exit_code == 2 and "mode" in result.output and not (tmp_path / "run").exists()
+    # The emulator's own virtual bus names no hardware.
+    assert parse_robot_config({"bus": {"spec": "virtual:bench"}}).is_emulated
