@@ -49,6 +49,8 @@ def test_the_trot_walks_upright_for_the_whole_episode(
     assert episode.end_reason == "time_limit" and episode.steps == config.episode.max_steps
     assert episode.upright_speed_m_s >= 0.3 and episode.upright_fraction == 1.0
     assert 2.0 < episode.gait_hz < 3.0  # the scripted 2.5 Hz, found in the measured swing
+    assert episode.gait == "trot" and all(0.2 < d < 0.7 for d in episode.duty_factor)
+    assert 0.3 < episode.cost_of_transport < 3.0  # the emulated robot's own mass, the motors' work
     result = trot.results[0]
     assert result.truncated and not result.terminated  # a time limit bootstraps
 
@@ -58,7 +60,7 @@ def test_walking_outscores_standing_by_more_than_standing_scores(
 ) -> None:
     stand, trot = stand_and_trot
     r_stand, r_trot = stand.episodes[0].episode_return, trot.episodes[0].episode_return
-    assert stand.episodes[0].gait_hz == 0.0 and abs(stand.episodes[0].upright_speed_m_s) < 0.02
+    assert stand.episodes[0].gait == "stand" and abs(stand.episodes[0].upright_speed_m_s) < 0.02
     # "Far above": the margin is many times the size of standing's own return.
     assert r_trot - r_stand > 100.0 * max(abs(r_stand), 1.0), (r_stand, r_trot)
     terms = trot.episodes[0].reward_terms

@@ -23,8 +23,9 @@ from minitaur_hil.plots.curves import (
     summary_figure,
     training_figure,
 )
-from minitaur_hil.plots.gait import estimate_stance, gait_figure, read_leg_trace
+from minitaur_hil.plots.gait import gait_figure, read_leg_trace
 from minitaur_hil.plots.runs import RunDataError, binned, load_run
+from minitaur_hil.robot.gait_analysis import estimate_stance
 from minitaur_hil.robot.legs import LegModel
 from minitaur_hil.system.learner import EPISODE_COLUMNS, UPDATE_COLUMNS
 from minitaur_hil.system.metrics import CsvLog

@@ -8,6 +8,7 @@ import contextlib
 import json
 import math
 import sys
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -46,7 +47,7 @@ def report_table(reports: "list[EvaluationReport]") -> Table:
         title_justify="left",
         **COMPACT,
     )
-    for column in ("policy", "steps", "speed m/s", "dist m", "falls", "ends", "return", "gait Hz"):
+    for column in ("policy", "steps", "speed m/s", "dist m", "falls", "ends", "return", "gait"):
         table.add_column(column, justify="left" if column in ("policy", "ends") else "right")
     for r in reports:
         table.add_row(
@@ -57,7 +58,7 @@ def report_table(reports: "list[EvaluationReport]") -> Table:
             f"{sum(e.fell for e in r.episodes)}/{len(r.episodes)}",
             _ends(r),
             _fmt(r.mean("episode_return"), "+.1f"),
-            _fmt(r.mean("gait_hz"), ".2f"),
+            _gait_name(r),
         )
     table.caption = "speed: forward, over the upright steps (|roll| and |pitch| < 0.3 rad)"
     return table
@@ -83,6 +84,35 @@ def terms_table(reports: "list[EvaluationReport]") -> Table:
             _fmt(r.mean("mean_abs_pitch_rad"), ".3f"),
         )
     table.caption = "mean |roll| and |pitch| in rad; upright: share of steps with both < 0.3 rad"
+    return table
+
+
+def _gait_name(report: "EvaluationReport") -> str:
+    names = Counter(e.gait for e in report.episodes)
+    return names.most_common(1)[0][0] if names else "-"
+
+
+def gait_table(reports: "list[EvaluationReport]") -> Table:
+    """Stride, duty factors, phase offsets, swing amplitude and cost of transport (first episode of each)."""
+    table = Table(title="gait (legs FL BL FR BR; phases relative to FL)", title_justify="left", **COMPACT)
+    for column in ("policy", "gait", "stride Hz", "duty factor", "phase °", "swing rad", "CoT"):
+        table.add_column(
+            column, justify="left" if column in ("policy", "gait", "duty factor", "phase °") else "right"
+        )
+    for r in reports:
+        if not r.episodes:
+            continue
+        e = r.episodes[0]
+        table.add_row(
+            Path(r.policy).stem,
+            e.gait,
+            _fmt(e.gait_hz, ".2f"),
+            " ".join(f"{d:.2f}" for d in e.duty_factor),
+            " ".join(f"{math.degrees(p):.0f}" for p in e.phase_rad[1:]),
+            _fmt(e.swing_amplitude_rad, ".2f"),
+            _fmt(e.cost_of_transport, ".2f"),
+        )
+    table.caption = "CoT: mechanical work of the motors / (m g distance); stance estimated from leg motion"
     return table
 
 
@@ -155,8 +185,10 @@ def evaluate(
 ) -> None:
     """Run a policy deterministically (numpy forward pass, past the action-smoothing schedule) for N episodes
     and report, per policy: forward speed over the upright steps (|roll|, |pitch| < 0.3 rad) in m/s, distance
-    in m, falls and end reasons, the return and its terms, mean |roll| and |pitch| in rad, and the dominant
-    gait frequency in Hz. Without --robot it runs the built-in emulator (lockstep)."""
+    in m, falls and end reasons, the return and its terms, mean |roll| and |pitch| in rad, and the gait: stride
+    frequency in Hz, duty factor per leg, phase offsets, its name (trot, pace, bound, pronk, walk), swing
+    amplitude in rad and the cost of transport. Without --robot it runs the built-in emulator (lockstep, where
+    repeated episodes of one policy are identical)."""
     from minitaur_hil.control.evaluation import evaluate_policies, run_policy_files
 
     console = Console(highlight=False, stderr=as_json)
@@ -212,6 +244,7 @@ def evaluate(
         raise typer.Exit(EXIT_FAILURE) from None
     console.print(report_table(reports))
     console.print(terms_table(reports))
+    console.print(gait_table(reports))
     if as_json:
         sys.stdout.write(json.dumps([r.to_dict() for r in reports], indent=2) + "\n")
     if any(r.preflight_failed for r in reports):

@@ -9,8 +9,10 @@ from the same mocap poses and IMU readings the learner sees):
 * distance (first to last tracked pose), the end reason and whether it was a fall (terminal);
 * the return and its terms (forward, action acceleration, roll, folded front legs), recomputed from the poses
   with the run's reward config (``robot.mdp``), and mean |roll| and |pitch|;
-* the dominant gait frequency: the peak of the power spectrum of the measured leg swing (0.5–10 Hz, summed
-  over the four legs), 0 when the legs hardly move.
+* the gait (robot.gait_analysis): stride frequency (the peak of the measured leg swing's spectrum, 0.5–10 Hz),
+  duty factor per leg, phase offsets between the legs and the gait they make (trot, pace, bound, pronk, walk),
+  swing amplitude; and the cost of transport E / (m g d), E the mechanical work Σ|τ·q̇|·Δt of the eight
+  motors from their 50 Hz readings, m the robot's mass, d the distance.
 """
 
 from __future__ import annotations
@@ -25,12 +27,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from minitaur_hil.robot.gait_analysis import analyse_gait, cost_of_transport, leg_poses
 from minitaur_hil.robot.mdp import episode_reward_terms
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.preflight import PreflightReport
-    from minitaur_hil.control.records import EpisodeResult
+    from minitaur_hil.control.records import EpisodeResult, StepRecord
     from minitaur_hil.control.session import RobotSession
     from minitaur_hil.safety.operator import OperatorStop
 
@@ -38,15 +41,12 @@ __all__ = [
     "UPRIGHT_RAD",
     "EpisodeMetrics",
     "EvaluationReport",
-    "dominant_frequency_hz",
     "episode_metrics",
     "evaluate_policies",
 ]
 
 #: A state is upright while |roll| and |pitch| stay below this (rad); the fall limits default to 0.5.
 UPRIGHT_RAD = 0.3
-#: Leg swing (rad, standard deviation over the episode, detrended) below which there is no gait to name.
-STILL_SWING_RAD = 0.05
 
 FloatArray = NDArray[np.float64]
 ROLL, PITCH, MOTORS = 0, 1, slice(4, 12)  # robot.observation.OBS_NAMES
@@ -54,7 +54,7 @@ ROLL, PITCH, MOTORS = 0, 1, slice(4, 12)  # robot.observation.OBS_NAMES
 
 @dataclass(frozen=True)
 class EpisodeMetrics:
-    """What one evaluation episode did. Speeds m/s, distances m, angles rad, frequencies Hz."""
+    """What one evaluation episode did. Speeds m/s, distances m, angles rad, frequencies Hz, energy J."""
 
     index: int
     steps: int
@@ -67,37 +67,35 @@ class EpisodeMetrics:
     reward_terms: dict[str, float]
     mean_abs_roll_rad: float
     mean_abs_pitch_rad: float
-    gait_hz: float
+    gait_hz: float  # stride frequency
+    gait: str = "stand"
+    duty_factor: tuple[float, ...] = (0.0,) * 4  # FL, BL, FR, BR
+    phase_rad: tuple[float, ...] = (0.0,) * 4  # relative to FL
+    swing_amplitude_rad: float = 0.0
+    mechanical_energy_j: float = math.nan
+    cost_of_transport: float = math.nan
 
 
-def dominant_frequency_hz(
-    signals: FloatArray, dt_s: float, low_hz: float = 0.5, high_hz: float = 10.0
-) -> float:
-    """The frequency with the most power in ``signals`` (T, k), summed over columns, within [low, high] Hz.
+class EnergyMeter:
+    """A control-loop sink that adds up the motors' mechanical work Σ_i |τ_i · q̇_i| · Δt per episode, from the
+    readings of each policy step (Δt = the policy period)."""
 
-    0.0 when the signals are too short or hardly move (std below :data:`STILL_SWING_RAD`).
-    """
-    x = np.asarray(signals, dtype=np.float64)
-    if x.ndim == 1:
-        x = x[:, None]
-    if x.shape[0] < 16:
-        return 0.0
-    # A linear trend (the legs settling after the stand-up) is no gait: remove it before measuring.
-    t = np.arange(x.shape[0], dtype=np.float64)
-    slope, offset = np.polyfit(t, x, 1)
-    x = x - (np.outer(t, slope) + offset)
-    if float(np.max(np.std(x, axis=0))) < STILL_SWING_RAD:
-        return 0.0
-    window = np.hanning(x.shape[0])[:, None]
-    power = np.sum(np.abs(np.fft.rfft(x * window, axis=0)) ** 2, axis=1)
-    freqs = np.fft.rfftfreq(x.shape[0], dt_s)
-    band = (freqs >= low_hz) & (freqs <= high_hz)
-    if not band.any():
-        return 0.0
-    return float(freqs[band][np.argmax(power[band])])
+    def __init__(self, policy_dt_s: float) -> None:
+        self.dt = policy_dt_s
+        self.joules: dict[int, float] = {}
+
+    def __call__(self, record: StepRecord) -> None:
+        power = np.abs(np.asarray(record.motors.tau) * np.asarray(record.motors.qd))
+        work = float(np.nansum(power)) * self.dt
+        self.joules[record.episode] = self.joules.get(record.episode, 0.0) + work
+
+    def clear(self) -> None:
+        self.joules.clear()
 
 
-def episode_metrics(result: EpisodeResult, config: RobotConfig) -> EpisodeMetrics:
+def episode_metrics(
+    result: EpisodeResult, config: RobotConfig, energy_j: float = math.nan, mass_kg: float = math.nan
+) -> EpisodeMetrics:
     """Measure one episode of the control loop (see the module docstring for each number)."""
     dt = 1.0 / config.rates.policy_hz
     obs = np.asarray(result.observations, dtype=np.float64)
@@ -123,8 +121,8 @@ def episode_metrics(result: EpisodeResult, config: RobotConfig) -> EpisodeMetric
         arrays["forward"] = np.where(known, arrays["forward"], 0.0)
         terms = {name: float(values.sum()) for name, values in arrays.items()}
         total = terms["forward"] - terms["accel"] - terms["roll"] - terms["front"]
-    m = obs[:, MOTORS]
-    swing = np.stack([(m[:, 2 * i + 1] - m[:, 2 * i]) / 2.0 for i in range(4)], axis=1)
+    swing, extension = leg_poses(obs[:, MOTORS])
+    gait = analyse_gait(swing, extension, dt)
     return EpisodeMetrics(
         index=result.index,
         steps=steps,
@@ -137,7 +135,13 @@ def episode_metrics(result: EpisodeResult, config: RobotConfig) -> EpisodeMetric
         reward_terms=terms,
         mean_abs_roll_rad=float(np.mean(np.abs(obs[:, ROLL]))),
         mean_abs_pitch_rad=float(np.mean(np.abs(obs[:, PITCH]))),
-        gait_hz=dominant_frequency_hz(swing, dt),
+        gait_hz=gait.stride_hz,
+        gait=gait.gait,
+        duty_factor=gait.duty_factor,
+        phase_rad=gait.phase_rad,
+        swing_amplitude_rad=gait.swing_amplitude_rad,
+        mechanical_energy_j=energy_j,
+        cost_of_transport=cost_of_transport(energy_j, mass_kg, result.distance_m),
     )
 
 
@@ -178,7 +182,7 @@ class EvaluationReport:
         """JSON-ready: the means, the end reasons, and every episode."""
         names = (
             "upright_speed_m_s", "upright_fraction", "distance_m", "episode_return", "mean_abs_roll_rad",
-            "mean_abs_pitch_rad", "gait_hz", "steps",
+            "mean_abs_pitch_rad", "gait_hz", "swing_amplitude_rad", "cost_of_transport", "steps",
         )  # fmt: skip
         return {
             "policy": self.policy,
@@ -187,6 +191,7 @@ class EvaluationReport:
             "mean": {name: self.mean(name) for name in names} | {"reward_terms": self.mean_terms()},
             "fall_rate": self.fall_rate,
             "end_reasons": self.end_reasons,
+            "gaits": dict(Counter(e.gait for e in self.episodes)),
             "per_episode": [asdict(e) for e in self.episodes],
             "stopped_by_operator": self.stopped_by_operator,
             "unsafe_stop": self.unsafe_stop,
@@ -205,10 +210,12 @@ def run_policies(
     show_preflight: Callable[[PreflightReport], None] | None = None,
     on_report: Callable[[EvaluationReport], None] | None = None,
     session: RobotSession | None = None,
+    mass_kg: float | None = None,
 ) -> list[EvaluationReport]:
     """Evaluate each ``(name, env_steps, policy)`` for ``episodes`` episodes on one opened robot (the bench
     workflow: pre-flight, the reset prompt unless ``auto_reset``), past the action-smoothing schedule.
-    ``make_ask`` builds the prompt reader from the loop's operator stop (default: ``input``).
+    ``make_ask`` builds the prompt reader from the loop's operator stop (default: ``input``). ``mass_kg`` (for
+    the cost of transport) defaults to the emulated robot's own mass; on hardware it is unknown unless given.
 
     Stops early when the operator stops, a pre-flight fails or a SafeStop is not confirmed.
     """
@@ -221,10 +228,15 @@ def run_policies(
     reports: list[EvaluationReport] = []
     opened = open_robot(config) if session is None else nullcontext(session)
     with opened as robot:
-        loop = ControlLoop(config, robot.io, robot.clock)
+        meter = EnergyMeter(1.0 / config.rates.policy_hz)
+        loop = ControlLoop(config, robot.io, robot.clock, sink=meter)
+        if mass_kg is None and robot.emulator is not None:
+            mass_kg = robot.emulator.world.total_mass_kg()
+        mass = math.nan if mass_kg is None else mass_kg
         ask = make_ask(loop.operator) if make_ask is not None else input
         with loop.operator.signals():
             for name, env_steps, policy in policies:
+                meter.clear()
                 run = run_bench(
                     robot, loop, policy, episodes, auto_reset=auto_reset,
                     first_index=config.legs.smoothing_episodes, ask=ask, say=say, show_preflight=show_preflight,
@@ -232,7 +244,10 @@ def run_policies(
                 report = EvaluationReport(
                     policy=name,
                     env_steps=env_steps,
-                    episodes=[episode_metrics(r, config) for r in run.results],
+                    episodes=[
+                        episode_metrics(r, config, meter.joules.get(r.index, math.nan), mass)
+                        for r in run.results
+                    ],
                     stopped_by_operator=run.stopped_by_operator,
                     unsafe_stop=run.unsafe_stop,
                     preflight_failed=run.preflight_failed,

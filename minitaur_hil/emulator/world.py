@@ -415,6 +415,12 @@ class MinitaurWorld:
             gaps.append(float(np.linalg.norm(ends[0] - ends[1])))
         return max(gaps)
 
+    def total_mass_kg(self) -> float:
+        """The robot's mass, base and every link (after any mass randomisation)."""
+        c = self._client
+        links = range(-1, pb.getNumJoints(self.robot, physicsClientId=c))
+        return float(sum(pb.getDynamicsInfo(self.robot, link, physicsClientId=c)[0] for link in links))
+
     def close(self) -> None:
         if self._client >= 0:
             try:

@@ -1,10 +1,6 @@
 """The gait of a policy, from one episode's MCAP log: swing and extension of the four legs over a few seconds and
-the footfall pattern (stance or swing per leg).
-
-The footfalls are estimated from the measured leg motion, the same on hardware and in the emulator: a leg is in
-stance while its toe moves backward relative to the body (swing increasing: positive swing moves the toe
-backward) with the leg extended beyond its median extension over the window, i.e. while it pushes the body
-forward. A forward gait's stance phases are exactly those; a gait that shuffles in place may show none.
+the footfall pattern (stance or swing per leg, estimated from the leg motion as robot.gait_analysis does, the
+same on hardware and in the emulator).
 """
 
 from __future__ import annotations
@@ -15,11 +11,12 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
+from numpy.typing import NDArray
 
 from minitaur_hil.plots.runs import FloatArray, RunDataError
-from minitaur_hil.robot.legs import LegModel
+from minitaur_hil.robot.gait_analysis import estimate_stance, leg_poses
 
-__all__ = ["LegTrace", "estimate_stance", "gait_figure", "read_leg_trace"]
+__all__ = ["LegTrace", "gait_figure", "read_leg_trace"]
 
 LEG_NAMES = ("front left", "back left", "front right", "back right")
 
@@ -58,17 +55,8 @@ def read_leg_trace(path: Path) -> LegTrace:
             pass
     steps = np.array([float(m.get("step", i)) for i, m in enumerate(motors)])
     q = np.array([[np.nan if v is None else float(v) for v in m["q"]] for m in motors])
-    poses = [LegModel.motor_angles_to_leg_pose(row) for row in q]
-    swing = np.array([p[0] for p in poses])
-    extension = np.array([p[1] for p in poses])
+    swing, extension = leg_poses(q)
     return LegTrace(Path(path), (steps - steps[0]) / policy_hz, swing, extension, policy_hz)
-
-
-def estimate_stance(swing: FloatArray, extension: FloatArray) -> FloatArray:
-    """(T, 4) booleans: stance where the toe moves backward (swing rising) with the leg extended past its median."""
-    rising = np.gradient(np.asarray(swing, dtype=np.float64), axis=0) > 0.0
-    extended = extension > np.nanmedian(extension, axis=0)
-    return np.asarray(rising & extended)
 
 
 def gait_figure(trace: LegTrace, start_s: float | None = None, seconds: float = 3.0) -> Figure:
@@ -107,7 +95,7 @@ def gait_figure(trace: LegTrace, start_s: float | None = None, seconds: float = 
     return fig
 
 
-def _runs(flags: FloatArray) -> tuple[list[int], list[int]]:
+def _runs(flags: NDArray[np.bool_]) -> tuple[list[int], list[int]]:
     """Start indices and lengths of the runs of True in ``flags``."""
     padded = np.concatenate([[False], np.asarray(flags, dtype=bool), [False]])
     change = np.flatnonzero(padded[1:] != padded[:-1])
