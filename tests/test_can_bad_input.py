@@ -227,3 +227,48 @@ def test_one_outlier_is_rejected_and_a_confirmed_jump_is_taken(rig: Any) -> None
         assert states[6].fresh and states[6].q_motor == pytest.approx(q0 + 5.0, abs=1e-3)
     finally:
         bus.shutdown()
+
+
+def test_a_client_that_never_reads_is_dropped_and_never_stalls_the_relay(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Issue 14.12: one stalled client (connected, in rawmode, never reading) froze the relay: ``sendall``
+    blocked the bus thread, and every other client saw "no reply". It is now dropped, and the other client
+    gets every reply meanwhile."""
+    robot = DemoRobot(physics=False).start()
+    flood = open_bus(
+        robot.spec
+    )  # a node on the relayed bus: traffic for the stalled client to fall behind on
+    try:
+        small = {"client_backlog_bytes": 32 * 1024, "client_stall_s": 0.5, "client_sndbuf_bytes": 16 * 1024}
+        with SocketcandServer(robot.spec, **small) as server:
+            stalled = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            stalled.connect(("127.0.0.1", server.port))
+            stalled.settimeout(2.0)
+            stalled.sendall(b"< open can0 >< rawmode >")
+            greeting = b""
+            while greeting.count(b">") < 3:  # < hi >< ok >< ok >: in rawmode now; from here on it never reads
+                greeting += stalled.recv(64)
+            bus = open_bus(server.spec)
+            try:
+                motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=0.5)
+                frame = can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False)
+                deadline = time.monotonic() + 20.0
+                rounds = 0
+                while server.counters.dropped_clients == 0:
+                    assert time.monotonic() < deadline, "the stalled client was never dropped"
+                    for _ in range(300):
+                        flood.send(frame)
+                    states = motors.cycle(LIMP)
+                    assert all(s.fresh for s in states), f"no replies in round {rounds}"
+                    rounds += 1
+                assert all(s.fresh for s in motors.cycle(LIMP))
+                assert server.counters.dropped_clients == 1
+                assert f"dropped client 127.0.0.1:{stalled.getsockname()[1]}" in caplog.text
+            finally:
+                bus.shutdown()
+            stalled.close()
+    finally:
+        flood.shutdown()
+        robot.close()

@@ -16,10 +16,12 @@ client, ``< frame ID SEC.USEC HEX >`` to it. Malformed client input is counted a
 
 from __future__ import annotations
 
+import functools
 import logging
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Self
 
@@ -28,6 +30,13 @@ import can
 log = logging.getLogger(__name__)
 
 _MAX_PENDING = 4096  # characters of an unterminated client command before it is discarded
+#: Unsent bytes a client may fall behind by before it is dropped (about 10 s of a 200 Hz robot's frames).
+CLIENT_BACKLOG_BYTES = 1 << 20
+#: How long a client's socket may accept nothing, with frames waiting, before the client is dropped.
+CLIENT_STALL_S = 2.0
+#: Kernel send buffer per client (SO_SNDBUF; Linux doubles it): bounds how stale a slow client's frames get
+#: before it counts as stalled (autotuning would let megabytes, tens of seconds of frames, pile up there).
+CLIENT_SNDBUF_BYTES = 256 * 1024
 
 
 @dataclass
@@ -39,6 +48,7 @@ class ServerCounters:
     unknown_commands: int = 0
     send_errors: int = 0
     bus_errors: int = 0
+    dropped_clients: int = 0  # clients dropped for not reading what they were sent
 
 
 def format_frame(msg: can.Message) -> str:
@@ -74,33 +84,128 @@ def parse_send(body: str) -> can.Message | None:
 
 
 class _Client:
-    def __init__(self, sock: socket.socket, peer: str) -> None:
+    """One connection. Text for it is sent without blocking from the calling thread (the bus thread, or the
+    client that sent a frame); what the socket does not take at once is queued for the client's own writer
+    thread, so a client that stops reading holds up nobody. Once its unsent backlog passes ``max_backlog``
+    bytes, or its socket has taken nothing for ``stall_s`` while more waits, the client is dropped."""
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        peer: str,
+        *,
+        max_backlog: int,
+        stall_s: float,
+        on_drop: Callable[[str], None],
+    ) -> None:
         self.sock = sock
         self.peer = peer
-        self.lock = threading.Lock()
         self.raw = False
         self.alive = True
+        self.max_backlog = max_backlog
+        self.stall_s = stall_s
+        self._on_drop = on_drop
+        self._cond = threading.Condition()
+        self._queue: list[bytes] = []
+        self._backlog = 0  # bytes queued or being written by the writer thread
+        self._writing_since: float | None = None
+        self.writer = threading.Thread(target=self._write_loop, name="socketcand-writer", daemon=True)
 
     def send_text(self, text: str) -> bool:
+        """Send or queue ``text``; never blocks. False when the client is gone (or is dropped now)."""
+        data = text.encode("ascii")
+        with self._cond:
+            if not self.alive:
+                return False
+            if not self._queue and self._writing_since is None:
+                # The usual case: the socket takes it now, in order (nothing is queued or being written).
+                try:
+                    sent = self.sock.send(data, socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    sent = 0
+                except OSError:
+                    self._close_locked()
+                    return False
+                data = data[sent:]
+                if not data:
+                    return True
+            stalled_s = 0.0 if self._writing_since is None else time.monotonic() - self._writing_since
+            if self._backlog + len(data) <= self.max_backlog and stalled_s <= self.stall_s:
+                self._queue.append(data)
+                self._backlog += len(data)
+                self._cond.notify()
+                return True
+            reason = (
+                f"its socket took nothing for {stalled_s:.1f} s"
+                if stalled_s > self.stall_s
+                else f"{self._backlog} bytes of frames it did not read"
+            )
+            self._close_locked()
+        self._on_drop(reason)
+        return False
+
+    def close(self) -> None:
+        """Stop writing and wake both of the client's threads (the reader closes the socket)."""
+        with self._cond:
+            self._close_locked()
+
+    def _close_locked(self) -> None:
+        self.alive = False
+        self._cond.notify_all()
         try:
-            with self.lock:
-                self.sock.sendall(text.encode("ascii"))
-            return True
+            self.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
-            self.alive = False
-            return False
+            pass
+
+    def _write_loop(self) -> None:
+        """Write what the non-blocking sends left over (blocking: only this client waits on its socket)."""
+        while True:
+            with self._cond:
+                while self.alive and not self._queue:
+                    self._cond.wait()
+                if not self.alive:
+                    return
+                data = b"".join(self._queue)
+                self._queue.clear()
+                self._writing_since = time.monotonic()
+            try:
+                self.sock.sendall(data)
+            except OSError:
+                self.close()
+                return
+            with self._cond:
+                self._backlog -= len(data)
+                self._writing_since = None
 
 
 class SocketcandServer:
     """Serve one local bus to socketcand clients (see the module docstring)."""
 
-    def __init__(self, bus: can.BusABC | str, *, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC | str,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        client_backlog_bytes: int = CLIENT_BACKLOG_BYTES,
+        client_stall_s: float = CLIENT_STALL_S,
+        client_sndbuf_bytes: int = CLIENT_SNDBUF_BYTES,
+    ) -> None:
         """
         :param bus: a python-can bus, or a bus spec the server opens (and then shuts down on close).
         :param host: address to bind; 127.0.0.1 by default. Name another only on a trusted network: the
             protocol has no authentication and anyone connected can command the motors.
         :param port: TCP port; 0 picks a free one (read ``port`` after ``start()``).
+        :param client_backlog_bytes: a client that falls this many unsent bytes behind is dropped.
+        :param client_stall_s: a client whose socket accepts nothing for this long, with frames waiting, is
+            dropped. Each client has its own writer, so a slow one never delays the bus or the other clients.
+        :param client_sndbuf_bytes: the kernel send buffer of each client's socket (SO_SNDBUF).
         """
+        if client_backlog_bytes <= 0 or client_stall_s <= 0 or client_sndbuf_bytes <= 0:
+            raise ValueError("client_backlog_bytes, client_stall_s and client_sndbuf_bytes must be > 0")
+        self.client_backlog_bytes = client_backlog_bytes
+        self.client_stall_s = client_stall_s
+        self.client_sndbuf_bytes = client_sndbuf_bytes
         if isinstance(bus, str):
             from minitaur_hil.can.spec import open_bus
 
@@ -153,7 +258,16 @@ class SocketcandServer:
             except OSError:
                 return
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            client = _Client(sock, f"{addr[0]}:{addr[1]}")
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.client_sndbuf_bytes)
+            peer = f"{addr[0]}:{addr[1]}"
+            client = _Client(
+                sock,
+                peer,
+                max_backlog=self.client_backlog_bytes,
+                stall_s=self.client_stall_s,
+                on_drop=functools.partial(self._dropped, peer),
+            )
+            client.writer.start()
             self.counters.clients += 1
             t = threading.Thread(
                 target=self._client_loop, args=(client,), name="socketcand-client", daemon=True
@@ -163,6 +277,7 @@ class SocketcandServer:
 
     def _client_loop(self, client: _Client) -> None:
         if not client.send_text("< hi >"):
+            client.sock.close()
             return
         with self._clients_lock:
             self._clients.append(client)
@@ -178,11 +293,18 @@ class SocketcandServer:
                 buf += chunk.decode("ascii", errors="replace")
                 buf = self._consume(client, buf)
         finally:
-            client.alive = False
+            client.close()
             with self._clients_lock:
                 if client in self._clients:
                     self._clients.remove(client)
+            client.writer.join(timeout=1.0)
             client.sock.close()
+
+    def _dropped(self, peer: str, reason: str) -> None:
+        self.counters.dropped_clients += 1
+        log.warning(
+            "socketcand server: dropped client %s: %s (a slow client never holds up the bus)", peer, reason
+        )
 
     def _consume(self, client: _Client, buf: str) -> str:
         while True:
@@ -267,11 +389,7 @@ class SocketcandServer:
         with self._clients_lock:
             clients = list(self._clients)
         for c in clients:
-            try:
-                c.sock.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            c.sock.close()
+            c.close()
         for t in self._threads:
             t.join(timeout=1.0)
         if self._owns_bus:
