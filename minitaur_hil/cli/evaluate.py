@@ -29,7 +29,9 @@ from minitaur_hil.cli.robot import (
 )
 
 if TYPE_CHECKING:
+    from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.evaluation import EvaluationReport
+    from minitaur_hil.control.robustness import PushTrial
 
 
 #: Tables that fit an 80-column terminal: a rule under the header, one space between columns.
@@ -173,6 +175,44 @@ def evaluate(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print the reports as JSON on stdout (the table goes to stderr).")
     ] = False,
+    push: Annotated[
+        float | None,
+        typer.Option(
+            "--push", min=0.0, help="Emulator: push the robot sideways with this force, N, for 0.5 s."
+        ),
+    ] = None,
+    push_at: Annotated[
+        float, typer.Option("--push-at", min=0.1, help="When the push starts, s after the episode start.")
+    ] = 2.0,
+    push_sweep: Annotated[
+        bool,
+        typer.Option(
+            "--push-sweep",
+            help="Emulator: push harder each episode (from --push-step, by --push-step, up to --push-max) until "
+            "the policy falls, over --push-trials push times; reports the largest force withstood, the "
+            "recovery time and the lateral drift.",
+        ),
+    ] = False,
+    push_step: Annotated[float, typer.Option("--push-step", min=1.0, help="Sweep force step, N.")] = 20.0,
+    push_max: Annotated[float, typer.Option("--push-max", min=1.0, help="Sweep's largest force, N.")] = 400.0,
+    push_trials: Annotated[int, typer.Option("--push-trials", min=1, help="Sweep trials (push times).")] = 3,
+    terrain: Annotated[
+        str | None,
+        typer.Option(
+            "--terrain", help="Emulator terrain: flat, slope:DEG, blocks:N, steps:H (m). Default: flat."
+        ),
+    ] = None,
+    randomize: Annotated[
+        bool,
+        typer.Option(
+            "--randomize",
+            help="Emulator: draw masses (±20 %), foot friction (0.8–1.5), battery voltage, damping and motor "
+            "strength (±10 %) anew at every episode.",
+        ),
+    ] = False,
+    seed: Annotated[
+        int, typer.Option("--seed", min=0, help="Emulator seed (terrain layout, randomisation).")
+    ] = 0,
     auto_reset: Annotated[
         bool | None,
         typer.Option(
@@ -189,7 +229,7 @@ def evaluate(
     frequency in Hz, duty factor per leg, phase offsets, its name (trot, pace, bound, pronk, walk), swing
     amplitude in rad and the cost of transport. Without --robot it runs the built-in emulator (lockstep, where
     repeated episodes of one policy are identical)."""
-    from minitaur_hil.control.evaluation import evaluate_policies, run_policy_files
+    from minitaur_hil.control.evaluation import PushSpec, evaluate_policies, run_policy_files
 
     console = Console(highlight=False, stderr=as_json)
     err = Console(highlight=False, stderr=True)
@@ -211,6 +251,17 @@ def evaluate(
         config = config.model_copy(
             update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
         )
+    emulated_only = [name for name, on in (("--push", push is not None), ("--push-sweep", push_sweep),
+                     ("--terrain", terrain is not None), ("--randomize", randomize)) if on]  # fmt: skip
+    if emulated_only and not config.is_emulated:
+        err.print(
+            f"[red]{', '.join(emulated_only)}: emulator only (without --robot, or mode = 'emulator')[/red]"
+        )
+        raise typer.Exit(EXIT_USAGE)
+    options = None
+    if config.is_emulated:
+        options = _emulator_options(terrain, randomize)
+        config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
     try:
         files: list[tuple[str, int | None, Path]] = []
         if run_dir is not None:
@@ -220,6 +271,14 @@ def evaluate(
         for _, _, path in files:
             if not path.is_file():
                 raise ValueError(f"no policy file at {path}")
+        if push_sweep:
+            with _stdout_to_stderr() if as_json else contextlib.nullcontext():
+                sweeps = _sweep(config, files, console, push_step, push_max, push_trials, push_at, options)
+            console.print(sweep_table(sweeps))
+            if as_json:
+                doc = [{"policy": name, "trials": [t.to_dict() for t in trials]} for name, trials in sweeps]
+                sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+            return
         with _stdout_to_stderr() if as_json else contextlib.nullcontext():
             reports = evaluate_policies(
                 config,
@@ -227,6 +286,8 @@ def evaluate(
                 episodes,
                 auto_reset=auto_reset,
                 make_ask=lambda operator: _ask(console, operator),
+                push=None if push is None else PushSpec(push, push_at),
+                emulator_options=options,
                 say=lambda text: None if auto_reset else console.print(text),
                 show_preflight=None
                 if auto_reset
@@ -251,6 +312,68 @@ def evaluate(
         raise typer.Exit(EXIT_FAILURE)
     if any(r.unsafe_stop or r.stopped_by_operator for r in reports):
         raise typer.Exit(EXIT_SAFETY)
+
+
+def _emulator_options(terrain: str | None, randomize: bool) -> dict[str, Any]:
+    """The emulator's settings for --terrain and --randomize (a bad terrain spec exits 2)."""
+    options: dict[str, Any] = {}
+    if terrain is not None:
+        from minitaur_hil.emulator.terrain import TerrainSpec
+
+        try:
+            TerrainSpec.parse(terrain)
+        except ValueError as exc:
+            Console(stderr=True).print(f"[red]--terrain: {exc}[/red]")
+            raise typer.Exit(EXIT_USAGE) from None
+        options["terrain"] = terrain
+    if randomize:
+        from minitaur_hil.emulator.randomization import RandomizationRanges
+
+        options["randomization"] = RandomizationRanges.minitaur_v0()
+    return options
+
+
+def _sweep(
+    config: "RobotConfig",
+    files: list[tuple[str, int | None, Path]],
+    console: Console,
+    step: float,
+    high: float,
+    trials: int,
+    at_s: float,
+    options: dict[str, Any] | None,
+) -> "list[tuple[str, list[PushTrial]]]":
+    from minitaur_hil.control.evaluation import load_policy
+    from minitaur_hil.control.robustness import push_sweep
+
+    found = []
+    for name, _, path in files:
+        label = Path(name).stem
+        trials_done = push_sweep(
+            config, load_policy(path, config), start_n=step, step_n=step, max_n=high, trials=trials, at_s=at_s,
+            emulator_options=options,
+            on_force=lambda trial, force, fell, label=label: console.print(
+                f"{label} trial {trial}: {force:.0f} N {'fell' if fell else 'withstood'}"
+            ),
+        )  # fmt: skip
+        found.append((name, trials_done))
+    return found
+
+
+def sweep_table(sweeps: "list[tuple[str, list[PushTrial]]]") -> Table:
+    table = Table(title="push sweep: lateral pushes of 0.5 s, growing force", title_justify="left", **COMPACT)
+    for column in ("policy", "trial", "push at s", "withstood N", "fell at N", "recovery s", "drift m"):
+        table.add_column(column, justify="left" if column == "policy" else "right")
+    for name, trials in sweeps:
+        for t in trials:
+            table.add_row(
+                Path(name).stem, str(t.trial), f"{t.at_s:.2f}",
+                "fell first" if t.fell_before_push else f"{t.withstood_n:.0f}",
+                "-" if t.fell_at_n is None else f"{t.fell_at_n:.0f}",
+                _fmt(t.recovery_s, ".2f"), _fmt(t.lateral_drift_m, "+.2f"),
+            )  # fmt: skip
+    table.caption = "recovery: until |roll| and |pitch| stay < 0.15 rad; drift: y change after the push"
+    return table
 
 
 def register(app: typer.Typer) -> None:

@@ -41,6 +41,8 @@ __all__ = [
     "UPRIGHT_RAD",
     "EpisodeMetrics",
     "EvaluationReport",
+    "PushSpec",
+    "StepMeter",
     "episode_metrics",
     "evaluate_policies",
 ]
@@ -74,29 +76,81 @@ class EpisodeMetrics:
     swing_amplitude_rad: float = 0.0
     mechanical_energy_j: float = math.nan
     cost_of_transport: float = math.nan
+    push_force_n: float = 0.0
+    push_recovery_s: float = math.nan
+    push_lateral_drift_m: float = math.nan
 
 
-class EnergyMeter:
-    """A control-loop sink that adds up the motors' mechanical work Σ_i |τ_i · q̇_i| · Δt per episode, from the
-    readings of each policy step (Δt = the policy period)."""
+@dataclass(frozen=True)
+class PushSpec:
+    """A lateral push of ``force_n`` newtons for ``duration_s`` (sim) seconds, ``at_s`` seconds into each
+    episode (the paper's robustness test: 0.5 s pushes of growing force). Emulator only."""
 
-    def __init__(self, policy_dt_s: float) -> None:
+    force_n: float
+    at_s: float = 2.0
+    duration_s: float = 0.5
+    direction: str = "left"
+
+
+class StepMeter:
+    """A control-loop sink that adds up, per episode, the motors' mechanical work Σ_i |τ_i · q̇_i| · Δt from the
+    readings of each policy step (Δt = the policy period), keeps the mocap y, and applies a push when its step
+    comes (in lockstep the sink runs between steps, so the push lands at exactly that step)."""
+
+    def __init__(self, policy_dt_s: float, push: PushSpec | None = None, emulator: Any | None = None) -> None:
         self.dt = policy_dt_s
+        self.push = push
+        self.emulator = emulator
+        self.push_step = round(push.at_s / policy_dt_s) if push is not None else -1
         self.joules: dict[int, float] = {}
+        self.y: dict[int, list[float]] = {}
 
     def __call__(self, record: StepRecord) -> None:
         power = np.abs(np.asarray(record.motors.tau) * np.asarray(record.motors.qd))
         work = float(np.nansum(power)) * self.dt
         self.joules[record.episode] = self.joules.get(record.episode, 0.0) + work
+        y = float(record.pose.pos[1]) if record.pose is not None and record.pose.tracked else math.nan
+        self.y.setdefault(record.episode, []).append(y)
+        if self.push is not None and self.emulator is not None and record.step == self.push_step:
+            self.emulator.push(self.push.force_n, self.push.duration_s, self.push.direction)  # type: ignore[arg-type]
 
     def clear(self) -> None:
         self.joules.clear()
+        self.y.clear()
+
+
+#: After a push, the robot has recovered once |roll| and |pitch| stay below this for the rest of the episode.
+RECOVERED_RAD = 0.15
+
+
+def push_response(
+    roll: FloatArray, pitch: FloatArray, y: FloatArray, push_step: int, dt: float
+) -> tuple[float, float]:
+    """(recovery time s, lateral drift m) after a push at ``push_step``: the time from the push until |roll| and
+    |pitch| stay below :data:`RECOVERED_RAD` to the end (NaN if never), and y at the end minus y at the push."""
+    tilt = np.maximum(np.abs(roll), np.abs(pitch))[push_step:]
+    if not len(tilt):
+        return math.nan, math.nan
+    over = np.flatnonzero(tilt >= RECOVERED_RAD)
+    recovery = 0.0 if not len(over) else (math.nan if over[-1] == len(tilt) - 1 else (over[-1] + 1) * dt)
+    ys = np.asarray(y, dtype=np.float64)
+    finite = (
+        np.flatnonzero(np.isfinite(ys[push_step:])) + push_step if len(ys) > push_step else np.array([], int)
+    )
+    drift = float(ys[finite[-1]] - ys[finite[0]]) if len(finite) >= 2 else math.nan
+    return float(recovery), drift
 
 
 def episode_metrics(
-    result: EpisodeResult, config: RobotConfig, energy_j: float = math.nan, mass_kg: float = math.nan
+    result: EpisodeResult,
+    config: RobotConfig,
+    energy_j: float = math.nan,
+    mass_kg: float = math.nan,
+    push: PushSpec | None = None,
+    y: Sequence[float] = (),
 ) -> EpisodeMetrics:
-    """Measure one episode of the control loop (see the module docstring for each number)."""
+    """Measure one episode of the control loop (see the module docstring for each number); with ``push``, also
+    the recovery time and lateral drift after it (``y``: the mocap y of each step)."""
     dt = 1.0 / config.rates.policy_hz
     obs = np.asarray(result.observations, dtype=np.float64)
     x = np.asarray(result.x, dtype=np.float64)
@@ -123,6 +177,11 @@ def episode_metrics(
         total = terms["forward"] - terms["accel"] - terms["roll"] - terms["front"]
     swing, extension = leg_poses(obs[:, MOTORS])
     gait = analyse_gait(swing, extension, dt)
+    recovery, drift = math.nan, math.nan
+    if push is not None:
+        recovery, drift = push_response(obs[:, ROLL], obs[:, PITCH], np.asarray(y), round(push.at_s / dt), dt)
+        if result.terminated:
+            recovery = math.nan
     return EpisodeMetrics(
         index=result.index,
         steps=steps,
@@ -142,6 +201,9 @@ def episode_metrics(
         swing_amplitude_rad=gait.swing_amplitude_rad,
         mechanical_energy_j=energy_j,
         cost_of_transport=cost_of_transport(energy_j, mass_kg, result.distance_m),
+        push_force_n=push.force_n if push is not None else 0.0,
+        push_recovery_s=recovery,
+        push_lateral_drift_m=drift,
     )
 
 
@@ -211,11 +273,17 @@ def run_policies(
     on_report: Callable[[EvaluationReport], None] | None = None,
     session: RobotSession | None = None,
     mass_kg: float | None = None,
+    push: PushSpec | None = None,
+    emulator_options: dict[str, Any] | None = None,
 ) -> list[EvaluationReport]:
     """Evaluate each ``(name, env_steps, policy)`` for ``episodes`` episodes on one opened robot (the bench
     workflow: pre-flight, the reset prompt unless ``auto_reset``), past the action-smoothing schedule.
     ``make_ask`` builds the prompt reader from the loop's operator stop (default: ``input``). ``mass_kg`` (for
     the cost of transport) defaults to the emulated robot's own mass; on hardware it is unknown unless given.
+    ``push`` pushes the emulated robot in every episode; ``emulator_options`` (``terrain``, ``randomization``,
+    ``seed``) go to the emulator when this opens it.
+
+    :raises ValueError: for a push on a robot that is not emulated.
 
     Stops early when the operator stops, a pre-flight fails or a SafeStop is not confirmed.
     """
@@ -226,9 +294,15 @@ def run_policies(
     from minitaur_hil.control.session import open_robot
 
     reports: list[EvaluationReport] = []
-    opened = open_robot(config) if session is None else nullcontext(session)
+    opened = (
+        open_robot(config, emulator_options=emulator_options) if session is None else nullcontext(session)
+    )
     with opened as robot:
-        meter = EnergyMeter(1.0 / config.rates.policy_hz)
+        if push is not None and robot.emulator is None:
+            raise ValueError(
+                "--push and --push-sweep need the emulator: nobody pushes a real robot by software"
+            )
+        meter = StepMeter(1.0 / config.rates.policy_hz, push, robot.emulator)
         loop = ControlLoop(config, robot.io, robot.clock, sink=meter)
         if mass_kg is None and robot.emulator is not None:
             mass_kg = robot.emulator.world.total_mass_kg()
@@ -245,7 +319,14 @@ def run_policies(
                     policy=name,
                     env_steps=env_steps,
                     episodes=[
-                        episode_metrics(r, config, meter.joules.get(r.index, math.nan), mass)
+                        episode_metrics(
+                            r,
+                            config,
+                            meter.joules.get(r.index, math.nan),
+                            mass,
+                            push,
+                            meter.y.get(r.index, ()),
+                        )
                         for r in run.results
                     ],
                     stopped_by_operator=run.stopped_by_operator,

@@ -1,0 +1,107 @@
+"""The paper's robustness test in the emulator: lateral pushes of growing force for 0.5 s during steady walking,
+until the policy falls (its SAC policy withstood 220 N, the best of 1000 PPO trials 130 N).
+
+Each trial pushes at a slightly different moment of the stride (``at_s`` plus a third of a typical 2.5 Hz stride
+per trial), because whether a push topples a trotting robot depends on which feet are down. A trial raises the
+force by ``step_n`` from ``start_n`` until an episode ends in a fall (or ``max_n``); it reports the largest force
+withstood, the first force that toppled it, and the recovery time and lateral drift at the largest force
+withstood. Episodes last until ``recover_s`` after the push ends.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from minitaur_hil.control.evaluation import PushSpec, run_policies
+
+if TYPE_CHECKING:
+    from minitaur_hil.config import RobotConfig
+
+__all__ = ["PushTrial", "push_sweep"]
+
+TRIAL_OFFSET_S = 0.13  # about a third of a 2.5 Hz stride
+
+
+@dataclass
+class PushTrial:
+    trial: int
+    at_s: float
+    withstood_n: float  # the largest force that did not topple the robot (0: the first one did)
+    fell_at_n: float | None  # the first force that did (None: none up to the maximum)
+    recovery_s: float  # at the largest force withstood
+    lateral_drift_m: float
+    fell_before_push: bool = False  # the policy fell on its own before the push came: no verdict
+    forces: list[dict[str, float | bool]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def push_sweep(
+    config: RobotConfig,
+    policy: Callable[[np.ndarray], np.ndarray],
+    *,
+    start_n: float = 20.0,
+    step_n: float = 20.0,
+    max_n: float = 400.0,
+    trials: int = 3,
+    at_s: float = 2.0,
+    duration_s: float = 0.5,
+    recover_s: float = 3.0,
+    emulator_options: dict[str, Any] | None = None,
+    on_force: Callable[[int, float, bool], None] | None = None,
+) -> list[PushTrial]:
+    """Push the emulated robot running ``policy`` harder each episode until it falls; one result per trial.
+
+    :raises ValueError: for a robot that is not emulated, or a sweep that makes no sense.
+    """
+    from minitaur_hil.control.session import open_robot
+
+    if not config.is_emulated:
+        raise ValueError("--push-sweep needs the emulator: nobody pushes a real robot by software")
+    if not (0 < start_n <= max_n and step_n > 0 and trials >= 1 and at_s > 0 and duration_s > 0):
+        raise ValueError(
+            "push sweep: need 0 < start <= max, step > 0, trials >= 1, push time and duration > 0"
+        )
+    hz = config.rates.policy_hz
+    steps = math.ceil((at_s + (trials - 1) * TRIAL_OFFSET_S + duration_s + recover_s) * hz)
+    short = config.model_copy(update={"episode": config.episode.model_copy(update={"max_steps": steps})})
+    results: list[PushTrial] = []
+    with open_robot(short, emulator_options=emulator_options) as robot:
+        for trial in range(trials):
+            when = at_s + trial * TRIAL_OFFSET_S
+            outcome = PushTrial(trial, when, 0.0, None, math.nan, math.nan)
+            force = start_n
+            while force <= max_n + 1e-9:
+                push = PushSpec(force, when, duration_s)
+                (report,) = run_policies(
+                    short, [(f"push {force:.0f} N", None, policy)], 1, auto_reset=True, say=lambda _: None,
+                    session=robot, push=push,
+                )  # fmt: skip
+                if not report.episodes:
+                    break  # the bench flow stopped (operator, pre-flight): no verdict
+                episode = report.episodes[0]
+                fell = episode.fell
+                if fell and episode.steps < round(when * hz):
+                    outcome.fell_before_push = True
+                    break
+                outcome.forces.append(
+                    {"force_n": force, "fell": fell, "recovery_s": episode.push_recovery_s,
+                     "lateral_drift_m": episode.push_lateral_drift_m}
+                )  # fmt: skip
+                if on_force is not None:
+                    on_force(trial, force, fell)
+                if fell:
+                    outcome.fell_at_n = force
+                    break
+                outcome.withstood_n = force
+                outcome.recovery_s = episode.push_recovery_s
+                outcome.lateral_drift_m = episode.push_lateral_drift_m
+                force += step_n
+            results.append(outcome)
+    return results
