@@ -349,12 +349,13 @@ def _sweep(
     found = []
     for name, _, path in files:
         label = Path(name).stem
+
+        def said(trial: int, force: float, fell: bool, label: str = label) -> None:
+            console.print(f"{label} trial {trial}: {force:.0f} N {'fell' if fell else 'withstood'}")
+
         trials_done = push_sweep(
             config, load_policy(path, config), start_n=step, step_n=step, max_n=high, trials=trials, at_s=at_s,
-            emulator_options=options,
-            on_force=lambda trial, force, fell, label=label: console.print(
-                f"{label} trial {trial}: {force:.0f} N {'fell' if fell else 'withstood'}"
-            ),
+            emulator_options=options, on_force=said,
         )  # fmt: skip
         found.append((name, trials_done))
     return found
