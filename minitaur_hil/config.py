@@ -534,7 +534,7 @@ def load_robot_config(path: str | Path | None) -> RobotConfig:
 
     A relative ``calibration`` path is resolved against the robot file's folder.
 
-    :raises RobotConfigError: for an unreadable file, bad TOML, or a field outside its range.
+    :raises RobotConfigError: for an unreadable file, one not UTF-8, bad TOML, or a field outside its range.
     """
     if path is None:
         return RobotConfig()
@@ -543,6 +543,10 @@ def load_robot_config(path: str | Path | None) -> RobotConfig:
         data = tomllib.loads(file.read_text(encoding="utf-8"))
     except OSError as err:
         raise RobotConfigError(str(file), [f"cannot read the file: {err.strerror or err}"]) from None
+    except UnicodeDecodeError as err:
+        raise RobotConfigError(
+            str(file), [f"not UTF-8 text (byte {err.start}: {err.reason}): save the file as UTF-8 TOML"]
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise RobotConfigError(str(file), [f"not valid TOML: {err}"]) from None
     calibration = data.get("calibration")

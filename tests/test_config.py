@@ -191,3 +191,14 @@ def test_a_file_naming_real_hardware_never_runs_the_emulator(tmp_path: Path, tex
     assert result.exit_code == 2 and "mode" in result.output and not (tmp_path / "run").exists()
     # The emulator's own virtual bus names no hardware.
     assert parse_robot_config({"bus": {"spec": "virtual:bench"}}).is_emulated
+
+
+def test_a_robot_file_that_is_not_utf8_names_the_file(tmp_path: Path) -> None:
+    """Issue 14.13: a Latin-1 robot file gave a UnicodeDecodeError traceback."""
+    robot = tmp_path / "robot.toml"
+    robot.write_bytes('name = "bench"  # Müller\n'.encode("latin-1"))
+    with pytest.raises(RobotConfigError) as info:
+        load_robot_config(robot)
+    assert info.value.source == str(robot) and "not UTF-8" in info.value.problems[0]
+    result = CliRunner().invoke(app, ["train", "--robot", str(robot), "--run-dir", str(tmp_path / "run")])
+    assert result.exit_code == 2 and "not UTF-8" in " ".join(result.output.split()), result.output

@@ -115,3 +115,35 @@ def test_bad_paths_exit_2_and_help_states_units(tmp_path: Path) -> None:
     assert runner.invoke(app, ["log", "recover", str(tmp_path / "missing")]).exit_code == 2
     help_text = runner.invoke(app, ["log", "recover", "--help"], env={"COLUMNS": "200"}).output
     assert "second" in help_text and ".mcap.part" in help_text
+
+
+def test_export_of_a_corrupt_file_fails_naming_it_and_exports_the_others(tmp_path: Path) -> None:
+    """Issue 14.13: a corrupt MCAP used to export as "0 csv files" with exit 0."""
+    run = _run(tmp_path)
+    bogus = run / "episodes" / "000001.mcap"
+    bogus.write_bytes(os.urandom(3000))
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["log", "export", str(run), "--out", str(out)], env={"COLUMNS": "200"})
+    assert result.exit_code == 2, result.output
+    assert "000001.mcap: no message in it could be read" in result.output and "unreadable" in result.output
+    assert (out / "000000" / "observation.csv").is_file()  # the good file is still exported
+    assert not (out / "000001").exists()  # nothing written for the corrupt one
+    assert runner.invoke(app, ["log", "export", str(bogus), "--out", str(out)]).exit_code == 2
+
+
+def test_export_of_a_damaged_file_salvages_what_it_can_and_says_so(tmp_path: Path) -> None:
+    path = tmp_path / "episodes"
+    with EpisodeRecorder(path, {}, {}, fsync=False, chunk_size=256) as rec:  # many small chunks
+        rec.start_episode(0, t_ns=1_000)
+        for k in range(40):
+            rec.log(channels.OBSERVATION, 1_000 + k, {"episode": 0, "step": k, "obs": [float(k)] * 12})
+        rec.end_episode({"end_reason": "time_limit"}, t_ns=2_000)
+    log_file = path / "000000.mcap"
+    data = log_file.read_bytes()
+    log_file.write_bytes(data[: len(data) // 4])  # cut in the middle of the messages
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["log", "export", str(log_file), "--out", str(out)], env={"COLUMNS": "200"})
+    assert result.exit_code == 1, result.output
+    assert "000000.mcap is damaged" in result.output and "partly exported" in result.output
+    rows = (out / "000000" / "observation.csv").read_text().splitlines()
+    assert 1 < len(rows) < 41  # a header and some, not all, of the 40 observations

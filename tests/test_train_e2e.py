@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import logging
+import shutil
 import tomllib
 from pathlib import Path
 
@@ -102,3 +104,111 @@ def test_prompted_resets_continue_rerun_preflight_and_stop(
     assert len(prompts) == 4 and all("Reset the robot" in p for p in prompts)
     assert "Episode 0 ended after 40 steps" in prompts[0]
     assert len(read_csv(tmp_path / "run" / "metrics.csv")) == 3
+
+
+TINY_ROBOT_TOML = """
+name = "resume-damage"
+[episode]
+max_steps = 10
+[gains]
+stand_ramp_s = 0.1
+[safestop]
+damping_s = 0.02
+"""
+TINY_TRAIN_TOML = """
+torch_threads = 1
+[sac]
+hidden_sizes = [16, 16]
+batch_size = 4
+learning_starts = 5
+replay_capacity = 1000
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]]:
+    """A finished one-episode run (checkpoint, replay, metrics, updates) and the `train` options that made it,
+    less --run-dir."""
+    root = tmp_path_factory.mktemp("tiny")
+    (root / "robot.toml").write_text(TINY_ROBOT_TOML)
+    (root / "train.toml").write_text(TINY_TRAIN_TOML)
+    args = [
+        "train",
+        "--robot",
+        str(root / "robot.toml"),
+        "--config",
+        str(root / "train.toml"),
+        "--steps",
+        "10",
+    ]
+    result = CliRunner().invoke(app, [*args, "--run-dir", str(root / "run")])
+    assert result.exit_code == 0, result.output
+    return root / "run", args
+
+
+def _files(run: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+DAMAGE = {
+    "checkpoint truncated": ("checkpoints/latest.pt", lambda b: b[: len(b) // 2]),
+    "checkpoint garbage": ("checkpoints/latest.pt", lambda b: bytes(range(256)) * 20),
+    "checkpoint empty": ("checkpoints/latest.pt", lambda b: b""),
+    "config.toml not UTF-8": ("config.toml", lambda b: b"\xff\xfe" + b),
+    "config.toml not TOML": ("config.toml", lambda b: b"run_config_hash = \n"),
+    "metrics.csv not UTF-8": ("metrics.csv", lambda b: b + b"\xff\xfe,\n"),
+    "metrics.csv of another program": ("metrics.csv", lambda b: b"a,b\n1,2\n"),
+    "updates.csv not UTF-8": ("updates.csv", lambda b: b"\x80" + b),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", sorted(DAMAGE))
+def test_resume_with_a_damaged_file_names_it_exits_2_and_changes_nothing(
+    tiny_run: tuple[Path, list[str]], tmp_path: Path, damage: str
+) -> None:
+    """Issue 14.13: each of these used to end `train --resume` with a traceback."""
+    source, args = tiny_run
+    run = tmp_path / "run"
+    shutil.copytree(source, run)
+    name, corrupt = DAMAGE[damage]
+    (run / name).write_bytes(corrupt((run / name).read_bytes()))
+    before = _files(run)
+    result = CliRunner().invoke(app, [*args, "--run-dir", str(run), "--resume"], env={"COLUMNS": "2000"})
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit)  # a message, not a traceback
+    text = " ".join(result.output.split())
+    assert str(run / name) in text, text
+    assert "Nothing was changed" in text or "are intact" in text
+    assert _files(run) == before  # nothing already stored is lost or rewritten
+
+
+@pytest.mark.slow
+def test_resume_with_a_truncated_replay_file_leaves_it_out_and_goes_on(
+    tiny_run: tuple[Path, list[str]], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A stored episode that cannot be read is left out of the rebuilt replay with a warning (the file is kept),
+    and the checkpoint, whose sampling state belongs to the fuller replay, still restores the agent."""
+    source, args = tiny_run
+    run = tmp_path / "run"
+    shutil.copytree(source, run)
+    (stored,) = sorted((run / "replay").glob("*.msgpack"))
+    damaged = stored.read_bytes()[:100]
+    stored.write_bytes(damaged)
+    with caplog.at_level(logging.WARNING):
+        result = CliRunner().invoke(app, [*args, "--run-dir", str(run), "--resume"])
+    assert result.exit_code == 0, result.output
+    assert "done: 1 episodes, 10 steps, 5 updates" in " ".join(
+        result.output.split()
+    )  # the checkpoint's counters
+    assert "stored episode 0" in caplog.text and "left out" in caplog.text
+    assert "sampling order starts afresh" in caplog.text
+    assert stored.read_bytes() == damaged
+
+
+def test_a_training_config_that_is_not_utf8_is_a_configuration_error(tmp_path: Path) -> None:
+    train = tmp_path / "train.toml"
+    train.write_bytes(b"seed = 1  # \xff\n")
+    result = CliRunner().invoke(app, ["train", "--config", str(train), "--run-dir", str(tmp_path / "run")])
+    assert result.exit_code == 2 and "not UTF-8" in " ".join(result.output.split()), result.output
+    assert not (tmp_path / "run").exists()

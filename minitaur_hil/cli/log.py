@@ -275,7 +275,12 @@ def export(
     ] = True,
 ) -> None:
     """Export logs as CSV per channel (log_time_ns + flattened fields, Foxglove path names) and the raw CAN
-    frames as a candump log that python-can's can.LogReader and can-utils (canplayer, log2asc) read."""
+    frames as a candump log that python-can's can.LogReader and can-utils (canplayer, log2asc) read.
+
+    A damaged file is exported as far as it can be read, and said so. Exit 0 when every file was exported
+    whole, 1 when one was damaged (part of it exported), 2 when one could not be read at all (nothing of it
+    exported) or for a bad path.
+    """
     from minitaur_hil.logs.export import export_candump, export_csv
     from minitaur_hil.logs.reader import read_episode
 
@@ -284,11 +289,21 @@ def export(
         err.print(f"[red]no finished .mcap files in {path} (run `log recover` on .part files)[/red]")
         raise typer.Exit(EXIT_FAILURE)
     table = Table(title=f"export to {out}")
-    for column in ("file", "csv files", "CAN frames"):
+    for column in ("file", "csv files", "CAN frames", "status"):
         table.add_column(column)
+    unreadable: list[Path] = []
+    damaged: list[Path] = []
     for source in files:
-        target = out / source.name.removesuffix(".mcap")
         log = read_episode(source)
+        if not log.complete and not log.message_count:
+            err.print(
+                f"[red]{source}: no message in it could be read ({log.error or 'no data'}); nothing exported "
+                "from it[/red]"
+            )
+            unreadable.append(source)
+            table.add_row(source.name, "-", "-", "[red]unreadable[/red]")
+            continue
+        target = out / source.name.removesuffix(".mcap")
         written = export_csv(log, target) if csv else {}
         frames = "-"
         if candump:
@@ -299,8 +314,27 @@ def export(
             except ValueError as exc:
                 err.print(f"[red]{exc}[/red]")
                 raise typer.Exit(EXIT_USAGE) from None
-        table.add_row(source.name, str(len(written)), frames)
+        status = "complete"
+        if not log.complete:
+            damaged.append(source)
+            status = "[yellow]damaged: partly exported[/yellow]"
+            err.print(
+                f"[yellow]{source} is damaged ({log.error}): exported the {log.message_count} messages read "
+                "before the damage; the rest of the file is lost[/yellow]"
+            )
+        elif not log.finished:
+            status = "summary lost, data complete"
+        if log.undecodable:
+            err.print(
+                f"[yellow]{source}: {log.undecodable} message(s) could not be decoded, left out[/yellow]"
+            )
+            status += f"; {log.undecodable} undecodable"
+        table.add_row(source.name, str(len(written)), frames, status)
     console.print(table)
+    if unreadable:
+        raise typer.Exit(EXIT_USAGE)
+    if damaged:
+        raise typer.Exit(EXIT_FAILURE)
 
 
 def register(app: typer.Typer) -> None:

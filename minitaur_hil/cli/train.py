@@ -132,6 +132,8 @@ def train(
     robot_cfg, train_cfg = _load(robot, config, total_steps=steps, seed=seed)
     run = _default_run_dir(run_dir)
     try:
+        if resume:
+            _check_run_logs(run)
         summary = train_in_process(
             robot_cfg,
             train_cfg,
@@ -146,6 +148,42 @@ def train(
     console.print(summary.text())
     if summary.stopped_by_operator:
         raise typer.Exit(3)
+
+
+def _check_run_logs(run: Path) -> None:
+    """Before resuming: the run's metrics.csv and updates.csv must be UTF-8 CSV with the learner's columns (the
+    learner appends to them). A damaged one is a TrainerError (exit 2) naming it; nothing is changed."""
+    import csv
+
+    from minitaur_hil.system.learner import EPISODE_COLUMNS, UPDATE_COLUMNS
+    from minitaur_hil.system.rundir import RunDir
+    from minitaur_hil.system.trainer import TrainerError
+
+    runs = RunDir(run)
+    for path, columns in ((runs.metrics, EPISODE_COLUMNS), (runs.updates, UPDATE_COLUMNS)):
+        if not path.is_file() or path.stat().st_size == 0:
+            continue
+        try:
+            with path.open(newline="", encoding="utf-8") as fh:
+                reader = csv.reader(fh)
+                header = next(reader, [])
+                for _ in reader:  # the learner reads every row on start: so must this check
+                    pass
+        except (OSError, UnicodeDecodeError, csv.Error) as exc:
+            problem = (
+                "is not UTF-8 text" if isinstance(exc, UnicodeDecodeError) else f"cannot be read ({exc})"
+            )
+        else:
+            if tuple(header) == tuple(columns):
+                continue
+            found, wanted = ", ".join(header[:4]), ", ".join(columns[:4])
+            problem = f"has the columns ({found}, ...), not the learner's ({wanted}, ...)"
+        raise TrainerError(
+            f"{path} {problem}. It is a log, not training data: the stored episodes in {runs.replay} and the "
+            f"checkpoint are intact. Move it aside (e.g. to {path.name}.damaged) and --resume again; the learner "
+            "starts a new one.",
+            exit_code=2,
+        )
 
 
 def _train_gymnasium(

@@ -9,9 +9,14 @@ the sampler state is restored on top.
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from minitaur_hil.system.trainer import TrainerError
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from minitaur_hil.system.learner import Learner
@@ -33,11 +38,43 @@ def save_run_checkpoint(learner: Learner, extra: dict[str, Any]) -> Path:
     return target
 
 
+class RunCheckpointError(TrainerError, ValueError):
+    """A run checkpoint that cannot be used: a configuration-class error (exit code 2) naming the file and
+    what to do. Also a ``ValueError``, as callers of :func:`load_run_checkpoint` have always caught."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message, exit_code=2)
+
+
+def _brief(exc: BaseException) -> str:
+    """``Type: first sentence`` of an exception, at most 120 characters (torch's messages run to paragraphs)."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if ". " in text:
+        text = text[: text.index(". ")]
+    text = text if len(text) <= 120 else text[:117] + "..."
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _what_to_do(learner: Learner) -> str:
+    kept = sorted(learner.run.checkpoints.glob("episode_*.pt"))
+    restore = (
+        f"copy a kept checkpoint over it (newest: {kept[-1].name})" if kept else "restore it from a backup"
+    )
+    return (
+        f"Nothing was changed: the {len(learner.inbox)} stored episodes in {learner.run.replay} are intact. "
+        f"To go on, {restore}, or move it aside and --resume again to train a fresh agent on the stored episodes."
+    )
+
+
 def load_run_checkpoint(learner: Learner) -> dict[str, Any]:
     """Restore ``learner`` from its run's latest checkpoint; returns the trainer's extra state.
 
+    Stored episodes the learner cannot use are left out of the rebuilt replay (the learner warns about each); the
+    checkpoint's sampling state, which belongs to the fuller buffer, is then not restored, with a warning.
+
     :raises FileNotFoundError: when the run has no checkpoint.
-    :raises ValueError: for a checkpoint of another format or SAC config, or one the durable replay cannot back.
+    :raises RunCheckpointError: for a damaged or foreign file, a checkpoint of another SAC config, or one the
+        durable replay cannot back.
     """
     from minitaur_hil.rl.checkpoint import load_checkpoint
 
@@ -46,17 +83,38 @@ def load_run_checkpoint(learner: Learner) -> dict[str, Any]:
         raise FileNotFoundError(f"no checkpoint at {path}: nothing to resume")
     try:
         info = load_checkpoint(path, learner.agent)
-    except (ValueError, KeyError, RuntimeError, EOFError, OSError) as exc:  # a truncated or foreign file
-        raise ValueError(f"{path} is not a loadable run checkpoint: {exc}") from exc
-    counters = {str(k): int(v) for k, v in info.counters.items()}
+        counters = {str(k): int(v) for k, v in info.counters.items()}
+        extra: dict[str, Any] = json.loads(str(info.extra.get("trainer_json", "{}")))
+    except Exception as exc:  # torch.load raises many types (unpickling, zip, EOF) for a damaged file
+        raise RunCheckpointError(
+            f"{path} is not a loadable run checkpoint ({_brief(exc)}). {_what_to_do(learner)}"
+        ) from exc
     applied = counters.get("inbox_applied", -1)
     if not 0 <= applied <= len(learner.inbox):
-        raise ValueError(
-            f"checkpoint has seen {applied} episodes but the durable replay holds {len(learner.inbox)}"
+        raise RunCheckpointError(
+            f"{path} has seen {applied} episodes but the durable replay {learner.run.replay} holds "
+            f"{len(learner.inbox)}: it belongs to another run, or stored episodes were removed. "
+            f"{_what_to_do(learner)}"
         )
+    unusable_before = learner.unusable_episodes
     learner.replay_from_inbox(applied)
+    left_out = learner.unusable_episodes - unusable_before
     if info.replay_state is not None:
-        learner.replay.load_state_dict(info.replay_state)
+        try:
+            learner.replay.load_state_dict(info.replay_state)
+        except ValueError as exc:
+            if not left_out:
+                raise RunCheckpointError(
+                    f"{path} does not match the durable replay {learner.run.replay}: {exc}. {_what_to_do(learner)}"
+                ) from exc
+            log.warning(
+                "%d stored episode(s) of %s could not be used and are left out (see the warnings above; the files "
+                "are kept as they are): the replay holds fewer transitions than %s saw, so its sampling order "
+                "starts afresh (%s)",
+                left_out,
+                learner.run.replay,
+                path,
+                exc,
+            )
     learner.counters.update(counters)
-    extra: dict[str, Any] = json.loads(str(info.extra.get("trainer_json", "{}")))
     return extra

@@ -72,6 +72,10 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
             data = tomllib.loads(path.read_text(encoding="utf-8"))
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise TrainConfigError(f"{path}: {exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise TrainConfigError(
+                f"{path}: not UTF-8 text (byte {exc.start}): save it as UTF-8 TOML"
+            ) from exc
     data.update({k: v for k, v in overrides.items() if v is not None})
     try:
         cfg = TrainConfig(**data)

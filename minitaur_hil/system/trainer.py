@@ -62,6 +62,27 @@ def collector_seed(seed: int, collector_id: str) -> int:
     return (seed + zlib.crc32(collector_id.encode())) % 2**31
 
 
+def _stored_run_hash(path: Path) -> object:
+    """The ``run_config_hash`` a run's config.toml records. A file that cannot be read is a TrainerError (exit
+    2) naming it; it is left as it is."""
+    import tomllib
+
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8")).get("run_config_hash")
+    except OSError as exc:
+        problem = f"cannot be read ({exc.strerror or exc})"
+    except UnicodeDecodeError as exc:
+        problem = f"is not UTF-8 text (byte {exc.start})"
+    except tomllib.TOMLDecodeError as exc:
+        problem = f"is not valid TOML ({exc})"
+    raise TrainerError(
+        f"{path} {problem}: it records which configuration this run belongs to, so the run cannot be resumed "
+        "without it. Nothing was changed. Restore it from a backup (every episode log in episodes/ carries a copy "
+        "as its config.toml attachment), or choose another --run-dir",
+        exit_code=2,
+    )
+
+
 def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool) -> str:
     """Write config.toml (or, when resuming, check it is the same run); returns the run's config hash."""
     import tomli_w
@@ -74,9 +95,7 @@ def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume
         "train": train.model_dump(mode="json", exclude_none=True),
     }
     if run.config.exists():
-        import tomllib
-
-        found = tomllib.loads(run.config.read_text()).get("run_config_hash")
+        found = _stored_run_hash(run.config)
         if found != run_hash:
             raise TrainerError(
                 f"{run.config} belongs to a run with config hash {found}, this one has {run_hash}: "
