@@ -189,5 +189,18 @@ def test_emulator_records_validate_against_the_log_schemas(fresh: RobotSession) 
         for topic, message in record.to_messages().items():
             jsonschema.validate({**message, "timestamp": timestamp(0)}, CHANNELS[topic].schema)
             topics.add(topic)
-    assert {"/motors", "/imu", "/mocap", "/observation", "/action", "/reward", "/timing"} <= topics
+    assert {
+        "/motors",
+        "/imu",
+        "/mocap",
+        "/base_pose",
+        "/observation",
+        "/action",
+        "/reward",
+        "/timing",
+    } <= topics
     assert np.isfinite(result.x).all()  # a tracked mocap pose at every step
+    # The base pose in Foxglove's own PoseInFrame is the mocap pose, for its 3D panel.
+    last = records[-1].to_messages()
+    position = last["/base_pose"]["pose"]["position"]
+    assert [position[k] for k in "xyz"] == last["/mocap"]["pos"] and last["/base_pose"]["frame_id"] == "world"

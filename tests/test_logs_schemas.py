@@ -55,6 +55,13 @@ SAMPLES: dict[str, dict[str, Any]] = {
         "t_receive": 1.7e9,
         "latency": 0.004,
     },
+    channels.BASE_POSE: {
+        "frame_id": "world",
+        "pose": {
+            "position": {"x": 1.0, "y": -0.5, "z": 0.2},
+            "orientation": {"x": 0, "y": 0, "z": 0, "w": 1.0},
+        },
+    },
     channels.OBSERVATION: {
         "episode": 3,
         "step": 4,

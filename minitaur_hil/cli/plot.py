@@ -58,7 +58,7 @@ def plot(
         err.print(f"[red]--formats: {formats!r}; use png, svg or pdf, comma-separated[/red]")
         raise typer.Exit(EXIT_USAGE)
     target = out or (runs[0] / "plots" if runs else Path(episode).parent)  # type: ignore[arg-type]
-    figures: dict[str, "Figure"] = {}
+    figures: dict[str, Figure] = {}
     try:
         if runs:
             series = [load_run(r) for r in runs]

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from minitaur_hil.control.timing import CycleTiming, TimingSummary
+from minitaur_hil.logs import channels
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
 from minitaur_hil.robot.legs import CommandShaper
 from minitaur_hil.robot.mdp import RewardTerms
@@ -68,7 +69,7 @@ class StepRecord:
         m = self.motors
         n = len(m.fresh)
         messages: dict[str, dict[str, Any]] = {
-            "/motors": {
+            channels.MOTORS: {
                 **ids,
                 "q": _floats(m.q),
                 "qd": _floats(m.qd),
@@ -80,7 +81,7 @@ class StepRecord:
                 "kp": [self.kp] * n,
                 "kd": [self.kd] * n,
             },
-            "/imu": {
+            channels.IMU: {
                 **ids,
                 "roll": self.imu.roll,
                 "pitch": self.imu.pitch,
@@ -90,8 +91,12 @@ class StepRecord:
                 "age_s": self.imu.age_s,
                 "fresh": self.imu.fresh,
             },
-            "/observation": {**ids, "obs": _floats(self.obs), "policy_input": _floats(self.policy_input)},
-            "/timing": {
+            channels.OBSERVATION: {
+                **ids,
+                "obs": _floats(self.obs),
+                "policy_input": _floats(self.policy_input),
+            },
+            channels.TIMING: {
                 **ids,
                 "period_s": self.timing.period_s,
                 "jitter_s": self.timing.jitter_s,
@@ -102,7 +107,7 @@ class StepRecord:
             },
         }
         if self.pose is not None:
-            messages["/mocap"] = {
+            messages[channels.MOCAP] = {
                 "frame": self.pose.frame,
                 "pos": _floats(self.pose.pos),
                 "quat": _floats(self.pose.quat),
@@ -110,13 +115,26 @@ class StepRecord:
                 "t_mocap": self.pose.t_mocap,
                 "t_receive": self.pose.t_receive,
             }
+            if self.pose.tracked:
+                (x, y, z), (qx, qy, qz, qw) = _floats(self.pose.pos), _floats(self.pose.quat)
+                messages[channels.BASE_POSE] = {
+                    "frame_id": "world",
+                    "pose": {
+                        "position": {"x": x, "y": y, "z": z},
+                        "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
+                    },
+                }
         if self.action is not None and self.q_des_next is not None:
-            messages["/action"] = {**ids, "action": _floats(self.action), "q_des": _floats(self.q_des_next)}
+            messages[channels.ACTION] = {
+                **ids,
+                "action": _floats(self.action),
+                "q_des": _floats(self.q_des_next),
+            }
         if self.reward is not None:
-            messages["/reward"] = {**ids, "step": self.step - 1, "reward": self.reward.total}
+            messages[channels.REWARD] = {**ids, "step": self.step - 1, "reward": self.reward.total}
         if self.event is not None:
             e = self.event
-            messages["/safety"] = {
+            messages[channels.SAFETY] = {
                 **ids,
                 "level": "trip",
                 "reason": e.reason.value,

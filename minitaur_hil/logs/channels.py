@@ -27,6 +27,7 @@ MESSAGE_ENCODING: Final = "json"
 MOTORS: Final = "/motors"
 IMU: Final = "/imu"
 MOCAP: Final = "/mocap"
+BASE_POSE: Final = "/base_pose"
 OBSERVATION: Final = "/observation"
 ACTION: Final = "/action"
 REWARD: Final = "/reward"
@@ -179,6 +180,36 @@ _SPECS: tuple[ChannelSpec, ...] = (
             ["pos", "quat", "tracked"],
         ),
         "mocap poses",
+    ),
+    ChannelSpec(
+        BASE_POSE,
+        # Foxglove's own schema name: its 3D panel draws the pose (and the path) with no configuration.
+        "foxglove.PoseInFrame",
+        _object(
+            "PoseInFrame",
+            "The tracked base pose from mocap as Foxglove's PoseInFrame, in the world frame (Z up).",
+            {
+                "frame_id": {**_STR, "description": "the frame of the pose: 'world'"},
+                "pose": {
+                    "type": "object",
+                    "properties": {
+                        "position": {
+                            "type": "object",
+                            "properties": {"x": _NUM, "y": _NUM, "z": _NUM},
+                            "required": ["x", "y", "z"],
+                        },
+                        "orientation": {
+                            "type": "object",
+                            "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM},
+                            "required": ["x", "y", "z", "w"],
+                        },
+                    },
+                    "required": ["position", "orientation"],
+                },
+            },
+            ["frame_id", "pose"],
+        ),
+        "the base pose for Foxglove's 3D panel",
     ),
     ChannelSpec(
         OBSERVATION,
