@@ -8,15 +8,13 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-SHARED = REPO_ROOT.parent / "shared"
-FIXTURES = SHARED / "fixtures"
+#: Real captured data, kept in the repository with its licence (tests/fixtures/README.md).
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
 
 
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
-    """The real captured data in ../shared/fixtures (skip if the checkout has no shared/ beside it)."""
-    if not FIXTURES.is_dir():
-        pytest.skip(f"no captured fixtures at {FIXTURES}")
+    """The real captured data in tests/fixtures."""
     return FIXTURES
 
 

@@ -1,4 +1,4 @@
-"""The NatNet codec against real Motive 2.1 / NatNet 3.0 captures (../shared/fixtures/natnet, natnet.md §15).
+"""The NatNet codec against real Motive 2.1 / NatNet 3.0 captures (tests/fixtures/natnet).
 
 Every captured message re-encodes byte for byte; all 518 frames of traffic.pcapng decode through the
 reader's receive path; the 251 frames the official SDK sample client printed match its values.

@@ -62,16 +62,14 @@ def _synthetic_frames() -> list[tuple[FrameLayout, bytes]]:
     return [(layout, encode_frame(frame, layout)) for layout in FrameLayout]
 
 
-def _seeds(fixtures: Path | None) -> list[tuple[FrameLayout, bytes]]:
+def _seeds(fixtures: Path) -> list[tuple[FrameLayout, bytes]]:
     seeds = _synthetic_frames()
-    if fixtures is not None:
-        for name in ("mocapframe_packet_v3.bin", "mocapframe_packet_occluded_v3.bin"):
-            seeds.append((FrameLayout.V3, (fixtures / "natnet" / name).read_bytes()))
+    for name in ("mocapframe_packet_v3.bin", "mocapframe_packet_occluded_v3.bin"):
+        seeds.append((FrameLayout.V3, (fixtures / "natnet" / name).read_bytes()))
     return seeds
 
 
-_FIXTURES = Path(__file__).resolve().parent.parent.parent / "shared" / "fixtures"
-SEEDS = _seeds(_FIXTURES if _FIXTURES.is_dir() else None)
+SEEDS = _seeds(Path(__file__).resolve().parent / "fixtures")
 
 
 def _client(layout: FrameLayout) -> NatNetClient:
