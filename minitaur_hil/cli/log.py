@@ -10,7 +10,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-log_app = typer.Typer(help="Episode logs (MCAP): info, recover, export.", no_args_is_help=True)
+log_app = typer.Typer(
+    help="Episode logs (MCAP): info, recover, export, the Foxglove layout.", no_args_is_help=True
+)
 console = Console()
 err = Console(stderr=True)
 
@@ -335,6 +337,19 @@ def export(
         raise typer.Exit(EXIT_USAGE)
     if damaged:
         raise typer.Exit(EXIT_FAILURE)
+
+
+@log_app.command("layout")
+def layout() -> None:
+    """Print the Foxglove layout for the episode logs as JSON (save it: `minitaur-hil log layout > minitaur.json`,
+    then in Foxglove Layouts → Import from file): the 3D base pose and path, motor angles and torques, IMU roll
+    and pitch, mocap position, reward, safety events and episode markers."""
+    import json
+    import sys
+
+    from minitaur_hil.logs.foxglove_layout import layout as foxglove_layout
+
+    sys.stdout.write(json.dumps(foxglove_layout(), indent=2) + "\n")
 
 
 def register(app: typer.Typer) -> None:
