@@ -41,10 +41,11 @@ def allow(
 
     try:
         load_public_key(public_key)
+        target = allow_client(allow_dir, public_key)  # refuses a secret key
     except CurveKeyError as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from exc
-    console.print(f"allowed: {allow_client(allow_dir, public_key)}")
+    console.print(f"allowed: {target}")
 
 
 def register(app: typer.Typer) -> None:
