@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,6 +16,8 @@ from minitaur_hil.system.episode import Episode, MocapTrack
 from minitaur_hil.system.learner import Learner, episode_to_transitions
 from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.spool import Inbox
+from minitaur_hil.system.wire import WireError
 
 SMALL_SAC = {"hidden_sizes": [32, 32], "batch_size": 16, "learning_starts": 20, "replay_capacity": 10_000}
 
@@ -150,3 +154,59 @@ def test_a_fall_without_a_last_pose_is_counted(tmp_path: Path) -> None:
     learner.accept("emu", 1, ep.to_envelope("h"))
     learner.finish_episode_rows()
     assert read_csv(tmp_path / "run" / "metrics.csv")[0]["terminal_dropped"] == "1"
+
+
+# -- issue 14: a poisoned episode must not stall training ----------------------------------------------------
+
+
+def poisoned(seq: int) -> dict[str, Any]:
+    env = synthetic_episode(seq).to_envelope("h")
+    env["policy_input"] = env["policy_input"].copy()
+    env["policy_input"][3, 7] = np.nan
+    return env
+
+
+def test_poisoned_episode_is_refused_before_it_is_stored(tmp_path: Path) -> None:
+    learner = make_learner(tmp_path / "run")
+    with pytest.raises(WireError, match="non-finite"):
+        learner.accept("emu", 0, poisoned(0))
+    assert len(learner.inbox) == 0  # never stored, so never acknowledged: nothing to stall on
+    drive(learner, range(1, 3))
+    assert learner.counters["episodes"] == 2 and learner.counters["inbox_applied"] == 2
+    assert len(learner.replay) == 60
+
+
+def test_a_bad_stored_episode_is_skipped_on_resume(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Stored by an older version (or damaged on disk): the resume warns and goes on without it."""
+    learner = make_learner(tmp_path / "run")
+    drive(learner, range(2))
+    learner.checkpoint({})
+    learner.close()
+    inbox = Inbox(tmp_path / "run" / "replay")
+    inbox.accept("emu", 2, poisoned(2))  # behind the learner's back
+    inbox.accept("emu", 3, synthetic_episode(3).to_envelope("h"))
+    with caplog.at_level(logging.WARNING, logger="minitaur_hil.system.learner"):
+        back = make_learner(tmp_path / "run", resume=True)
+    assert back.unusable_episodes == 1
+    assert any(
+        "stored episode 2" in r.getMessage() and "non-finite" in r.getMessage() for r in caplog.records
+    )
+    assert back.counters["episodes"] == 3 and back.counters["inbox_applied"] == 4
+    drive(back, range(4, 5))  # and training goes on
+    assert back.counters["episodes"] == 4 and back.counters["updates"] == 120 - 20
+
+
+def test_episodes_beyond_the_robots_bounds_are_refused(tmp_path: Path) -> None:
+    learner = make_learner(tmp_path / "run")
+    max_steps = learner.robot.episode.max_steps
+    with pytest.raises(WireError, match=f"at most {max_steps}"):
+        learner.accept("emu", 0, synthetic_episode(0, steps=max_steps + 1).to_envelope("h"))
+    wild = synthetic_episode(1)
+    wild.action[:] = 1e30
+    with pytest.raises(WireError, match=r"beyond \[-1, 1\]"):
+        learner.accept("emu", 1, wild.to_envelope("h"))
+    with pytest.raises(WireError, match="offered as"):
+        learner.accept("robot-9", 2, synthetic_episode(2).to_envelope("h"))  # another collector's episode
+    assert len(learner.inbox) == 0
+    learner.accept("emu", 3, synthetic_episode(3, steps=max_steps).to_envelope("h"))
+    assert learner.counters["env_steps"] == max_steps

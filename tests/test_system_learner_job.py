@@ -7,15 +7,17 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from minitaur_hil.config import config_hash, load_robot_config
+from minitaur_hil.system.episode import Episode
 from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.spool import Inbox, Spool
 from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
-from tests.test_system_learner import synthetic_episode
+from tests.test_system_learner import synthetic_episode as learner_episode
 from tests.test_system_links import free_port_base
 
 TRAIN_TOML = """
@@ -35,6 +37,11 @@ def start_learner(run: Path, cfg: Path, port: int, resume: bool) -> subprocess.P
     if resume:
         cmd.append("--resume")
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def synthetic_episode(seq: int) -> Episode:
+    """This test's collector's episodes (the learner takes a collector's episodes only under its own id)."""
+    return replace(learner_episode(seq), collector_id="emu-1")
 
 
 def wait_acked(client: CollectorClient, timeout_s: float) -> None:

@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
+import json
+import os
 import socket
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import zmq
 
+from minitaur_hil.system.episode import Episode
 from minitaur_hil.system.keys import (
     CurveKeyError,
     CurveKeys,
+    EndpointError,
     allow_client,
     generate_keypair,
     is_loopback_endpoint,
@@ -20,7 +26,9 @@ from minitaur_hil.system.keys import (
     load_public_key,
 )
 from minitaur_hil.system.spool import Inbox, Spool
+from minitaur_hil.system.wire import PROTOCOL_VERSION, pack, unpack
 from minitaur_hil.system.zmq_link import (
+    MAX_POSE_BYTES,
     CollectorClient,
     LearnerEndpoints,
     LearnerServer,
@@ -183,7 +191,7 @@ def test_curve_peer_without_allowed_key_gets_nothing(tmp_path: Path) -> None:
         with CollectorClient(
             eps, "robot", "h", Spool(tmp_path / "s2"), keys=client_keys(robot_secret)
         ) as good:
-            good.send_episode(0, make_episode().to_envelope("h"))
+            good.send_episode(0, replace(make_episode(), collector_id="robot").to_envelope("h"))
             pump(server, good, lambda: len(good.spool) == 0)
         assert len(store.inbox) == 1
 
@@ -201,3 +209,180 @@ def test_restarted_collector_takes_over_a_half_open_id(tmp_path: Path) -> None:
         assert server.stats.takeovers == 1
         old.close()
     assert len(store.inbox) == 1
+
+
+# -- issue 14: ids bound to connections, bounded messages, strict endpoints, key files --------------------------
+
+
+def raw_dealer(ctx: zmq.Context[zmq.Socket[bytes]], endpoint: str, identity: bytes) -> zmq.Socket[bytes]:
+    sock = ctx.socket(zmq.DEALER)
+    sock.linger = 0
+    sock.identity = identity
+    sock.connect(endpoint)
+    return sock
+
+
+def hello(cid: str, cfg_hash: str = "h") -> bytes:
+    return pack({"v": PROTOCOL_VERSION, "kind": "hello", "cfg_hash": cfg_hash, "collector_id": cid})
+
+
+def await_reply(server: LearnerServer, sock: zmq.Socket[bytes], timeout_s: float = 5.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        server.poll(0.02)
+        if sock.poll(0):
+            return unpack(sock.recv())
+    raise AssertionError("no reply in time")
+
+
+def test_a_peer_cannot_store_under_another_collectors_id(tmp_path: Path) -> None:
+    """A peer named "other" stored robot-1's seq 3, and robot-1's own episode 3 was then dropped as a duplicate."""
+    eps = ipc_endpoints(tmp_path)
+    store = Store(tmp_path / "inbox")
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    with LearnerServer(eps, "h", store) as server:
+        other = raw_dealer(ctx, eps.episodes, b"other")
+        other.send(hello("other"))
+        assert await_reply(server, other)["kind"] == "welcome"
+        forged = make_episode(seq=3, steps=4)  # collector_id "robot-1"
+        other.send(pack(forged.to_envelope("h")))
+        deadline = time.monotonic() + 5
+        while server.stats.spoofed < 1 and time.monotonic() < deadline:
+            server.poll(0.02)
+        assert server.stats.spoofed == 1 and len(store.inbox) == 0
+        liar = raw_dealer(ctx, eps.episodes, b"liar")  # a hello naming another id than its connection's
+        liar.send(hello("robot-1"))
+        assert await_reply(server, liar)["kind"] == "refused"
+        other.close()
+        liar.close()
+        with CollectorClient(eps, "robot-1", "h", Spool(tmp_path / "spool")) as real:
+            real.send_episode(3, make_episode(seq=3).to_envelope("h"))
+            pump(server, real, lambda: len(real.spool) == 0)
+    ctx.term()
+    assert ("robot-1", 3) in store.inbox
+    stored = Episode.from_envelope(store.inbox.read(0))
+    assert stored.steps == 5  # robot-1's own episode, not the forgery
+
+
+def test_curve_binds_a_collector_id_to_its_key(tmp_path: Path) -> None:
+    """With CURVE, another allowed key (here the mocap host's) cannot take a robot's id, even after a restart."""
+    keys = tmp_path / "keys"
+    _, learner_secret = generate_keypair(keys, "learner")
+    for name in ("robot-1", "mocap"):
+        allow_client(tmp_path / "allowed", generate_keypair(keys, name)[0])
+    lpub, lsec = load_keypair(learner_secret)
+    server_keys = CurveKeys(public=lpub, secret=lsec, allow_dir=tmp_path / "allowed")
+
+    def client_keys(name: str) -> CurveKeys:
+        pub, sec = load_keypair(keys / f"{name}.key_secret")
+        return CurveKeys(public=pub, secret=sec, server_public=lpub)
+
+    store = Store(tmp_path / "inbox")
+    bindings = tmp_path / "collector_keys.json"
+    for restart in range(2):
+        eps = LearnerEndpoints.on_host("127.0.0.1", free_port_base())
+        with LearnerServer(eps, "h", store, keys=server_keys, bindings_file=bindings) as server:
+            if restart == 0:
+                with CollectorClient(
+                    eps, "robot-1", "h", Spool(tmp_path / "s1"), keys=client_keys("robot-1")
+                ) as real:
+                    real.send_episode(0, make_episode(seq=0).to_envelope("h"))
+                    pump(server, real, lambda: len(real.spool) == 0)
+            with CollectorClient(
+                eps, "robot-1", "h", Spool(tmp_path / f"s-{restart}"), keys=client_keys("mocap")
+            ) as impostor:
+                impostor.send_episode(1, make_episode(seq=1).to_envelope("h"))
+                with pytest.raises(LinkRefusedError, match="belongs to another CURVE key"):
+                    pump(server, impostor, lambda: False)
+            assert server.stats.spoofed == 1
+    assert sorted(store.inbox._seen) == [("robot-1", 0)]
+    assert json.loads(bindings.read_text())["robot-1"] == load_public_key(keys / "robot-1.key").decode()
+
+
+def test_oversized_messages_are_cut_off_before_they_are_read(tmp_path: Path) -> None:
+    """zmq.MAXMSGSIZE: the peer of a message beyond the bound is disconnected; the message is never handled."""
+    eps = ipc_endpoints(tmp_path)
+    episodes: list[int] = []
+    poses: list[dict[str, Any]] = []
+
+    def on_episode(cid: str, seq: int, env: dict[str, Any]) -> bool:
+        episodes.append(seq)
+        return True
+
+    def publish_until_received(pub: PosePublisher, server: LearnerServer) -> None:
+        seen = len(poses)
+        deadline = time.monotonic() + 5
+        while len(poses) == seen and time.monotonic() < deadline:
+            pub.publish({"t": 2.0, "pos": np.zeros(3), "tracked": True})
+            server.poll(0.05)
+        assert len(poses) > seen, "no pose came through"
+
+    ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
+    with LearnerServer(eps, "h", on_episode, on_pose=poses.append, max_message_bytes=200_000) as server:
+        pub = PosePublisher(eps.poses)
+        publish_until_received(pub, server)  # connected
+        sent = pub.sent
+        pub.publish({"t": 1.0, "pos": np.zeros(3), "tracked": True, "pad": b"x" * (MAX_POSE_BYTES + 1)})
+        assert pub.sent == sent + 1
+        publish_until_received(pub, server)  # the link comes back for the small ones
+        pub.close()
+        assert all("pad" not in p for p in poses)
+
+        big = raw_dealer(ctx, eps.episodes, b"robot-1")
+        monitor = big.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+        big.send(hello("robot-1"))
+        assert await_reply(server, big)["kind"] == "welcome"
+        huge = make_episode(seq=1, steps=400).to_envelope("h")  # ~ 220 kB
+        assert len(pack(huge)) > 200_000
+        big.send(pack(huge))
+        deadline = time.monotonic() + 5
+        while not monitor.poll(0) and time.monotonic() < deadline:
+            server.poll(0.02)
+        assert monitor.poll(0), "the learner kept the connection of an oversized message"
+        big.disable_monitor()
+        monitor.close()
+        big.close()
+        with CollectorClient(eps, "robot-1", "h", Spool(tmp_path / "spool")) as client:
+            client.send_episode(5, make_episode(seq=5).to_envelope("h"))
+            pump(server, client, lambda: len(client.spool) == 0)
+    ctx.term()
+    assert episodes == [5]
+
+
+def test_a_learner_host_is_an_address_or_a_name_not_an_endpoint_fragment(tmp_path: Path) -> None:
+    """`--learner '127.0.0.1:1;0.0.0.0'` passed the loopback check and bound every port on 0.0.0.0 without keys."""
+    assert not is_loopback_endpoint("tcp://127.0.0.1:1;0.0.0.0:57555")
+    assert not is_loopback_endpoint("tcp://127.0.0.1:5555/x") and not is_loopback_endpoint("tcp://*:5555")
+    assert is_loopback_endpoint("tcp://[::1]:5555") and is_loopback_endpoint("tcp://localhost:5555")
+    for host in ("127.0.0.1:1;0.0.0.0", "127.0.0.1:1", "tcp://127.0.0.1", "a b", "-x", "", "a..b"):
+        with pytest.raises(EndpointError):
+            LearnerEndpoints.on_host(host, 57555)
+    with pytest.raises(EndpointError):
+        LearnerEndpoints.on_host("127.0.0.1", 65534)
+    assert LearnerEndpoints.on_host("::1", 5555).poses == "tcp://[::1]:5557"
+    assert LearnerEndpoints.on_host("workstation.lab", 5555).episodes == "tcp://workstation.lab:5555"
+    with pytest.raises(CurveKeyError, match="CURVE keys are required"):
+        LearnerServer(LearnerEndpoints("tcp://127.0.0.1:1;0.0.0.0:57555"), "h", Store(tmp_path / "i"))
+
+
+def test_secret_keys_are_created_private_and_never_allowed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_chmod(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a secret key must be created 0600, not chmod'ed after it was written")
+
+    monkeypatch.setattr(os, "chmod", no_chmod)
+    monkeypatch.setattr(Path, "chmod", no_chmod)
+    old = os.umask(0)  # the most permissive umask: nothing but the mode given at creation protects it
+    try:
+        public, secret = generate_keypair(tmp_path / "keys", "robot-1")
+    finally:
+        os.umask(old)
+    monkeypatch.undo()
+    assert (secret.stat().st_mode & 0o777) == 0o600
+    assert load_keypair(secret)[0] == load_public_key(public)  # zmq.auth reads what was written
+    with pytest.raises(CurveKeyError, match="holds a secret key"):
+        allow_client(tmp_path / "allowed", secret)
+    assert not (tmp_path / "allowed").exists() or not list((tmp_path / "allowed").iterdir())
+    target = allow_client(tmp_path / "allowed", public)
+    assert target.name == "robot-1.key" and load_public_key(target) == load_public_key(public)

@@ -8,9 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from minitaur_hil.system.episode import Episode, MocapTrack
+from minitaur_hil.system.episode import Episode, EpisodeLimits, MocapTrack
 from minitaur_hil.system.join import interpolate_poses
-from minitaur_hil.system.spool import Inbox, Spool
+from minitaur_hil.system.spool import CollectorIdError, Inbox, Spool, check_collector_id
 from minitaur_hil.system.wire import WireError, pack, unpack
 
 
@@ -138,3 +138,93 @@ def test_inbox_dedups_across_restarts(tmp_path: Path) -> None:
     assert Episode.from_envelope(again.read(1)).seq == 7
     with pytest.raises(ValueError, match="collector id"):
         again.accept("../etc", 1, env)
+
+
+# -- issue 14: hostile and broken input ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "bad", ["", ".", "..", ".hidden", "-x", "_x", "a__b", "robot_", "a/b", "x" * 65, "é"]
+)
+def test_collector_ids_that_would_misname_files_are_refused(bad: str) -> None:
+    """'..' put the spool in the run root (and deleted its *.tmp); '__' and a trailing '_' broke the inbox."""
+    with pytest.raises(CollectorIdError, match="collector id"):
+        check_collector_id(bad)
+
+
+def test_inbox_reloads_every_id_the_check_accepts(tmp_path: Path) -> None:
+    ids = ["robot-1", "r", "a_b", "a.b", "9", "A-_.z", "x" * 64]
+    inbox = Inbox(tmp_path / "inbox")
+    for seq, cid in enumerate(ids):
+        assert check_collector_id(cid) == cid
+        assert inbox.accept(cid, seq, make_episode(seq=seq).to_envelope("h"))
+    # one stored by an older version, whose check let a trailing '_' through: it must reload too
+    (tmp_path / "inbox" / f"{len(ids):08d}__old_-__0000000007.msgpack").write_bytes(
+        pack(make_episode(seq=7).to_envelope("h"))
+    )
+    again = Inbox(tmp_path / "inbox")
+    assert len(again) == len(ids) + 1
+    assert all((cid, seq) in again for seq, cid in enumerate(ids)) and ("old_-", 7) in again
+
+
+def _mutated(**fields: object) -> dict[str, object]:
+    env = make_episode().to_envelope("h")
+    env.update(fields)
+    return env
+
+
+@pytest.mark.parametrize(
+    "env",
+    [
+        _mutated(stats={"x": None}),
+        _mutated(stats={"x": "1"}),
+        _mutated(stats={str(i): 0.0 for i in range(1000)}),
+        _mutated(mocap_t=5),
+        _mutated(t={"a": 1}),
+        _mutated(seq=-1),
+        _mutated(seq=True),
+        _mutated(index=-5),
+        _mutated(policy_age_s="old"),
+        _mutated(policy_age_s=float("nan")),
+        _mutated(end_reason=12),
+        _mutated(end_reason="x" * 10_000),
+        _mutated(mocap_body=["a"]),
+        _mutated(safety_events=[1]),
+        _mutated(safety_events=[{"reason": {"nested": 1}}]),
+        _mutated(collector_id=".."),
+        _mutated(collector_id=None),
+        _mutated(t=np.zeros(())),
+        _mutated(action=np.zeros((5,), np.float32)),
+    ],
+)
+def test_malformed_episode_fields_are_wire_errors(env: dict[str, object]) -> None:
+    """Never a TypeError or AttributeError: the learner counts a WireError and drops the message."""
+    with pytest.raises(WireError):
+        Episode.from_envelope(unpack(pack(env)))
+
+
+def test_episode_values_and_lengths_are_bounded() -> None:
+    limits = EpisodeLimits(max_steps=5, max_mocap_samples=30)
+    ok = make_episode(steps=5)
+    Episode.from_envelope(unpack(pack(ok.to_envelope("h"))), limits)
+    nearly_one = ok.to_envelope("h")
+    nearly_one["action"] = np.full((5, 8), 1.0 + 1e-4, np.float32)  # float32 rounding of a clipped action
+    Episode.from_envelope(nearly_one, limits)
+    for field, value, match in [
+        ("action", np.full((5, 8), 1e30, np.float32), "beyond"),
+        ("action", np.full((5, 8), -1.01, np.float32), "beyond"),
+        ("policy_input", np.full((6, 112), np.nan, np.float32), "non-finite"),
+        ("observation", np.full((6, 12), np.inf, np.float32), "non-finite"),
+        ("t", np.array([0.0, 1, 2, 3, np.inf, 5]), "finite"),
+    ]:
+        env = ok.to_envelope("h")
+        env[field] = value
+        with pytest.raises(WireError, match=match):
+            Episode.from_envelope(env, limits)
+    with pytest.raises(WireError, match="at most 5"):
+        Episode.from_envelope(make_episode(steps=6).to_envelope("h"), limits)
+    long_mocap = ok.to_envelope("h")
+    long_mocap.update(mocap_t=np.zeros(31), mocap_pos=np.zeros((31, 3)), mocap_tracked=np.ones(31, bool))
+    with pytest.raises(WireError, match="mocap samples"):
+        Episode.from_envelope(long_mocap, limits)
+    assert limits.max_message_bytes >= len(pack(ok.to_envelope("h")))

@@ -11,6 +11,7 @@ joined to the step times, so a change of reward weights never needs new robot da
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from minitaur_hil.config import RobotConfig
 from minitaur_hil.robot.mdp import episode_rewards
 from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM
 from minitaur_hil.system.config import TrainConfig
-from minitaur_hil.system.episode import Episode
+from minitaur_hil.system.episode import Episode, EpisodeLimits
 from minitaur_hil.system.join import interpolate_poses
 from minitaur_hil.system.metrics import CsvLog
 from minitaur_hil.system.rundir import RunDir
@@ -110,6 +111,21 @@ def check_dims(ep: Episode) -> Episode:
     return ep
 
 
+def check_transitions(tr: Transitions) -> Transitions:
+    """The replay's own checks on an episode's transitions (finite values, shapes), as a :class:`WireError`,
+    so an episode the replay would reject is never stored."""
+    from minitaur_hil.rl.replay import make_episode
+
+    if len(tr.actions):
+        try:
+            make_episode(tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated)
+        except ValueError as exc:
+            raise WireError(f"episode unusable for the replay: {exc}") from exc
+    if not (math.isfinite(tr.forward_m) and math.isfinite(tr.reward_sum)):
+        raise WireError("episode gives non-finite progress or return")
+    return tr
+
+
 def _last_int(path: Path, column: str) -> int:
     """The last row's ``column`` of a metrics CSV (0 when there is none)."""
     if not path.exists():
@@ -141,6 +157,7 @@ class Learner:
         self.run = run
         self.robot = robot
         self.train = train
+        self.limits = EpisodeLimits.for_robot(robot)
         self.sac_cfg = train.sac_config()
         if train.torch_threads is not None:
             torch.set_num_threads(train.torch_threads)
@@ -172,52 +189,72 @@ class Learner:
         self._snapshot_multiple = self.counters["env_steps"] // every if every else 0
 
     # -- data ----------------------------------------------------------------------------------------------
+    def parse(self, envelope: dict[str, Any]) -> tuple[Episode, Transitions]:
+        """The episode an envelope holds and its transitions, checked completely: shapes, bounds (this robot's
+        episode length, actions in [-1, 1], finite values) and everything the replay checks.
+
+        :raises WireError: for anything that is not such an episode (and for nothing else).
+        """
+        if not isinstance(envelope, dict) or envelope.get("v") != PROTOCOL_VERSION:
+            got = envelope.get("v") if isinstance(envelope, dict) else type(envelope).__name__
+            raise WireError(f"episode of protocol {got!r}, expected {PROTOCOL_VERSION}")
+        episode = check_dims(Episode.from_envelope(envelope, self.limits))
+        return episode, check_transitions(episode_to_transitions(episode, self.robot, self.train))
+
     def accept(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
         """Store an episode durably and add it to the replay. Returns True once stored (also for duplicates).
 
-        :raises WireError: for an envelope that is not a well-formed episode.
+        The episode is checked completely before anything is stored, so what is stored can always be trained
+        on.
+
+        :raises WireError: for an envelope that is not a well-formed episode of ``collector_id``'s ``seq``.
+        :raises OSError: when it cannot be stored (a full disk): nothing is stored, it may be offered again.
         """
-        if envelope.get("v") != PROTOCOL_VERSION:
-            raise WireError(f"episode of protocol {envelope.get('v')!r}, expected {PROTOCOL_VERSION}")
-        check_dims(Episode.from_envelope(envelope))  # validate before anything is stored
+        episode, _ = self.parse(envelope)
+        if (episode.collector_id, episode.seq) != (collector_id, seq):
+            raise WireError(
+                f"episode of collector {episode.collector_id!r} seq {episode.seq} offered as "
+                f"{collector_id!r} seq {seq}"
+            )
         if (collector_id, seq) in self.inbox:
             return True
         self.inbox.accept(collector_id, seq, envelope)
         self._catch_up_inbox()
         return True
 
-    def _stored_episode(self, position: int) -> Episode | None:
+    def _stored_episode(self, position: int) -> tuple[Episode, Transitions] | None:
         """The stored episode at ``position``, or None (logged, counted) when it cannot be used: one bad
-        file must not keep the learner from starting."""
+        file must not keep the learner from starting, nor stop it from training on the ones after."""
         try:
-            return check_dims(Episode.from_envelope(self.inbox.read(position)))
+            return self.parse(self.inbox.read(position))
         except WireError as exc:
             self.unusable_episodes += 1
-            log.error("stored episode %d of %s is unusable and left out: %s", position, self.run.replay, exc)
+            log.warning(
+                "stored episode %d of %s is unusable and left out: %s", position, self.run.replay, exc
+            )
             return None
 
     def _catch_up_inbox(self) -> None:
         """Add every inbox episode the replay has not seen (after a crash between the two writes, too)."""
         while self.counters["inbox_applied"] < len(self.inbox):
-            episode = self._stored_episode(self.counters["inbox_applied"])
-            if episode is not None:
-                self._ingest(episode)
+            stored = self._stored_episode(self.counters["inbox_applied"])
+            if stored is not None:
+                self._ingest(*stored)
             self.counters["inbox_applied"] += 1
 
     def replay_from_inbox(self, count: int) -> None:
         """Rebuild the in-memory replay from the first ``count`` stored episodes (used on resume)."""
         for position in range(count):
-            episode = self._stored_episode(position)
-            if episode is None:
+            stored = self._stored_episode(position)
+            if stored is None:
                 continue
-            tr = episode_to_transitions(episode, self.robot, self.train)
+            _, tr = stored
             if len(tr.actions):
                 self.replay.add_episode(
                     tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated
                 )
 
-    def _ingest(self, ep: Episode) -> None:
-        tr = episode_to_transitions(ep, self.robot, self.train)
+    def _ingest(self, ep: Episode, tr: Transitions) -> None:
         if len(tr.actions):
             self.replay.add_episode(tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated)
         self.counters["episodes"] += 1
@@ -273,8 +310,12 @@ class Learner:
     def finish_episode_rows(self, wall_s: float = 0.0, update_s: float = 0.0) -> list[dict[str, Any]]:
         """Write the metrics rows of the episodes ingested since the last call, with the learner's state."""
         rows, self._pending_rows = self._pending_rows, []
-        for row in rows:
-            self._finish_row(row, wall_s, update_s)
+        for done, row in enumerate(rows):
+            try:
+                self._finish_row(row, wall_s, update_s)
+            except OSError:
+                self._pending_rows = rows[done:] + self._pending_rows  # a full disk: written next time
+                raise
         return rows
 
     def _finish_row(self, row: dict[str, Any], wall_s: float, update_s: float) -> None:
@@ -304,14 +345,18 @@ class Learner:
 
         if self._exported is not None and self.counters["exported_at_updates"] == self.counters["updates"]:
             return self.counters["policy_version"], self._exported
+        version = self.counters["policy_version"]
         if self.counters["exported_at_updates"] != self.counters["updates"]:
-            self.counters["policy_version"] += 1
-            self.counters["exported_at_updates"] = self.counters["updates"]
+            version += 1
         obs_spec = {"dim": INPUT_DIM, "names": list(OBS_NAMES), "history": HISTORY_LENGTH}
         action_spec = {"dim": ACT_DIM, "low": [-1.0] * ACT_DIM, "high": [1.0] * ACT_DIM}
+        # The counters move only once the file is written: a failed write (a full disk) must not leave a new
+        # version number on the old arrays.
         export_policy(self.agent, self.run.policy_latest, obs_spec, action_spec, cfg_hash)
         self._exported = policy_arrays(self.agent, obs_spec, action_spec, cfg_hash)
-        return self.counters["policy_version"], self._exported
+        self.counters["policy_version"] = version
+        self.counters["exported_at_updates"] = self.counters["updates"]
+        return version, self._exported
 
     def snapshot_policy_if_due(self, cfg_hash: str) -> Path | None:
         """Keep the current policy as ``policy/steps_NNNNNNN.npz`` when the collected steps passed another
@@ -359,5 +404,8 @@ class Learner:
         self.resume_extra = load_run_checkpoint(self)
 
     def close(self) -> None:
-        self.episodes_log.close()
-        self.updates_log.close()
+        for csv_log in (self.episodes_log, self.updates_log):
+            try:
+                csv_log.close()
+            except OSError as exc:  # a full disk: the rows not yet written are lost, the episodes are not
+                log.error("closing %s failed: %s", csv_log.path, exc)

@@ -23,7 +23,7 @@ from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.learner import Learner
 from minitaur_hil.system.pose_store import PoseStores
 from minitaur_hil.system.rundir import RunDir
-from minitaur_hil.system.zmq_link import LearnerEndpoints, LearnerServer
+from minitaur_hil.system.zmq_link import COLLECTOR_KEYS_FILE, LearnerEndpoints, LearnerServer
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +31,9 @@ UPDATE_CHUNK = 50
 REPUBLISH_S = 3.0
 # While data arrive faster than the updates they owe, new weights and a checkpoint still go out this often.
 PUBLISH_EVERY_S = 30.0
+# After a failed write (a full disk), updates and checkpoints wait this long before they try again.
+STORAGE_RETRY_S = 5.0
+STORAGE_REMIND_S = 60.0
 
 
 @dataclass
@@ -41,16 +44,99 @@ class LearnerJobStatus:
     policy_version: int
     owed: int
     link: dict[str, Any]
+    storage_ok: bool = True
+    storage_failures: int = 0
 
 
-def fill_mocap_from_stream(envelope: dict[str, Any], poses: PoseStores, margin_s: float = 0.2) -> None:
-    """Give an episode recorded without mocap the streamed poses of its robot's body over its time span."""
-    if len(envelope.get("mocap_t", ())) or not len(envelope.get("t", ())):
+def fill_mocap_from_stream(
+    envelope: dict[str, Any], poses: PoseStores, margin_s: float = 0.2, max_samples: int | None = None
+) -> None:
+    """Give an episode recorded without mocap the streamed poses of its robot's body over its time span
+    (at most ``max_samples`` of them, so a flood of streamed poses cannot make the episode too big)."""
+    mocap_t, t = envelope.get("mocap_t"), envelope.get("t")
+    if not isinstance(t, np.ndarray) or t.ndim != 1 or not len(t):
         return
-    t = np.asarray(envelope["t"], dtype=np.float64)
-    store = poses.store(str(envelope.get("mocap_body", "")))
-    track = store.track(float(t[0]) - margin_s, float(t[-1]) + margin_s)
+    if not isinstance(mocap_t, np.ndarray) or len(mocap_t):
+        return
+    t = t.astype(np.float64)
+    if not np.all(np.isfinite(t)):
+        return
+    body = envelope.get("mocap_body", "")
+    track = poses.track(
+        body if isinstance(body, str) else "",
+        float(t.min()) - margin_s,
+        float(t.max()) + margin_s,
+        max_samples,
+    )
     envelope["mocap_t"], envelope["mocap_pos"], envelope["mocap_tracked"] = track.t, track.pos, track.tracked
+
+
+class StorageState:
+    """Whether the learner can write to its disk, said once when that changes (and reminded now and then)."""
+
+    def __init__(self) -> None:
+        self.failures = 0
+        self.failing_since: float | None = None
+        self._reminded_at = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.failing_since is None
+
+    def failed(self, what: str, exc: OSError) -> None:
+        self.failures += 1
+        now = time.monotonic()
+        if self.failing_since is None:
+            self.failing_since = self._reminded_at = now
+            log.error(
+                "cannot write %s: %s. The learner keeps running but acknowledges no episode until it can "
+                "store again; collectors keep theirs spooled and re-send them. Free disk space.",
+                what,
+                exc,
+            )
+        elif now - self._reminded_at > STORAGE_REMIND_S:
+            self._reminded_at = now
+            log.error("still cannot write (%s: %s); %d failed writes so far", what, exc, self.failures)
+
+    def recovered(self) -> None:
+        if self.failing_since is not None:
+            log.warning(
+                "writing again after %.0f s (%d failed writes); acknowledging episodes again",
+                time.monotonic() - self.failing_since,
+                self.failures,
+            )
+            self.failing_since = None
+
+
+class LearnerIntake:
+    """What the link hands the learner. A malformed episode or pose raises :class:`WireError` (the link
+    counts and drops it); one that cannot be stored (a full disk) is not acknowledged, and is said why."""
+
+    def __init__(self, learner: Learner, poses: PoseStores, storage: StorageState | None = None) -> None:
+        self.learner = learner
+        self.poses = poses
+        self.storage = storage or StorageState()
+
+    def on_episode(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
+        self.learner.parse(envelope)  # checked before the streamed poses are looked up, too
+        fill_mocap_from_stream(envelope, self.poses, max_samples=self.learner.limits.max_mocap_samples)
+        try:
+            stored = self.learner.accept(collector_id, seq, envelope)
+        except OSError as exc:
+            self.storage.failed(f"episode {seq} of {collector_id!r} to {self.learner.run.replay}", exc)
+            return False
+        self.storage.recovered()
+        try:
+            self.learner.finish_episode_rows()
+        except OSError as exc:  # the episode is stored (and acknowledged); its metrics row waits
+            self.storage.failed(f"metrics rows to {self.learner.run.metrics}", exc)
+        return stored
+
+    def on_pose(self, pose: dict[str, Any]) -> None:
+        try:
+            self.poses.add(pose)
+        except OSError as exc:
+            self.storage.failed(f"poses to {self.poses.directory}", exc)
 
 
 def serve_learner(
@@ -72,15 +158,19 @@ def serve_learner(
     write_run_config(run, robot, train, resume)  # the same run identity rules as `train`
     learner = Learner(run, robot, train, resume=resume)
     poses = PoseStores(run.root / "mocap")
-
-    def on_episode(collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
-        fill_mocap_from_stream(envelope, poses)
-        stored = learner.accept(collector_id, seq, envelope)
-        learner.finish_episode_rows()
-        return stored
-
-    server = LearnerServer(endpoints, cfg_hash, on_episode, on_pose=poses.add, keys=keys)
+    intake = LearnerIntake(learner, poses)
+    storage = intake.storage
+    server = LearnerServer(
+        endpoints,
+        cfg_hash,
+        intake.on_episode,
+        on_pose=intake.on_pose,
+        keys=keys,
+        max_message_bytes=learner.limits.max_message_bytes,
+        bindings_file=run.root / COLLECTOR_KEYS_FILE if keys is not None else None,
+    )
     published_at = -1e9
+    retry_at = -1e9  # after a failed write, updates and checkpoints pause until then
     last_weights: dict[str, Any] | None = None
     # Collectors act uniformly at random until they get weights; the first weights go out once the learner
     # has trained (past learning_starts), or at once when resuming a run that already has.
@@ -88,16 +178,23 @@ def serve_learner(
     try:
         while not stop.is_set():
             server.poll(0.01)
-            if learner.update(max_updates=UPDATE_CHUNK):
-                dirty = True
             now = time.monotonic()
-            if dirty and (learner.updates_owed() == 0 or now - published_at > PUBLISH_EVERY_S):
-                learner.checkpoint({})
-                last_weights = learner.weights_envelope(cfg_hash)
-                server.publish_weights(last_weights)
-                learner.snapshot_policy_if_due(cfg_hash)
-                published_at, dirty = now, False
-            elif last_weights is not None and now - published_at > REPUBLISH_S:
+            if now >= retry_at:
+                try:
+                    if learner.update(max_updates=UPDATE_CHUNK):
+                        dirty = True
+                    if dirty and (learner.updates_owed() == 0 or now - published_at > PUBLISH_EVERY_S):
+                        learner.checkpoint({})
+                        last_weights = learner.weights_envelope(cfg_hash)
+                        server.publish_weights(last_weights)
+                        learner.snapshot_policy_if_due(cfg_hash)
+                        published_at, dirty = now, False
+                        storage.recovered()
+                except OSError as exc:
+                    dirty = True
+                    retry_at = now + STORAGE_RETRY_S
+                    storage.failed(f"updates, checkpoint or policy under {run.root}", exc)
+            if last_weights is not None and now - published_at > REPUBLISH_S:
                 server.publish_weights(last_weights)
                 published_at = now
             if on_status is not None:
@@ -108,13 +205,19 @@ def serve_learner(
                         learner.counters["updates"],
                         learner.counters["policy_version"],
                         learner.updates_owed(),
-                        vars(server.stats),
+                        dict(vars(server.stats)),  # a snapshot, as the counters are
+                        storage.ok,
+                        storage.failures,
                     )
                 )
     finally:
-        if dirty:
-            learner.checkpoint({})  # a clean stop (SIGTERM, Ctrl-C) keeps every update made
-        server.close()
-        poses.close()
-        learner.close()
+        try:
+            if dirty:
+                learner.checkpoint({})  # a clean stop (SIGTERM, Ctrl-C) keeps every update made
+        except OSError as exc:
+            log.error("the final checkpoint failed (%s): --resume continues from the one before", exc)
+        finally:
+            server.close()
+            poses.close()
+            learner.close()
     return learner

@@ -14,22 +14,46 @@ from pathlib import Path
 
 from minitaur_hil.system.wire import WireError, pack, unpack
 
-_SAFE_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+# A letter or digit first (so never "." or "..", a hidden file or an option), then letters, digits, _ . -
+_SAFE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+# Inbox files are POSITION__COLLECTOR__SEQ.msgpack; the id between the first and the last separator.
+_INBOX_NAME = re.compile(r"(\d+)__(.+)__(\d+)")
 
 
-def check_collector_id(collector_id: str) -> str:
-    """Collector ids name files, so they are restricted to a safe alphabet."""
-    if not _SAFE_ID.match(collector_id):
-        raise ValueError(f"collector id {collector_id!r} must be 1-64 characters of A-Z a-z 0-9 _ . -")
+class CollectorIdError(ValueError):
+    """A collector id that cannot name the collector's files."""
+
+
+def check_collector_id(collector_id: object) -> str:
+    """Collector ids name files and directories (spool, logs, the learner's inbox), so they are restricted:
+    1-64 characters of A-Z a-z 0-9 _ . -, starting with a letter or digit, without ``__`` (the inbox's
+    separator) and not ending in ``_``."""
+    if (
+        not isinstance(collector_id, str)
+        or not _SAFE_ID.fullmatch(collector_id)
+        or "__" in collector_id
+        or collector_id.endswith("_")
+    ):
+        shown = repr(collector_id)[:80]
+        raise CollectorIdError(
+            f"collector id {shown} must be 1-64 characters of A-Z a-z 0-9 _ . -, start with a letter or "
+            "digit, hold no '__' and not end in '_'"
+        )
     return collector_id
 
 
 def write_atomic(path: Path, payload: bytes) -> None:
+    """Write ``payload`` to ``path`` through a temporary file, fsynced, then renamed. On failure (a full
+    disk) the temporary file is removed and the error raised: ``path`` is left as it was."""
     tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as fh:
-        fh.write(payload)
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        with tmp.open("wb") as fh:
+            fh.write(payload)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.replace(path)
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
@@ -89,10 +113,11 @@ class Inbox:
 
     @staticmethod
     def _parse(path: Path) -> tuple[str, int] | None:
-        parts = path.stem.split("__")
-        if len(parts) != 3 or not parts[0].isdigit() or not parts[2].isdigit():
+        """(collector id, seq) from a file name; every id :func:`check_collector_id` accepts parses back."""
+        match = _INBOX_NAME.fullmatch(path.stem)
+        if match is None:
             return None
-        return parts[1], int(parts[2])
+        return match.group(2), int(match.group(3))
 
     def __contains__(self, key: tuple[str, int]) -> bool:
         return key in self._seen
@@ -101,12 +126,25 @@ class Inbox:
         return len(self._files)
 
     def accept(self, collector_id: str, seq: int, envelope: dict[str, object]) -> bool:
-        """Store an episode; returns False (and stores nothing) for a duplicate."""
+        """Store an episode; returns False (and stores nothing) for a duplicate.
+
+        :raises OSError: when it cannot be stored (a full disk): then nothing is stored, and the same episode
+            may be offered again.
+        """
         check_collector_id(collector_id)
+        if not 0 <= seq < 2**63:
+            raise WireError(f"sequence number {seq} out of range")
         if (collector_id, seq) in self._seen:
             return False
         path = self.directory / f"{len(self._files):08d}__{collector_id}__{seq:010d}.msgpack"
-        write_atomic(path, pack(envelope))
+        payload = pack(envelope)
+        try:
+            write_atomic(path, payload)
+        except OSError:
+            # Renamed but not synced, say: not stored as far as anyone knows, so not left to be found later
+            # under a position another episode will take.
+            path.unlink(missing_ok=True)
+            raise
         self._seen.add((collector_id, seq))
         self._files.append(path)
         return True

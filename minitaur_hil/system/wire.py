@@ -8,6 +8,7 @@ or allocating without bound.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -19,6 +20,7 @@ PROTOCOL_VERSION = 1
 # Only plain numeric dtypes cross the wire; object dtypes would reintroduce arbitrary deserialisation.
 ALLOWED_DTYPES = frozenset({"<f8", "<f4", "<i8", "<i4", "<i2", "|i1", "<u8", "<u4", "<u2", "|u1", "|b1"})
 MAX_MESSAGE_BYTES = 256 * 1024 * 1024
+MAX_ARRAY_DIMS = 8
 _ND_KEY = "__nd__"
 
 
@@ -48,11 +50,16 @@ def _decode_hook(obj: dict[Any, Any]) -> object:
     data = obj.get("data")
     if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
         raise WireError(f"array with disallowed dtype {dtype!r}")
-    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
-        raise WireError(f"array with malformed shape {shape!r}")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > MAX_ARRAY_DIMS
+        or not all(type(n) is int and n >= 0 for n in shape)
+    ):
+        raise WireError(f"array with malformed shape {shape!r}"[:200])
     if not isinstance(data, bytes):
         raise WireError("array without a bytes payload")
-    expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    # Python integers: an int64 product could wrap around to match a short payload.
+    expected = math.prod(shape) * np.dtype(dtype).itemsize
     if expected != len(data):
         raise WireError(f"array of shape {shape} and dtype {dtype} needs {expected} bytes, got {len(data)}")
     # frombuffer gives a read-only view of the message; copy so receivers own writable arrays.
