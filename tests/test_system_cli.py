@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from minitaur_hil.cli.main import app
@@ -64,3 +65,59 @@ def test_auto_reset_refused_on_hardware(tmp_path: Path) -> None:
     )
     assert result.exit_code == 2, result.output
     assert "emulator only" in result.output
+
+
+# -- issue 14 -------------------------------------------------------------------------------------------------
+
+
+def flat(output: str) -> str:
+    """The output with rich's line wrapping undone."""
+    return " ".join(output.split())
+
+
+@pytest.mark.parametrize("bad", ["..", "a__b", "robot_", "../x"])
+def test_collect_with_an_invalid_id_is_exit_2(tmp_path: Path, bad: str) -> None:
+    result = runner.invoke(app, ["collect", "--id", bad, "--run-dir", str(tmp_path / "c"), "--episodes", "1"])
+    assert result.exit_code == 2, result.output
+    assert "collector id" in flat(result.output) and isinstance(result.exception, SystemExit)
+    assert not (tmp_path / "c").exists()  # refused before anything was created
+
+
+def test_default_collector_id_from_any_host_name() -> None:
+    from minitaur_hil.system.collector_job import default_collector_id
+    from minitaur_hil.system.spool import check_collector_id
+
+    assert default_collector_id("robot1.lab") == "robot1.lab"  # a valid one stays as it is
+    for host in ("..", "_bad__host_", "ünïcode", "", "-x-"):
+        assert check_collector_id(default_collector_id(host))
+
+
+def test_learner_host_that_is_not_an_address_is_exit_2(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """It used to pass the loopback check and bind all three ports on 0.0.0.0 without keys."""
+    bound: list[object] = []
+    monkeypatch.setattr("minitaur_hil.system.learner_job.serve_learner", lambda *a, **k: bound.append(a))
+    monkeypatch.setattr("minitaur_hil.system.collector_job.run_collector", lambda *a, **k: bound.append(a))
+    host = "127.0.0.1:1;0.0.0.0"
+    result = runner.invoke(
+        app, ["learn", "--learner", host, "--port", "57555", "--run-dir", str(tmp_path / "r")]
+    )
+    assert result.exit_code == 2, result.output
+    assert "neither an IP address nor a host name" in flat(result.output)
+    result = runner.invoke(app, ["collect", "--learner", host, "--run-dir", str(tmp_path / "c")])
+    assert result.exit_code == 2 and "neither an IP address nor a host name" in flat(result.output)
+    result = runner.invoke(app, ["learn", "--port", "65535", "--run-dir", str(tmp_path / "r")])
+    assert result.exit_code == 2 and "--port" in result.output
+    assert bound == []
+
+
+def test_keys_allow_refuses_a_secret_key(tmp_path: Path) -> None:
+    keys = tmp_path / "keys"
+    assert runner.invoke(app, ["keys", "generate", "robot-1", "--dir", str(keys)]).exit_code == 0
+    allowed = tmp_path / "allowed"
+    result = runner.invoke(
+        app, ["keys", "allow", str(keys / "robot-1.key_secret"), "--allow-dir", str(allowed)]
+    )
+    assert result.exit_code == 2 and "holds a secret key" in flat(result.output)
+    assert not allowed.exists() or not list(allowed.iterdir())

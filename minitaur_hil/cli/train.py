@@ -280,17 +280,16 @@ def collect(
 ) -> None:
     """Run the data-collection job on the robot's computer: episodes with the latest weights, spooled to
     disk and sent to the learner; never waits on the link. Without --robot: the built-in emulator."""
-    from minitaur_hil.system.collector_job import run_collector
-    from minitaur_hil.system.keys import CurveKeyError
+    from minitaur_hil.system.collector_job import default_collector_id, run_collector
+    from minitaur_hil.system.keys import CurveKeyError, EndpointError
     from minitaur_hil.system.trainer import TrainerError
     from minitaur_hil.system.zmq_link import LearnerEndpoints, LinkRefusedError
 
     robot_cfg, _ = _load(robot, None)
     if collector_id is None:
-        import re
         import socket
 
-        collector_id = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:64] or "robot"
+        collector_id = default_collector_id(socket.gethostname())
     try:
         keys = _client_keys(key, server_key)
         run_collector(
@@ -301,7 +300,7 @@ def collect(
     except LinkRefusedError as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from exc
-    except CurveKeyError as exc:
+    except (CurveKeyError, EndpointError) as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from exc
     except TrainerError as exc:
@@ -327,15 +326,15 @@ def mocap_stream(
     """Run the mocap job: read the mocap system, put every pose of BODY on the common clock and push it to
     the learner (port + 2), which uses them for episodes recorded without mocap of their own."""
     from minitaur_hil.mocap.urls import SourceURLError
-    from minitaur_hil.system.keys import CurveKeyError
+    from minitaur_hil.system.keys import CurveKeyError, EndpointError
     from minitaur_hil.system.mocap_job import stream_mocap
     from minitaur_hil.system.zmq_link import LearnerEndpoints
 
-    endpoint = LearnerEndpoints.on_host(learner, port).poses
     try:
+        endpoint = LearnerEndpoints.on_host(learner, port).poses
         sent = stream_mocap(source, body, endpoint, keys=_client_keys(key, server_key), stop=_stop_on_signals(),
                             max_poses=count)  # fmt: skip
-    except (SourceURLError, CurveKeyError) as exc:
+    except (SourceURLError, CurveKeyError, EndpointError) as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from exc
     console.print(f"sent {sent} poses to {endpoint}")

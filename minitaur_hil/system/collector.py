@@ -26,9 +26,17 @@ from minitaur_hil.system.episode import Episode, MocapTrack
 
 @dataclass
 class CollectedEpisode:
-    episode: Episode
+    """A collected episode; ``episode`` is None when it ended before its first step (a stop or a trip during
+    the enable or the stand-up): there is nothing to train on, so nothing to store or send."""
+
+    episode: Episode | None
     result: EpisodeResult
     wall_s: float
+
+    def no_steps_line(self) -> str:
+        """The one line that says a zero-step episode was dropped."""
+        why = self.result.event.message if self.result.event is not None else self.result.reason.value
+        return f"episode {self.result.index} ended before its first step ({why}): nothing stored"
 
 
 class Collector:
@@ -96,6 +104,8 @@ class Collector:
         track = self._body_samples(mocap.drain()) if mocap is not None else MocapTrack.empty()
         if self.recorder is not None:
             self.recorder.end_episode(result.summary())
+        if result.steps == 0 or len(result.t) == 0:
+            return CollectedEpisode(None, result, wall)
         stats = {
             "wall_s": wall,
             "overruns": float(result.timing.overruns),

@@ -10,6 +10,7 @@ re-sends whatever was not acknowledged.
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from pathlib import Path
@@ -21,8 +22,9 @@ from minitaur_hil.config import RobotConfig, config_hash
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.rundir import RunDir
-from minitaur_hil.system.spool import Spool, check_collector_id, write_atomic
+from minitaur_hil.system.spool import CollectorIdError, Spool, check_collector_id, write_atomic
 from minitaur_hil.system.trainer import (
+    MAX_EMPTY_IN_A_ROW,
     TrainerError,
     collector_seed,
     exploration_rng,
@@ -30,6 +32,16 @@ from minitaur_hil.system.trainer import (
     open_robot_seeded,
 )
 from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
+
+
+def default_collector_id(hostname: str) -> str:
+    """A valid collector id from a host name (the id a host name already is, when it is one)."""
+    candidate = re.sub(r"[^A-Za-z0-9_.-]", "-", hostname)[:64]
+    candidate = re.sub(r"_{2,}", "_", candidate).lstrip("_.-").rstrip("_")
+    try:
+        return check_collector_id(candidate)
+    except CollectorIdError:
+        return "robot"
 
 
 def _state_path(run: RunDir, collector_id: str) -> Path:
@@ -71,7 +83,10 @@ def run_collector(
     from minitaur_hil.system.collector import Collector
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
 
-    check_collector_id(collector_id)
+    try:
+        check_collector_id(collector_id)
+    except CollectorIdError as exc:
+        raise TrainerError(f"--id: {exc}", 2) from exc
     if auto_reset and not robot.is_emulated:
         raise TrainerError("--auto-reset is for the emulator only: on the robot a person resets it", 2)
     run = RunDir(run_root)
@@ -90,6 +105,7 @@ def run_collector(
     stop = stop or threading.Event()
     weights: dict[str, Any] | None = None
     collected = 0
+    empty_in_a_row = 0
     try:
         # A short wait for the handshake, so a collector with the wrong config fails before it moves the
         # robot; a learner that is simply away is not waited for.
@@ -123,6 +139,19 @@ def run_collector(
                     done = collector.run_episode(
                         policy, episode_index=seq, seq=seq, policy_version=policy.version, policy_age_s=age
                     )
+                    if done.episode is None:  # a stop or a trip before the first step: nothing to send
+                        say(done.no_steps_line())
+                        empty_in_a_row += 1
+                        more = max_episodes is None or collected < max_episodes
+                        if not flow.after_episode(done.result, seq, more):
+                            break
+                        if auto_reset and empty_in_a_row >= MAX_EMPTY_IN_A_ROW:
+                            raise TrainerError(
+                                f"{empty_in_a_row} episodes in a row ended before their first step; the last: "
+                                f"{done.no_steps_line()}"
+                            )
+                        continue
+                    empty_in_a_row = 0
                     client.send_episode(seq, done.episode.to_envelope(cfg_hash))
                     seq += 1
                     write_atomic(_state_path(run, collector_id), json.dumps({"next_seq": seq}).encode())

@@ -24,6 +24,9 @@ from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.timing_split import TimeSplit
 
 COLLECTOR_ID = "local"
+# With auto-reset, this many episodes in a row without a single step (each tripped during the stand-up) end the
+# run instead of retrying forever.
+MAX_EMPTY_IN_A_ROW = 3
 
 
 class TrainerError(RuntimeError):
@@ -174,6 +177,7 @@ def train_in_process(
     episodes_this_run = 0
     progress = TrainProgress(console, train.total_steps, learner.counters["env_steps"])
     stopped = False
+    empty_in_a_row = 0
     try:
         with operator.signals(), open_robot_seeded(robot, train.seed) as session, progress:
             flow = BenchFlow(session, operator, auto_reset, ask=progress.ask, say=progress.say,
@@ -202,6 +206,17 @@ def train_in_process(
                         policy_age_s=0.0,
                     )
                     split.add_collect(collected.result, collected.wall_s)
+                    if collected.episode is None:  # a stop or a trip before the first step: nothing to learn
+                        progress.say(collected.no_steps_line())
+                        stopped = not flow.after_episode(collected.result, index, True)
+                        empty_in_a_row += 1
+                        if not stopped and flow.auto_reset and empty_in_a_row >= MAX_EMPTY_IN_A_ROW:
+                            raise TrainerError(
+                                f"{empty_in_a_row} episodes in a row ended before their first step; the last: "
+                                f"{collected.no_steps_line()}"
+                            )
+                        continue
+                    empty_in_a_row = 0
                     with split.measure("learner_ingest"):
                         learner.accept(COLLECTOR_ID, index, collected.episode.to_envelope(link_hash))
                     t_update = time.monotonic()
