@@ -297,6 +297,10 @@ def test_curve_binds_a_collector_id_to_its_key(tmp_path: Path) -> None:
             assert server.stats.spoofed == 1
     assert sorted(store.inbox._seen) == [("robot-1", 0)]
     assert json.loads(bindings.read_text())["robot-1"] == load_public_key(keys / "robot-1.key").decode()
+    bindings.write_text("{not json")
+    with pytest.raises(ValueError, match=r"collector_keys\.json is damaged"):
+        LearnerServer(LearnerEndpoints.on_host("127.0.0.1", free_port_base()), "h", store, keys=server_keys,
+                      bindings_file=bindings)  # fmt: skip
 
 
 def test_oversized_messages_are_cut_off_before_they_are_read(tmp_path: Path) -> None:

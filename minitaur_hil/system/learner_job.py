@@ -160,15 +160,20 @@ def serve_learner(
     poses = PoseStores(run.root / "mocap")
     intake = LearnerIntake(learner, poses)
     storage = intake.storage
-    server = LearnerServer(
-        endpoints,
-        cfg_hash,
-        intake.on_episode,
-        on_pose=intake.on_pose,
-        keys=keys,
-        max_message_bytes=learner.limits.max_message_bytes,
-        bindings_file=run.root / COLLECTOR_KEYS_FILE if keys is not None else None,
-    )
+    try:
+        server = LearnerServer(
+            endpoints,
+            cfg_hash,
+            intake.on_episode,
+            on_pose=intake.on_pose,
+            keys=keys,
+            max_message_bytes=learner.limits.max_message_bytes,
+            bindings_file=run.root / COLLECTOR_KEYS_FILE if keys is not None else None,
+        )
+    except BaseException:  # a port in use, a damaged collector_keys.json: the learner's files are closed
+        poses.close()
+        learner.close()
+        raise
     published_at = -1e9
     retry_at = -1e9  # after a failed write, updates and checkpoints pause until then
     last_weights: dict[str, Any] | None = None
