@@ -58,10 +58,10 @@ def write_train_config(runs: Path, extra: Path | None, torch_threads: int) -> Pa
     return path
 
 
-def train(runs: Path, seed: int, steps: int, config: Path) -> int:
+def train(runs: Path, seed: int, steps: int, config: Path, schedule: str) -> int:
     run = runs / f"seed-{seed}"
     args = [*cli(), "train", "--run-dir", str(run), "--config", str(config), "--seed", str(seed)]
-    args += ["--steps", str(steps), "--auto-reset"]
+    args += ["--steps", str(steps), "--auto-reset"] + (["--sync"] if schedule == "sync" else [])
     if (run / "config.toml").exists():
         args.append("--resume")
     with (runs / f"seed-{seed}.log").open("a", encoding="utf-8") as log:
@@ -165,6 +165,8 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=1,
                         help="episodes per snapshot (the lockstep emulator is deterministic: repeats are identical)")  # fmt: skip
     parser.add_argument("--target", type=float, default=0.32, help="speed to reach, m/s (the paper's 0.32)")
+    parser.add_argument("--schedule", choices=("sync", "overlap"), default="sync",
+                        help="train's schedule: the paper's alternating one (default) or overlapped")  # fmt: skip
     parser.add_argument("--no-train", action="store_true", help="evaluate and tabulate the runs as they are")
     parser.add_argument("--no-eval", action="store_true", help="tabulate the existing evaluation.json files")
     args = parser.parse_args()
@@ -175,7 +177,9 @@ def main() -> None:
     if not args.no_train:
         config = write_train_config(args.runs, args.config, args.torch_threads)
         with ThreadPoolExecutor(jobs) as pool:
-            codes = list(pool.map(lambda s: train(args.runs, s, args.steps, config), args.seeds))
+            codes = list(
+                pool.map(lambda s: train(args.runs, s, args.steps, config, args.schedule), args.seeds)
+            )
         for seed, code in zip(args.seeds, codes, strict=True):
             print(f"seed {seed}: train exited {code} (log {args.runs / f'seed-{seed}.log'})")
     if not args.no_eval:

@@ -65,7 +65,9 @@ class EmulatedImu:
         c = self.config
         deg = 128.0 * 180.0 / math.pi  # LSB 2^-7 degree
         rad = 512.0  # LSB 2^-9 rad/s
-        ticks = int(self.t_sample * 1e4) & 0xFFFFFFFF
+        # Nearest tick, not truncation: sim times lie on the 0.1 ms grid, and 2.74 s is 2.7399999... in binary, so
+        # truncating would shift every stamp by a tick depending on how long the emulator has run.
+        ticks = round(self.t_sample * 1e4) & 0xFFFFFFFF
         status = 0x1 | (0x2 if self.filter_valid else 0)
         return [
             _std(c.sample_time_id, self._u32.pack(ticks)),

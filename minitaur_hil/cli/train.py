@@ -117,9 +117,19 @@ def train(
         ),
     ] = None,
     auto_reset: AutoResetOpt = None,
+    sync: Annotated[
+        bool,
+        typer.Option(
+            "--sync",
+            help="The paper's strictly alternating schedule: collect an episode, then train on it, in one "
+            "process. Default: the learner trains in a process of its own on each episode while the next one "
+            "is collected (same updates per step; each episode runs the weights one training behind).",
+        ),
+    ] = False,
 ) -> None:
     """Train the robot with SAC (the paper's Algorithm 1): collect an episode, park the robot safely, run
-    as many gradient steps as steps were collected, repeat. Without --robot it trains the built-in emulator
+    as many gradient steps as steps were collected, repeat; by default the learner trains on one episode while
+    the next is collected (--sync: one after the other). Without --robot it trains the built-in emulator
     (pybullet, lockstep) through the same CAN and NatNet path as the real robot.
 
     Exit codes: 0 done, 1 failure, 2 configuration error, 3 stopped by a safety trip or the operator.
@@ -141,6 +151,7 @@ def train(
             resume=resume,
             auto_reset=_auto_reset(auto_reset, robot_cfg),
             console=console,
+            schedule="sync" if sync else "overlap",
         )
     except TrainerError as exc:
         console.print(f"[red]{exc}[/red]")

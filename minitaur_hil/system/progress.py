@@ -57,6 +57,11 @@ class TrainProgress:
         else:
             sys.stdout.write(text + "\n")
 
+    def rows(self, rows: list[dict[str, Any]], counters: dict[str, int]) -> None:
+        """Show the latest of the metrics rows that became ready (none: nothing to show)."""
+        if rows:
+            self.episode(rows[-1], counters)
+
     def episode(self, row: dict[str, Any], counters: dict[str, int]) -> None:
         now = time.monotonic()
         per_episode = now - self._t_last

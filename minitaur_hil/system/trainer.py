@@ -21,6 +21,7 @@ from minitaur_hil.config import RobotConfig, config_hash
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.config import TrainConfig, run_config_hash
 from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.schedules import Schedule
 from minitaur_hil.system.timing_split import TimeSplit
 
 COLLECTOR_ID = "local"
@@ -141,15 +142,21 @@ def train_in_process(
     auto_reset: bool = True,
     console: Any | None = None,
     max_episodes: int | None = None,
+    schedule: Schedule = "sync",
 ) -> TrainSummary:
-    """Train until ``train.total_steps`` control steps were collected (or ``max_episodes`` more episodes)."""
+    """Train until ``train.total_steps`` control steps were collected (or ``max_episodes`` more episodes).
+
+    ``schedule`` (system.schedules): ``"sync"`` collects and trains one after the other (the paper's);
+    ``"overlap"`` trains in a process of its own on each episode while the next is collected.
+    """
     from minitaur_hil.logs.recorder_api import open_recorder
     from minitaur_hil.robot.observation import ACT_DIM
     from minitaur_hil.system.bench_flow import BenchFlow, RunStopError, print_preflight
     from minitaur_hil.system.collector import Collector
-    from minitaur_hil.system.learner import Learner
+    from minitaur_hil.system.learner_process import LearnerProcessError
     from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
     from minitaur_hil.system.progress import TrainProgress
+    from minitaur_hil.system.schedules import open_learner_side
 
     if auto_reset and not robot.is_emulated:
         raise TrainerError("--auto-reset is for the emulator only: on the robot a person resets it", 2)
@@ -159,8 +166,10 @@ def train_in_process(
     run.create()
     run_hash = write_run_config(run, robot, train, resume)
     link_hash = config_hash(robot)
-    learner = Learner(run, robot, train, resume=resume)
-    sac = learner.sac_cfg
+    try:
+        side = open_learner_side(schedule, run, robot, train, resume, link_hash)
+    except LearnerProcessError as exc:
+        raise TrainerError(str(exc), exc.exit_code) from exc
     attachments = log_attachments(robot, run.config.read_bytes())
     if "calibration.toml" in attachments and not run.calibration.exists():
         run.calibration.write_bytes(attachments["calibration.toml"])
@@ -175,9 +184,10 @@ def train_in_process(
     split = TimeSplit()
     started = time.monotonic()
     episodes_this_run = 0
-    progress = TrainProgress(console, train.total_steps, learner.counters["env_steps"])
+    progress = TrainProgress(console, train.total_steps, side.counters["env_steps"])
     stopped = False
     empty_in_a_row = 0
+    rows: list[dict[str, Any]] = []
     try:
         with operator.signals(), open_robot_seeded(robot, train.seed) as session, progress:
             flow = BenchFlow(session, operator, auto_reset, ask=progress.ask, say=progress.say,
@@ -185,16 +195,17 @@ def train_in_process(
             collector = Collector(session, robot, COLLECTOR_ID, recorder, operator=operator)
             try:
                 flow.before_first()
-                while learner.counters["env_steps"] < train.total_steps and not stopped:
+                while side.counters["env_steps"] < train.total_steps and not stopped:
                     if max_episodes is not None and episodes_this_run >= max_episodes:
                         break
-                    index = learner.counters["episodes"]
+                    index = side.counters["episodes"]
                     rng = exploration_rng(train.seed, index)
                     policy: Any
-                    if learner.counters["env_steps"] < sac.learning_starts:
+                    if side.counters["env_steps"] < side.learning_starts:
                         policy = UniformRandomPolicy(ACT_DIM, rng)
                     else:
-                        version, arrays = learner.export_weights(link_hash)
+                        (version, arrays), ready = side.weights_for_next(link_hash)
+                        progress.rows(ready, side.counters)
                         policy = GaussianNumpyPolicy(arrays, rng, version)
                     with split.measure("reset"):
                         flow.reset_before_episode()
@@ -217,38 +228,39 @@ def train_in_process(
                             )
                         continue
                     empty_in_a_row = 0
-                    with split.measure("learner_ingest"):
-                        learner.accept(COLLECTOR_ID, index, collected.episode.to_envelope(link_hash))
-                    t_update = time.monotonic()
-                    with split.measure("learner_update"):
-                        learner.update()
-                    update_s = time.monotonic() - t_update
-                    learner.snapshot_policy_if_due(link_hash)
-                    rows = learner.finish_episode_rows(wall_s=collected.wall_s, update_s=update_s)
-                    with split.measure("checkpoint"):
-                        learner.checkpoint({"trainer": "in_process"})
+                    with split.measure("learner (accept, and train or wait)"):
+                        ready = side.submit(
+                            COLLECTOR_ID, index, collected.episode.to_envelope(link_hash), collected.wall_s
+                        )
+                    rows += ready
+                    progress.rows(ready, side.counters)
                     episodes_this_run += 1
-                    progress.episode(rows[-1] if rows else {}, learner.counters)
-                    more = learner.counters["env_steps"] < train.total_steps and (
+                    more = side.counters["env_steps"] < train.total_steps and (
                         max_episodes is None or episodes_this_run < max_episodes
                     )
                     stopped = (
-                        not flow.after_episode(collected.result, learner.counters["episodes"], more) and more
+                        not flow.after_episode(collected.result, side.counters["episodes"], more) and more
                     )
             finally:
                 collector.close()
-        if learner.counters["updates"]:
-            learner.export_weights(link_hash)  # policy/latest.npz is the policy after the last update
+        with split.measure("learner (accept, and train or wait)"):
+            ready = side.end(side.counters["env_steps"] >= train.total_steps, link_hash)
+        rows += ready
+        progress.rows(ready, side.counters)
     except RunStopError as exc:
+        raise TrainerError(str(exc), exc.exit_code) from exc
+    except LearnerProcessError as exc:
         raise TrainerError(str(exc), exc.exit_code) from exc
     finally:
         recorder.close()
-        learner.close()
-    last = learner.counters
+        side.close()
+    last = side.counters
     speed = float(rows[-1]["speed_m_s"]) if episodes_this_run and rows else 0.0
+    totals = split.totals()
+    totals["collection waited for the learner"] = side.waited_s
     return TrainSummary(
         run.root, last["episodes"], last["env_steps"], last["updates"], time.monotonic() - started, speed,
-        stopped or operator.requested, split.totals(),
+        stopped or operator.requested, totals,
     )  # fmt: skip
 
 

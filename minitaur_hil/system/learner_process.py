@@ -1,0 +1,225 @@
+"""The learner in a process of its own, so that `train` collects the next episode while SAC trains on the last.
+
+pybullet holds the GIL while it steps, so a learner thread would mostly wait for it; a child process gets a core
+of its own. The trainer (the parent) keeps the robot, the recorder and the bench flow; the child keeps the
+:class:`~minitaur_hil.system.learner.Learner` (durable replay, updates, metrics, checkpoints, policy files).
+They speak msgpack with raw arrays (``system.wire``) over a pipe, never pickle.
+
+The overlapped schedule, per episode k::
+
+    parent:  collect k (policy W_{k-2}) ─┐ wait(train ≤ k-1) → W_{k-1} │ accept k │ train ≤ k ─┐ collect k+1 (W_{k-1})
+    child:   ...train on episodes ≤ k-1 ─┘                              │ store, checkpoint │ ...
+
+Updates stay UTD × the steps of the episodes accepted (never ahead of the data); each episode runs the weights
+of the training that ended before it started, one episode behind the strictly alternating (``--sync``)
+schedule, and records their version. The child checkpoints right after storing an episode, before training on
+it: the agent then holds exactly the weights the next episode runs, so a resumed run continues the same
+schedule bit for bit (the training owed for the stored episode runs again while the next one is collected).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import signal
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from minitaur_hil.config import RobotConfig
+from minitaur_hil.system.config import TrainConfig
+from minitaur_hil.system.wire import WireError, pack, unpack
+
+log = logging.getLogger(__name__)
+
+__all__ = ["LearnerProcess", "LearnerProcessError"]
+
+START_TIMEOUT_S = 300.0  # importing torch and replaying a long run's durable replay on resume
+
+
+class LearnerProcessError(RuntimeError):
+    """The learner process refused something or is gone; ``exit_code`` as the CLI should use it."""
+
+    def __init__(self, message: str, exit_code: int = 1) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+def _reply(conn: Connection, **fields: Any) -> None:
+    conn.send_bytes(pack({"ok": True, **fields}))
+
+
+def _fail(conn: Connection, exc: BaseException, exit_code: int = 1) -> None:
+    conn.send_bytes(pack({"ok": False, "error": f"{type(exc).__name__}: {exc}", "exit_code": exit_code}))
+
+
+def _serve(conn: Connection, run_root: str, robot_json: dict[str, Any], train_json: dict[str, Any],
+           resume: bool, cfg_hash: str) -> None:  # fmt: skip
+    """The child: build the learner, then answer the parent's requests until it says close (or goes away)."""
+    # The parent owns Ctrl-C and SIGTERM: it stops the episode safely, then tells this process to close.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    import time
+
+    from minitaur_hil.system.learner import Learner
+    from minitaur_hil.system.rundir import RunDir
+
+    try:
+        learner = Learner(
+            RunDir(Path(run_root)),
+            RobotConfig.model_validate(robot_json),
+            TrainConfig.model_validate(train_json),
+            resume=resume,
+        )
+    except Exception as exc:  # noqa: BLE001 - every refusal goes back to the parent, which says it
+        _fail(conn, exc, exit_code=int(getattr(exc, "exit_code", 2)))
+        return
+    _reply(conn, counters=learner.counters, owed=learner.updates_owed())
+    try:
+        while True:
+            try:
+                request = unpack(conn.recv_bytes())
+            except (EOFError, OSError):
+                return  # the parent is gone: the last checkpoint stands
+            op = request.get("op")
+            try:
+                if op == "accept":
+                    learner.accept(str(request["collector"]), int(request["seq"]), request["envelope"])
+                    learner.checkpoint({"trainer": "overlapped"})
+                    _reply(conn, counters=learner.counters)
+                elif op == "train":
+                    started = time.monotonic()
+                    learner.update()
+                    update_s = time.monotonic() - started
+                    learner.snapshot_policy_if_due(cfg_hash)
+                    rows = learner.finish_episode_rows(
+                        wall_s=float(request.get("wall_s", 0.0)), update_s=update_s
+                    )
+                    version, arrays = (
+                        learner.export_weights(cfg_hash) if learner.counters["updates"] else (0, {})
+                    )
+                    _reply(conn, rows=rows, counters=learner.counters, version=version, arrays=arrays,
+                           update_s=update_s)  # fmt: skip
+                elif op == "weights":
+                    version, arrays = learner.export_weights(cfg_hash)
+                    _reply(conn, version=version, arrays=arrays, counters=learner.counters)
+                elif op == "finish":
+                    # The run is complete: keep every update made (a stop mid-run keeps the accept checkpoint).
+                    learner.checkpoint({"trainer": "overlapped"})
+                    if learner.counters["updates"]:
+                        learner.export_weights(cfg_hash)
+                    _reply(conn, counters=learner.counters)
+                elif op == "close":
+                    _reply(conn, counters=learner.counters)
+                    return
+                else:
+                    _fail(conn, ValueError(f"unknown request {op!r}"))
+            except WireError as exc:
+                _fail(conn, exc, exit_code=2)
+            except Exception as exc:
+                log.exception("learner process: %s failed", op)
+                _fail(conn, exc)
+    finally:
+        learner.close()
+
+
+class LearnerProcess:
+    """The parent's handle on the learner process. One request at a time; ``train`` may be left running
+    (:meth:`start_train`) while the parent collects, and collected later (:meth:`wait_train`)."""
+
+    def __init__(
+        self, run_root: Path, robot: RobotConfig, train: TrainConfig, *, resume: bool, cfg_hash: str
+    ) -> None:
+        context = mp.get_context("spawn")  # no fork of a process that holds pybullet, CAN and mocap sockets
+        self._conn, child = context.Pipe()
+        self._process = context.Process(
+            target=_serve,
+            args=(child, str(run_root), robot.model_dump(mode="json"), train.model_dump(mode="json"), resume,
+                  cfg_hash),
+            name="minitaur-learner",
+            daemon=True,
+        )  # fmt: skip
+        self._process.start()
+        child.close()
+        self._training = False
+        first = self._receive(START_TIMEOUT_S)
+        self.counters: dict[str, int] = {str(k): int(v) for k, v in first["counters"].items()}
+        self.owed_at_start = int(first["owed"])
+        self.weights: tuple[int, dict[str, np.ndarray]] | None = None
+
+    # -- requests ---------------------------------------------------------------------------------------------
+    def _receive(self, timeout_s: float | None = None) -> dict[str, Any]:
+        if timeout_s is not None and not self._conn.poll(timeout_s):
+            raise LearnerProcessError(f"the learner process did not answer within {timeout_s:.0f} s")
+        try:
+            reply = unpack(self._conn.recv_bytes())
+        except (EOFError, OSError) as exc:
+            code = self._process.exitcode
+            raise LearnerProcessError(f"the learner process is gone (exit code {code}): {exc}") from None
+        if not reply.get("ok"):
+            raise LearnerProcessError(str(reply.get("error")), int(reply.get("exit_code", 1)))
+        if "counters" in reply:
+            self.counters = {str(k): int(v) for k, v in reply["counters"].items()}
+        return reply
+
+    def _request(self, op: str, **fields: Any) -> dict[str, Any]:
+        if self._training:
+            raise LearnerProcessError(f"{op} while training is still running (wait for it first)")
+        self._conn.send_bytes(pack({"op": op, **fields}))
+        return self._receive()
+
+    def accept(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> None:
+        """Store an episode durably (fsynced, then checkpointed) before this returns."""
+        self._request("accept", collector=collector_id, seq=seq, envelope=envelope)
+
+    def start_train(self, wall_s: float = 0.0) -> None:
+        """Run the owed updates in the child; the parent goes on meanwhile."""
+        if self._training:
+            raise LearnerProcessError("training is already running")
+        self._conn.send_bytes(pack({"op": "train", "wall_s": wall_s}))
+        self._training = True
+
+    @property
+    def training(self) -> bool:
+        return self._training
+
+    def wait_train(self) -> list[dict[str, Any]]:
+        """The metrics rows of the training started last; the new weights become :attr:`weights`."""
+        if not self._training:
+            return []
+        self._training = False
+        reply = self._receive()
+        if reply.get("arrays"):
+            arrays = {str(k): np.asarray(v) for k, v in reply["arrays"].items()}
+            self.weights = (int(reply["version"]), arrays)
+        rows: list[dict[str, Any]] = list(reply.get("rows", []))
+        return rows
+
+    def current_weights(self) -> tuple[int, dict[str, np.ndarray]]:
+        """The agent's weights as they are now (resume, or the first trained episode)."""
+        reply = self._request("weights")
+        arrays = {str(k): np.asarray(v) for k, v in reply["arrays"].items()}
+        self.weights = (int(reply["version"]), arrays)
+        return self.weights
+
+    def finish(self) -> None:
+        """The run reached its steps: checkpoint every update made and write the final policy."""
+        self.wait_train()
+        self._request("finish")
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Let a running training end (its rows and policy are written), then stop the child. Idempotent."""
+        if not self._process.is_alive():
+            return
+        try:
+            self.wait_train()
+            self._request("close")
+        except LearnerProcessError as exc:
+            log.warning("learner process: %s", exc)
+        self._process.join(timeout_s)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(5.0)
+        self._conn.close()
