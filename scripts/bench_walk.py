@@ -73,6 +73,9 @@ def train(runs: Path, seed: int, steps: int, config: Path, schedule: str) -> int
 def evaluate(runs: Path, seed: int, episodes: int) -> list[dict[str, Any]]:
     run = runs / f"seed-{seed}"
     args = [*cli(), "evaluate", "--run-dir", str(run), "--checkpoints", "--episodes", str(episodes), "--json"]
+    (run / "evaluation.json").unlink(
+        missing_ok=True
+    )  # a failed evaluation must not leave an old table standing
     done = subprocess.run(args, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         print(f"seed {seed}: evaluate exited {done.returncode}\n{done.stderr[-2000:]}", file=sys.stderr)
@@ -84,6 +87,8 @@ def evaluate(runs: Path, seed: int, episodes: int) -> list[dict[str, Any]]:
 
 def metrics(runs: Path, seed: int) -> list[dict[str, str]]:
     path = runs / f"seed-{seed}" / "metrics.csv"
+    if not path.is_file():
+        return []  # a run that never finished an episode
     with path.open(newline="", encoding="utf-8") as f:
         return list(csv.DictReader(f))
 

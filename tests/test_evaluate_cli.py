@@ -36,7 +36,11 @@ def test_json_report_of_one_policy(policy_file: Path) -> None:
     args = ["evaluate", "--policy", str(policy_file), "--episodes", "2", "--max-steps", "30", "--json"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
+    assert (
+        "NaN" not in result.stdout and "Infinity" not in result.stdout
+    )  # strict JSON: a missing number is null
     (report,) = _json(result.stdout)  # stdout holds only the JSON; the tables went to stderr
+    assert report["per_episode"][0]["push_recovery_s"] is None  # no push: no recovery time
     assert report["episodes"] == 2 and len(report["per_episode"]) == 2
     episode = report["per_episode"][0]
     assert episode["steps"] == 30 and episode["end_reason"] == "time_limit" and not episode["fell"]
@@ -86,6 +90,27 @@ def test_every_snapshot_of_a_run_in_step_order(policy_file: Path, tmp_path: Path
     )
 
 
+def test_a_runs_policies_run_with_the_runs_own_robot_config(policy_file: Path, tmp_path: Path) -> None:
+    import tomli_w
+
+    from minitaur_hil.config import parse_robot_config
+
+    run = tmp_path / "run"
+    (run / "policy").mkdir(parents=True)
+    shutil.copyfile(policy_file, run / "policy" / "latest.npz")
+    robot = parse_robot_config({"episode": {"max_steps": 17}, "legs": {"swing_scale_rad": 0.4}})
+    (run / "config.toml").write_text(
+        tomli_w.dumps({"robot": robot.model_dump(mode="json", exclude_none=True)})
+    )
+    result = runner.invoke(app, ["evaluate", "--run-dir", str(run), "--episodes", "1", "--json"])
+    assert result.exit_code == 0, result.output
+    (report,) = _json(result.stdout)
+    assert report["per_episode"][0]["steps"] == 17  # the run's episode length, not the default 500
+    (run / "config.toml").write_text("not toml [")
+    broken = runner.invoke(app, ["evaluate", "--run-dir", str(run)])
+    assert broken.exit_code == 2 and "config.toml" in broken.output
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -94,6 +119,8 @@ def test_every_snapshot_of_a_run_in_step_order(policy_file: Path, tmp_path: Path
         (["--policy", "a.npz", "--checkpoints"], "--checkpoints goes with --run-dir"),
         (["--run-dir", "/nonexistent/run"], "holds no exported policy"),
         (["--policy", "/nonexistent/policy.npz"], "no policy file at /nonexistent/policy.npz"),
+        (["--policy", "a.npz", "--push", "50", "--push-at", "9.8"], "the push must end inside the episode"),
+        (["--policy", "a.npz", "--push", "9000"], "less than or equal to 5000"),
     ],
 )
 def test_usage_errors_exit_2_with_a_message(args: list[str], message: str) -> None:

@@ -40,7 +40,13 @@ def test_push_response_reads_recovery_and_drift() -> None:
     y = np.concatenate([np.zeros(10), np.linspace(0, 0.2, 5), np.full(10, 0.2)])
     recovery, drift = push_response(roll, np.zeros_like(roll), y, push_step=10, dt=0.02)
     assert recovery == pytest.approx(5 * 0.02) and drift == pytest.approx(0.2)
-    never, _ = push_response(np.full(25, 0.4), np.zeros(25), y, push_step=10, dt=0.02)
+    # A gait that rocks 0.2 rad before the push has recovered once it rocks like that again.
+    rocking = 0.2 * np.abs(np.sin(np.arange(25) * 0.9))
+    rocking[10:13] = 0.45
+    back, _ = push_response(rocking, np.zeros(25), y, push_step=10, dt=0.02)
+    assert back == pytest.approx(3 * 0.02)
+    tipped = np.concatenate([np.zeros(10), np.full(15, 0.4)])
+    never, _ = push_response(tipped, np.zeros(25), y, push_step=10, dt=0.02)
     assert math.isnan(never)
 
 

@@ -27,6 +27,12 @@ def test_every_panel_is_placed_once_and_shows_logged_channels() -> None:
     # Motor angles and torques, IMU, mocap, reward, safety and the 3D pose are all there.
     assert layout_topics(doc) >= {channels.MOTORS, channels.IMU, channels.MOCAP, channels.REWARD, channels.SAFETY,
                                   channels.BASE_POSE}  # fmt: skip
+    # Each plotted field is a field of its channel's schema (a typo would plot nothing).
+    for config in doc["configById"].values():
+        for path in config.get("paths", []):
+            topic, field = path["value"].split(".", 1)
+            name = field.split("[", 1)[0]
+            assert name in channels.CHANNELS[topic].schema["properties"], path["value"]
     angles = [p["value"] for p in doc["configById"]["Plot!angles"]["paths"]]
     assert angles == [f"/motors.q[{i}]" for i in range(8)]
     assert channels.CHANNELS[channels.BASE_POSE].schema_name == "foxglove.PoseInFrame"

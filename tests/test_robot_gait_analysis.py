@@ -19,9 +19,9 @@ DT = 0.02
 
 
 def legs(phases: tuple[float, ...], hz: float = 2.0, seconds: float = 8.0, lag: float = -math.pi / 4):
-    """Swing s·sin(ωt + φ) and extension 2 + e·cos(ωt + φ + δ) per leg (FL, BL, FR, BR)."""
+    """Swing s·sin(ωt − φ) and extension 2 + e·cos(ωt − φ + δ) per leg (FL, BL, FR, BR): leg i lags FL by φ_i."""
     t = np.arange(int(seconds / DT))[:, None] * DT
-    theta = 2 * math.pi * hz * t + np.asarray(phases)
+    theta = 2 * math.pi * hz * t - np.asarray(phases)
     return 0.3 * np.sin(theta), 2.0 + 0.3 * np.cos(theta + lag)
 
 
@@ -38,9 +38,24 @@ def test_each_two_beat_gait_is_named_with_its_phases(name: str) -> None:
 
 
 def test_a_four_beat_walk_and_an_irregular_pattern() -> None:
-    walk = (0.0, math.pi / 2, 3 * math.pi / 2, math.pi)  # FL, then BL a quarter later, BR, FR
-    assert analyse_gait(*legs(walk), DT).gait == "walk"
+    walk = (0.0, math.pi / 2, 3 * math.pi / 2, math.pi)  # FL, BL a quarter later, then BR, then FR
+    gait = analyse_gait(*legs(walk), DT)
+    assert gait.gait == "walk"
+    error = np.angle(np.exp(1j * (np.array(gait.phase_rad) - np.array(walk))))
+    assert np.all(np.abs(error) < 0.1)  # reported as lags after FL, in the order the feet move
     assert name_gait(np.array([0.0, 0.4, 2.0, 2.3])) == "irregular"
+
+
+def test_a_leg_extended_most_of_the_stride_has_a_duty_factor_above_one_half() -> None:
+    t = np.arange(400)[:, None] * DT
+    theta = 2 * math.pi * 2.0 * t + np.array(GAIT_TEMPLATES["trot"])
+    swing = 0.3 * np.sin(theta)
+    # Extended (flat at the top) whenever the toe moves back, and a bit before and after: 60 % of the stride.
+    extension = 2.0 + 0.3 * (np.cos(theta) > -0.31)
+    duty = analyse_gait(swing, extension, DT).duty_factor
+    assert all(0.45 < d <= 0.55 for d in duty)  # the toe moves back half the stride: that bounds stance
+    held = 2.0 + 0.3 * (np.cos(theta) > -0.9)  # extended 85 % of the time
+    assert all(d > 0.45 for d in analyse_gait(swing, held, DT).duty_factor)  # a median threshold gave 0
 
 
 def test_duty_factor_follows_the_extension_lag() -> None:

@@ -96,7 +96,11 @@ def _gait_name(report: "EvaluationReport") -> str:
 
 def gait_table(reports: "list[EvaluationReport]") -> Table:
     """Stride, duty factors, phase offsets, swing amplitude and cost of transport (first episode of each)."""
-    table = Table(title="gait (legs FL BL FR BR; phases relative to FL)", title_justify="left", **COMPACT)
+    table = Table(
+        title="gait of the first episode (legs FL BL FR BR; phase: lag after FL)",
+        title_justify="left",
+        **COMPACT,
+    )
     for column in ("policy", "gait", "stride Hz", "duty factor", "phase °", "swing rad", "CoT"):
         table.add_column(
             column, justify="left" if column in ("policy", "gait", "duty factor", "phase °") else "right"
@@ -178,7 +182,10 @@ def evaluate(
     push: Annotated[
         float | None,
         typer.Option(
-            "--push", min=0.0, help="Emulator: push the robot sideways with this force, N, for 0.5 s."
+            "--push",
+            min=0.0,
+            max=5000.0,
+            help="Emulator: push the robot sideways with this force, N, for 0.5 s.",
         ),
     ] = None,
     push_at: Annotated[
@@ -194,7 +201,9 @@ def evaluate(
         ),
     ] = False,
     push_step: Annotated[float, typer.Option("--push-step", min=1.0, help="Sweep force step, N.")] = 20.0,
-    push_max: Annotated[float, typer.Option("--push-max", min=1.0, help="Sweep's largest force, N.")] = 400.0,
+    push_max: Annotated[
+        float, typer.Option("--push-max", min=1.0, max=5000.0, help="Sweep's largest force, N.")
+    ] = 400.0,
     push_trials: Annotated[int, typer.Option("--push-trials", min=1, help="Sweep trials (push times).")] = 3,
     terrain: Annotated[
         str | None,
@@ -229,7 +238,7 @@ def evaluate(
     frequency in Hz, duty factor per leg, phase offsets, its name (trot, pace, bound, pronk, walk), swing
     amplitude in rad and the cost of transport. Without --robot it runs the built-in emulator (lockstep, where
     repeated episodes of one policy are identical)."""
-    from minitaur_hil.control.evaluation import PushSpec, evaluate_policies, run_policy_files
+    from minitaur_hil.control.evaluation import PushSpec, evaluate_policies, json_safe, run_policy_files
 
     console = Console(highlight=False, stderr=as_json)
     err = Console(highlight=False, stderr=True)
@@ -239,7 +248,7 @@ def evaluate(
     if checkpoints and run_dir is None:
         err.print("[red]--checkpoints goes with --run-dir[/red]")
         raise typer.Exit(EXIT_USAGE)
-    config = _load(robot, None)
+    config = _load(robot, None) if robot is not None or run_dir is None else _run_robot(run_dir, err)
     if auto_reset is None:
         auto_reset = config.is_emulated
     if auto_reset and not config.is_emulated:
@@ -251,6 +260,14 @@ def evaluate(
         config = config.model_copy(
             update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
         )
+    if push is not None and not push_sweep:
+        length_s = config.episode.max_steps / config.rates.policy_hz
+        if push_at + 0.5 >= length_s:
+            err.print(
+                f"[red]--push-at {push_at} s: the push must end inside the episode ({length_s:.1f} s; "
+                "--max-steps makes it longer)[/red]"
+            )
+            raise typer.Exit(EXIT_USAGE)
     emulated_only = [name for name, on in (("--push", push is not None), ("--push-sweep", push_sweep),
                      ("--terrain", terrain is not None), ("--randomize", randomize)) if on]  # fmt: skip
     if emulated_only and not config.is_emulated:
@@ -261,7 +278,8 @@ def evaluate(
     options = None
     if config.is_emulated:
         options = _emulator_options(terrain, randomize)
-        config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
+        if seed is not None:
+            config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
     try:
         files: list[tuple[str, int | None, Path]] = []
         if run_dir is not None:
@@ -277,7 +295,9 @@ def evaluate(
             console.print(sweep_table(sweeps))
             if as_json:
                 doc = [{"policy": name, "trials": [t.to_dict() for t in trials]} for name, trials in sweeps]
-                sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+                sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+            if any(t.interrupted for _, trials in sweeps for t in trials):
+                raise typer.Exit(EXIT_SAFETY)
             return
         with _stdout_to_stderr() if as_json else contextlib.nullcontext():
             reports = evaluate_policies(
@@ -307,11 +327,32 @@ def evaluate(
     console.print(terms_table(reports))
     console.print(gait_table(reports))
     if as_json:
-        sys.stdout.write(json.dumps([r.to_dict() for r in reports], indent=2) + "\n")
+        doc = json_safe([r.to_dict() for r in reports])
+        sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
     if any(r.preflight_failed for r in reports):
         raise typer.Exit(EXIT_FAILURE)
     if any(r.unsafe_stop or r.stopped_by_operator for r in reports):
         raise typer.Exit(EXIT_SAFETY)
+
+
+def _run_robot(run_dir: Path, err: Console) -> "RobotConfig":
+    """The robot config a run was trained with (RUN/config.toml), so its policies run with their own leg
+    mapping, rates and reward; the built-in emulator for a folder without one."""
+    import tomllib
+
+    from minitaur_hil.config import RobotConfigError, load_robot_config, parse_robot_config
+
+    path = run_dir / "config.toml"
+    if not path.is_file():
+        return load_robot_config(None)
+    try:
+        return parse_robot_config(tomllib.loads(path.read_text(encoding="utf-8"))["robot"])
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, KeyError, TypeError) as exc:
+        err.print(f"[red]{path}: not a run's config.toml ({exc}); give --robot[/red]")
+        raise typer.Exit(EXIT_USAGE) from None
+    except RobotConfigError as exc:
+        err.print(f"[red]{path}: {exc}[/red]")
+        raise typer.Exit(EXIT_USAGE) from None
 
 
 def _emulator_options(terrain: str | None, randomize: bool) -> dict[str, Any]:

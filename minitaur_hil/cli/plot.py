@@ -74,12 +74,16 @@ def plot(
     except RunDataError as exc:
         err.print(f"[red]{exc}[/red]")
         raise typer.Exit(EXIT_USAGE) from None
-    target.mkdir(parents=True, exist_ok=True)
-    for name, figure in figures.items():
-        for kind in kinds:
-            path = target / f"{name}.{kind}"
-            figure.savefig(path, dpi=110)
-            console.print(f"wrote {path}")
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        for name, figure in figures.items():
+            for kind in kinds:
+                path = target / f"{name}.{kind}"
+                figure.savefig(path, dpi=110)
+                console.print(f"wrote {path}")
+    except OSError as exc:
+        err.print(f"[red]cannot write the figures to {target}: {exc}[/red]")
+        raise typer.Exit(EXIT_USAGE) from None
 
 
 def register(app: typer.Typer) -> None:

@@ -103,12 +103,17 @@ class StepMeter:
         self.emulator = emulator
         self.push_step = round(push.at_s / policy_dt_s) if push is not None else -1
         self.joules: dict[int, float] = {}
+        self.mass_kg: dict[int, float] = {}
         self.y: dict[int, list[float]] = {}
 
     def __call__(self, record: StepRecord) -> None:
-        power = np.abs(np.asarray(record.motors.tau) * np.asarray(record.motors.qd))
-        work = float(np.nansum(power)) * self.dt
-        self.joules[record.episode] = self.joules.get(record.episode, 0.0) + work
+        if record.step == 0 and self.emulator is not None:
+            # Read after the reset: with randomised physics every episode has masses of its own.
+            self.mass_kg[record.episode] = float(self.emulator.world.total_mass_kg())
+        if record.action is not None:  # the final state starts no step: its reading is not work done
+            power = np.abs(np.asarray(record.motors.tau) * np.asarray(record.motors.qd))
+            work = float(np.nansum(power)) * self.dt
+            self.joules[record.episode] = self.joules.get(record.episode, 0.0) + work
         y = float(record.pose.pos[1]) if record.pose is not None and record.pose.tracked else math.nan
         self.y.setdefault(record.episode, []).append(y)
         if self.push is not None and self.emulator is not None and record.step == self.push_step:
@@ -116,22 +121,28 @@ class StepMeter:
 
     def clear(self) -> None:
         self.joules.clear()
+        self.mass_kg.clear()
         self.y.clear()
 
 
-#: After a push, the robot has recovered once |roll| and |pitch| stay below this for the rest of the episode.
-RECOVERED_RAD = 0.15
+#: After a push, the robot has recovered once |roll| and |pitch| stay below its own tilt before the push
+#: (the 95th percentile over the second before it, a gait rocks the body) plus this margin, rad.
+RECOVERED_MARGIN_RAD = 0.05
 
 
 def push_response(
     roll: FloatArray, pitch: FloatArray, y: FloatArray, push_step: int, dt: float
 ) -> tuple[float, float]:
     """(recovery time s, lateral drift m) after a push at ``push_step``: the time from the push until |roll| and
-    |pitch| stay below :data:`RECOVERED_RAD` to the end (NaN if never), and y at the end minus y at the push."""
-    tilt = np.maximum(np.abs(roll), np.abs(pitch))[push_step:]
+    |pitch| stay below the pre-push tilt + :data:`RECOVERED_MARGIN_RAD` to the end (NaN if never), and y at the
+    end minus y at the push."""
+    tilt_all = np.maximum(np.abs(roll), np.abs(pitch))
+    before = tilt_all[max(0, push_step - round(1.0 / dt)) : push_step]
+    threshold = (float(np.percentile(before, 95)) if len(before) else 0.0) + RECOVERED_MARGIN_RAD
+    tilt = tilt_all[push_step:]
     if not len(tilt):
         return math.nan, math.nan
-    over = np.flatnonzero(tilt >= RECOVERED_RAD)
+    over = np.flatnonzero(tilt >= threshold)
     recovery = 0.0 if not len(over) else (math.nan if over[-1] == len(tilt) - 1 else (over[-1] + 1) * dt)
     ys = np.asarray(y, dtype=np.float64)
     finite = (
@@ -157,9 +168,9 @@ def episode_metrics(
     steps = result.steps
     upright = (np.abs(obs[:, ROLL]) < UPRIGHT_RAD) & (np.abs(obs[:, PITCH]) < UPRIGHT_RAD)
     dx = np.diff(x)
-    counted = upright[:-1] & upright[1:] & np.isfinite(dx)
-    upright_steps = int(counted.sum())
-    speed = float(dx[counted].sum() / (upright_steps * dt)) if upright_steps else 0.0
+    both_upright = upright[:-1] & upright[1:]
+    counted = both_upright & np.isfinite(dx)  # a step without a pose on both sides has no speed to count
+    speed = float(dx[counted].sum() / (counted.sum() * dt)) if counted.any() else 0.0
     terms: dict[str, float] = dict.fromkeys(("forward", "accel", "roll", "front"), 0.0)
     total = 0.0
     if steps:
@@ -188,7 +199,7 @@ def episode_metrics(
         end_reason=result.reason.value,
         fell=bool(result.terminated),
         upright_speed_m_s=speed,
-        upright_fraction=float(upright_steps / steps) if steps else 0.0,
+        upright_fraction=float(both_upright.mean()) if steps else 0.0,
         distance_m=result.distance_m,
         episode_return=total,
         reward_terms=terms,
@@ -261,6 +272,18 @@ class EvaluationReport:
         }
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinite float as None: strict JSON has no NaN (jq, JavaScript, serde refuse
+    it), and a missing number (no recovery, no mass) is what it means."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def run_policies(
     config: RobotConfig,
     policies: Sequence[tuple[str, int | None, Callable[[FloatArray], FloatArray]]],
@@ -304,9 +327,6 @@ def run_policies(
             )
         meter = StepMeter(1.0 / config.rates.policy_hz, push, robot.emulator)
         loop = ControlLoop(config, robot.io, robot.clock, sink=meter)
-        if mass_kg is None and robot.emulator is not None:
-            mass_kg = robot.emulator.world.total_mass_kg()
-        mass = math.nan if mass_kg is None else mass_kg
         ask = make_ask(loop.operator) if make_ask is not None else input
         with loop.operator.signals():
             for name, env_steps, policy in policies:
@@ -323,7 +343,7 @@ def run_policies(
                             r,
                             config,
                             meter.joules.get(r.index, math.nan),
-                            mass,
+                            mass_kg if mass_kg is not None else meter.mass_kg.get(r.index, math.nan),
                             push,
                             meter.y.get(r.index, ()),
                         )
@@ -387,7 +407,7 @@ def _latest_steps(run_dir: Path) -> int | None:
     try:
         rows = read_csv(path) if path.exists() else []
         return int(rows[-1]["total_steps"]) if rows else None
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):
         return None
 
 

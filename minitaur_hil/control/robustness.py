@@ -36,10 +36,15 @@ class PushTrial:
     recovery_s: float  # at the largest force withstood
     lateral_drift_m: float
     fell_before_push: bool = False  # the policy fell on its own before the push came: no verdict
-    forces: list[dict[str, float | bool]] = field(default_factory=list)
+    interrupted: str | None = (
+        None  # an episode ended neither by the time limit nor a fall: the reason, no verdict
+    )
+    forces: list[dict[str, float | bool | str]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        from minitaur_hil.control.evaluation import json_safe
+
+        return dict(json_safe(asdict(self)))
 
 
 def push_sweep(
@@ -87,13 +92,17 @@ def push_sweep(
                     break  # the bench flow stopped (operator, pre-flight): no verdict
                 episode = report.episodes[0]
                 fell = episode.fell
+                outcome.forces.append(
+                    {"force_n": force, "fell": fell, "end_reason": episode.end_reason,
+                     "recovery_s": episode.push_recovery_s, "lateral_drift_m": episode.push_lateral_drift_m}
+                )  # fmt: skip
                 if fell and episode.steps < round(when * hz):
                     outcome.fell_before_push = True
                     break
-                outcome.forces.append(
-                    {"force_n": force, "fell": fell, "recovery_s": episode.push_recovery_s,
-                     "lateral_drift_m": episode.push_lateral_drift_m}
-                )  # fmt: skip
+                if not fell and episode.end_reason != "time_limit":
+                    # The operator, a watchdog or an error ended it: that says nothing about the push.
+                    outcome.interrupted = episode.end_reason
+                    break
                 if on_force is not None:
                     on_force(trial, force, fell)
                 if fell:
@@ -104,4 +113,6 @@ def push_sweep(
                 outcome.lateral_drift_m = episode.push_lateral_drift_m
                 force += step_n
             results.append(outcome)
+            if outcome.interrupted is not None:
+                break  # the operator or a watchdog stopped it: no further trials
     return results

@@ -183,7 +183,7 @@ _SPECS: tuple[ChannelSpec, ...] = (
     ),
     ChannelSpec(
         BASE_POSE,
-        # Foxglove's own schema name: its 3D panel draws the pose (and the path) with no configuration.
+        # Foxglove's own schema name: its 3D panel draws the pose with no configuration.
         "foxglove.PoseInFrame",
         _object(
             "PoseInFrame",

@@ -83,6 +83,8 @@ def _evaluated(ax: Axes, runs: Sequence[RunSeries]) -> None:
     if len(evaluated) > 1:
         grid = sorted({s for r in evaluated for s, _ in r.evaluation})
         curves = [np.array(r.evaluation, dtype=np.float64) for r in evaluated]
+        # Only where every run was evaluated: a run that stopped at 30k says nothing about 160k.
+        grid = [g for g in grid if all(c[0, 0] <= g <= c[-1, 0] for c in curves)]
         mean = [float(np.mean([np.interp(g, c[:, 0], c[:, 1]) for c in curves])) for g in grid]
         ax.plot(grid, mean, "-", lw=2.2, color="C3", label=f"evaluated (mean of {len(evaluated)} runs)")
 

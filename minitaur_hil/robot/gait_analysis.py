@@ -4,8 +4,8 @@ extension, rad), so the same numbers come from the emulator and the robot.
 
 Footfalls are estimated from the leg motion: a leg is in stance while its toe moves backward relative to the
 body (swing rising: positive swing moves the toe backward) with the leg extended beyond its median extension,
-i.e. while it pushes the body forward. Phase offsets are those of each leg's swing at the stride frequency,
-relative to the front-left leg. Leg order (as in the action): FL, BL, FR, BR.
+i.e. while it pushes the body forward. Phase offsets are how far each leg's swing lags the front-left leg's at
+the stride frequency. Leg order (as in the action): FL, BL, FR, BR.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ MATCH_RAD = math.pi / 6
 class GaitAnalysis:
     stride_hz: float
     duty_factor: tuple[float, ...]  # per leg, the share of the time in stance
-    phase_rad: tuple[float, ...]  # per leg, relative to FL, in [0, 2π)
+    phase_rad: tuple[float, ...]  # per leg, its lag after FL, in [0, 2π)
     gait: str  # trot, pace, bound, pronk, walk, irregular, or stand
     swing_amplitude_rad: float  # mean over the legs of half the swing's peak-to-peak (5th-95th percentile)
 
@@ -95,9 +95,13 @@ def dominant_frequency_hz(
 
 
 def estimate_stance(swing: FloatArray, extension: FloatArray) -> NDArray[np.bool_]:
-    """(T, 4) booleans: stance where the toe moves backward (swing rising) with the leg extended past its median."""
+    """(T, 4) booleans: stance where the toe moves backward (swing rising) with the leg extended past the middle
+    of its extension range (between its 5th and 95th percentiles; not the median, which would cap the duty
+    factor at one half and miss a leg held extended most of the stride)."""
     rising = np.gradient(np.asarray(swing, dtype=np.float64), axis=0) > 0.0
-    extended = np.asarray(extension) > np.nanmedian(extension, axis=0)
+    ext = np.asarray(extension, dtype=np.float64)
+    low, high = np.nanpercentile(ext, [5, 95], axis=0)
+    extended = ext > (low + high) / 2.0
     return np.asarray(rising & extended, dtype=bool)
 
 
@@ -130,7 +134,8 @@ def analyse_gait(swing: FloatArray, extension: FloatArray, dt_s: float) -> GaitA
     duty = estimate_stance(swing, extension).mean(axis=0)
     t = np.arange(len(swing)) * dt_s
     component = np.exp(-2j * math.pi * stride * t) @ _detrended(swing)
-    phase = np.mod(np.angle(component) - np.angle(component[0]), 2 * math.pi)
+    # How far each leg lags FL (the gait-diagram convention): a leg a quarter stride behind FL is at π/2.
+    phase = np.mod(np.angle(component[0]) - np.angle(component), 2 * math.pi)
     return GaitAnalysis(
         stride_hz=stride,
         duty_factor=tuple(float(d) for d in duty),
