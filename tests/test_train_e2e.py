@@ -37,13 +37,14 @@ replay_capacity = 20000
 
 
 @pytest.mark.slow
-def test_train_resume_in_emulator(tmp_path: Path) -> None:
+@pytest.mark.parametrize("schedule", [["--sync"], []], ids=["sync", "overlap"])
+def test_train_resume_in_emulator(tmp_path: Path, schedule: list[str]) -> None:
     robot = tmp_path / "robot.toml"
     robot.write_text(ROBOT_TOML)
     train = tmp_path / "train.toml"
     train.write_text(TRAIN_TOML)
     run = tmp_path / "run"
-    args = ["train", "--robot", str(robot), "--config", str(train), "--run-dir", str(run)]
+    args = ["train", "--robot", str(robot), "--config", str(train), "--run-dir", str(run), *schedule]
     runner = CliRunner()
     first = runner.invoke(app, [*args, "--steps", "100"])
     assert first.exit_code == 0, first.output
@@ -70,7 +71,13 @@ def test_train_resume_in_emulator(tmp_path: Path) -> None:
     assert int(rows[-1]["total_steps"]) >= 180
     assert int(rows[-1]["updates"]) == int(rows[-1]["total_steps"]) - 60
     versions = [int(r["policy_version"]) for r in rows if int(r["total_steps"]) > 60 + 40]
-    assert versions and all(b > a for a, b in itertools.pairwise(versions))  # fresh weights every episode
+    if schedule:  # --sync: fresh weights every episode
+        assert versions and all(b > a for a, b in itertools.pairwise(versions))
+    else:  # overlapped: the weights of the training that ended before the episode began, never older
+        assert (
+            versions and all(b >= a for a, b in itertools.pairwise(versions)) and versions[-1] > versions[0]
+        )
+        assert all(b - a <= 1 for a, b in itertools.pairwise(versions))
     assert len(Inbox(run / "replay")) == len(rows)
 
 
@@ -195,8 +202,8 @@ def test_resume_with_a_truncated_replay_file_leaves_it_out_and_goes_on(
     (stored,) = sorted((run / "replay").glob("*.msgpack"))
     damaged = stored.read_bytes()[:100]
     stored.write_bytes(damaged)
-    with caplog.at_level(logging.WARNING):
-        result = CliRunner().invoke(app, [*args, "--run-dir", str(run), "--resume"])
+    with caplog.at_level(logging.WARNING):  # --sync: the learner's warnings are logged in this process
+        result = CliRunner().invoke(app, [*args, "--run-dir", str(run), "--resume", "--sync"])
     assert result.exit_code == 0, result.output
     assert "done: 1 episodes, 10 steps, 5 updates" in " ".join(
         result.output.split()
