@@ -1,8 +1,10 @@
 """The paper's robustness test in the emulator: lateral pushes of growing force for 0.5 s during steady walking,
 until the policy falls (its SAC policy withstood 220 N, the best of 1000 PPO trials 130 N).
 
-Each trial pushes at a slightly different moment of the stride (``at_s`` plus a third of a typical 2.5 Hz stride
-per trial), because whether a push topples a trotting robot depends on which feet are down. A trial raises the
+Each trial runs an emulator of its own seed (``emulator.seed + trial``: the terrain layout and, with
+randomisation, the physics) and pushes at a slightly different moment of the stride (``at_s`` plus a third of a
+typical 2.5 Hz stride per trial), because whether a push topples a trotting robot depends on which feet are
+down. A trial raises the
 force by ``step_n`` from ``start_n`` until an episode ends in a fall (or ``max_n``); it reports the largest force
 withstood, the first force that toppled it, and the recovery time and lateral drift at the largest force
 withstood. Episodes last until ``recover_s`` after the push ends.
@@ -29,7 +31,7 @@ TRIAL_OFFSET_S = 0.13  # about a third of a 2.5 Hz stride
 
 @dataclass
 class PushTrial:
-    trial: int
+    trial: int  # also the emulator seed's offset
     at_s: float
     withstood_n: float  # the largest force that did not topple the robot (0: the first one did)
     fell_at_n: float | None  # the first force that did (None: none up to the maximum)
@@ -77,15 +79,19 @@ def push_sweep(
     steps = math.ceil((at_s + (trials - 1) * TRIAL_OFFSET_S + duration_s + recover_s) * hz)
     short = config.model_copy(update={"episode": config.episode.model_copy(update={"max_steps": steps})})
     results: list[PushTrial] = []
-    with open_robot(short, emulator_options=emulator_options) as robot:
-        for trial in range(trials):
+    for trial in range(trials):
+        # Each trial is an emulator of its own seed (terrain layout, randomised physics) and push time.
+        seeded = short.model_copy(
+            update={"emulator": short.emulator.model_copy(update={"seed": short.emulator.seed + trial})}
+        )
+        with open_robot(seeded, emulator_options=emulator_options) as robot:
             when = at_s + trial * TRIAL_OFFSET_S
             outcome = PushTrial(trial, when, 0.0, None, math.nan, math.nan)
             force = start_n
             while force <= max_n + 1e-9:
                 push = PushSpec(force, when, duration_s)
                 (report,) = run_policies(
-                    short, [(f"push {force:.0f} N", None, policy)], 1, auto_reset=True, say=lambda _: None,
+                    seeded, [(f"push {force:.0f} N", None, policy)], 1, auto_reset=True, say=lambda _: None,
                     session=robot, push=push,
                 )  # fmt: skip
                 if not report.episodes:
@@ -112,7 +118,7 @@ def push_sweep(
                 outcome.recovery_s = episode.push_recovery_s
                 outcome.lateral_drift_m = episode.push_lateral_drift_m
                 force += step_n
-            results.append(outcome)
-            if outcome.interrupted is not None:
-                break  # the operator or a watchdog stopped it: no further trials
+        results.append(outcome)
+        if outcome.interrupted is not None:
+            break  # the operator or a watchdog stopped it: no further trials
     return results
