@@ -18,6 +18,20 @@ def fixtures_dir() -> Path:
     return FIXTURES
 
 
+@pytest.fixture(scope="session")
+def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An exported policy of an untrained 16x16 actor (seed 0): the right shapes, no particular skill."""
+    pytest.importorskip("torch")
+    from minitaur_hil.rl.config import SACConfig
+    from minitaur_hil.rl.export import export_policy
+    from minitaur_hil.rl.sac import SACAgent
+
+    agent = SACAgent(112, 8, SACConfig(hidden_sizes=(16, 16)), seed=0)
+    return export_policy(
+        agent, tmp_path_factory.mktemp("policy") / "policy.npz", {"dim": 112}, {"dim": 8}, "test"
+    )
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     if os.environ.get("MINITAUR_HW") == "1":
         return

@@ -16,18 +16,6 @@ REPO = Path(__file__).resolve().parent.parent
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
-def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("torch")
-    from minitaur_hil.rl.config import SACConfig
-    from minitaur_hil.rl.export import export_policy
-    from minitaur_hil.rl.sac import SACAgent
-
-    agent = SACAgent(112, 8, SACConfig(hidden_sizes=(16, 16)), seed=0)
-    path = tmp_path_factory.mktemp("policy") / "policy.npz"
-    return export_policy(agent, path, {"dim": 112}, {"dim": 8}, "test")
-
-
 def _json(stdout: str) -> list[dict]:  # type: ignore[type-arg]
     return json.loads(stdout)  # type: ignore[no-any-return]
 

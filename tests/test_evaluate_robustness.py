@@ -73,17 +73,6 @@ def test_the_sweep_finds_the_force_that_topples_a_standing_robot(short: RobotCon
         push_sweep(load_robot_config(REPO / "examples" / "bench_robot.toml"), Stand())
 
 
-@pytest.fixture(scope="module")
-def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("torch")
-    from minitaur_hil.rl.config import SACConfig
-    from minitaur_hil.rl.export import export_policy
-    from minitaur_hil.rl.sac import SACAgent
-
-    agent = SACAgent(112, 8, SACConfig(hidden_sizes=(16, 16)), seed=0)
-    return export_policy(agent, tmp_path_factory.mktemp("p") / "p.npz", {"dim": 112}, {"dim": 8}, "test")
-
-
 def test_randomised_physics_differs_per_episode_and_a_terrain_runs(policy_file: Path) -> None:
     args = ["evaluate", "--policy", str(policy_file), "--episodes", "2", "--max-steps", "60", "--json"]
     plain = json.loads(runner.invoke(app, args).stdout)[0]["per_episode"]
