@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter
 
 from minitaur_hil.plots.runs import FloatArray, RunSeries, binned
 
@@ -95,9 +96,15 @@ def _paper_line(ax: Axes) -> None:
     )
 
 
+def _thousands(value: float, _position: int) -> str:
+    return f"{value / 1000:g}k" if abs(value) >= 1000 else f"{value:g}"
+
+
 def _finish(ax: Axes, title: str, xlabel: str, ylabel: str, legend: bool = True) -> None:
     ax.set_title(title, fontsize=10)
     ax.set_xlabel(xlabel)
+    if xlabel.startswith("control steps"):
+        ax.xaxis.set_major_formatter(FuncFormatter(_thousands))  # "80k", not "80000" running into "90000"
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     if legend:
