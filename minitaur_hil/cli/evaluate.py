@@ -414,7 +414,9 @@ def sweep_table(sweeps: "list[tuple[str, list[PushTrial]]]") -> Table:
                 "-" if t.fell_at_n is None else f"{t.fell_at_n:.0f}",
                 _fmt(t.recovery_s, ".2f"), _fmt(t.lateral_drift_m, "+.2f"),
             )  # fmt: skip
-    table.caption = "recovery: until |roll| and |pitch| stay < 0.15 rad; drift: y change after the push"
+    table.caption = (
+        "recovery: until |roll| and |pitch| are back within the pre-push tilt + 0.05 rad; drift: y change"
+    )
     return table
 
 
