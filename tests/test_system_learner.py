@@ -111,6 +111,23 @@ def test_resume_is_exact(tmp_path: Path) -> None:
     assert straight.counters == resumed.counters
 
 
+def test_an_accepted_episode_is_written_once_and_never_read_back(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    learner = make_learner(tmp_path / "run")
+    reads: list[int] = []
+    monkeypatch.setattr(learner.inbox, "read", lambda position: reads.append(position))
+    drive(learner, range(3))
+    assert reads == [] and learner.counters["episodes"] == 3 and len(learner.replay) == 90
+    assert len(Inbox(tmp_path / "run" / "replay")) == 3  # each one stored durably
+    # The replay built from the stored copies (a resume) equals the one built from the episodes as received.
+    learner.close()
+    fresh = make_learner(tmp_path / "run", resume=True)  # no checkpoint yet: rebuilt from the stored copies
+    for name in ("obs", "actions", "rewards", "next_obs"):
+        assert np.array_equal(getattr(fresh.replay, name)[:90], getattr(learner.replay, name)[:90]), name
+    fresh.close()
+
+
 def test_crash_after_receive_loses_nothing(tmp_path: Path) -> None:
     learner = make_learner(tmp_path / "run")
     drive(learner, range(2))

@@ -210,7 +210,7 @@ class Learner:
         :raises WireError: for an envelope that is not a well-formed episode of ``collector_id``'s ``seq``.
         :raises OSError: when it cannot be stored (a full disk): nothing is stored, it may be offered again.
         """
-        episode, _ = self.parse(envelope)
+        episode, transitions = self.parse(envelope)
         if (episode.collector_id, episode.seq) != (collector_id, seq):
             raise WireError(
                 f"episode of collector {episode.collector_id!r} seq {episode.seq} offered as "
@@ -218,7 +218,12 @@ class Learner:
             )
         if (collector_id, seq) in self.inbox:
             return True
+        up_to_date = self.counters["inbox_applied"] == len(self.inbox)
         self.inbox.accept(collector_id, seq, envelope)
+        if up_to_date:
+            # Stored (fsynced) once; the replay takes the episode as parsed, not read back from the disk.
+            self._ingest(episode, transitions)
+            self.counters["inbox_applied"] += 1
         self._catch_up_inbox()
         return True
 
