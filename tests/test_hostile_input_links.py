@@ -38,7 +38,8 @@ from minitaur_hil.system.pose_store import PoseStores
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Inbox, Spool
 from minitaur_hil.system.wire import ALLOWED_DTYPES, PROTOCOL_VERSION, pack
-from minitaur_hil.system.zmq_link import CollectorClient, LearnerServer, PosePublisher
+from minitaur_hil.system.zmq_clients import CollectorClient, PosePublisher
+from minitaur_hil.system.zmq_link import LearnerServer
 from tests.test_system_learner import SMALL_SAC, make_learner, synthetic_episode
 from tests.test_system_links import hello, ipc_endpoints, raw_dealer
 

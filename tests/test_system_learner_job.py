@@ -16,7 +16,8 @@ from minitaur_hil.config import config_hash, load_robot_config
 from minitaur_hil.system.episode import Episode
 from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.spool import Inbox, Spool
-from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
+from minitaur_hil.system.zmq_clients import CollectorClient
+from minitaur_hil.system.zmq_link import LearnerEndpoints
 from tests.test_system_learner import synthetic_episode as learner_episode
 from tests.test_system_links import free_port_base
 

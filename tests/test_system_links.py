@@ -27,13 +27,12 @@ from minitaur_hil.system.keys import (
 )
 from minitaur_hil.system.spool import Inbox, Spool
 from minitaur_hil.system.wire import PROTOCOL_VERSION, pack, unpack
+from minitaur_hil.system.zmq_clients import CollectorClient, PosePublisher
 from minitaur_hil.system.zmq_link import (
     MAX_POSE_BYTES,
-    CollectorClient,
     LearnerEndpoints,
     LearnerServer,
     LinkRefusedError,
-    PosePublisher,
 )
 from tests.test_system_wire import make_episode
 

@@ -31,7 +31,8 @@ from minitaur_hil.system.trainer import (
     log_attachments,
     open_robot_seeded,
 )
-from minitaur_hil.system.zmq_link import CollectorClient, LearnerEndpoints
+from minitaur_hil.system.zmq_clients import CollectorClient
+from minitaur_hil.system.zmq_link import LearnerEndpoints
 
 
 def default_collector_id(hostname: str) -> str:

@@ -12,7 +12,7 @@ from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.mocap.urls import open_source
 from minitaur_hil.system.clock import monotonic_to_common
 from minitaur_hil.system.keys import CurveKeys
-from minitaur_hil.system.zmq_link import PosePublisher
+from minitaur_hil.system.zmq_clients import PosePublisher
 
 
 def pose_message(sample: MocapSample, body_key: str) -> dict[str, object]:
