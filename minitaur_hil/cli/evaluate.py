@@ -238,7 +238,8 @@ def evaluate(
     frequency in Hz, duty factor per leg, phase offsets, its name (trot, pace, bound, pronk, walk), swing
     amplitude in rad and the cost of transport. Without --robot it runs the built-in emulator (lockstep, where
     repeated episodes of one policy are identical)."""
-    from minitaur_hil.control.evaluation import PushSpec, evaluate_policies, json_safe, run_policy_files
+    from minitaur_hil.control.evaluation import PushSpec, evaluate_policies, run_policy_files
+    from minitaur_hil.logs.codec import finite_only
 
     console = Console(highlight=False, stderr=as_json)
     err = Console(highlight=False, stderr=True)
@@ -327,7 +328,7 @@ def evaluate(
     console.print(terms_table(reports))
     console.print(gait_table(reports))
     if as_json:
-        doc = json_safe([r.to_dict() for r in reports])
+        doc = finite_only([r.to_dict() for r in reports])
         sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
     if any(r.preflight_failed for r in reports):
         raise typer.Exit(EXIT_FAILURE)

@@ -272,18 +272,6 @@ class EvaluationReport:
         }
 
 
-def json_safe(value: Any) -> Any:
-    """``value`` with every NaN or infinite float as None: strict JSON has no NaN (jq, JavaScript, serde refuse
-    it), and a missing number (no recovery, no mass) is what it means."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    return value
-
-
 def run_policies(
     config: RobotConfig,
     policies: Sequence[tuple[str, int | None, Callable[[FloatArray], FloatArray]]],

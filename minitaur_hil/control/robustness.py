@@ -44,9 +44,9 @@ class PushTrial:
     forces: list[dict[str, float | bool | str]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        from minitaur_hil.control.evaluation import json_safe
+        from minitaur_hil.logs.codec import finite_only
 
-        return dict(json_safe(asdict(self)))
+        return dict(finite_only(asdict(self)))
 
 
 def push_sweep(

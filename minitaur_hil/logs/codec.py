@@ -30,16 +30,17 @@ def _default(value: object) -> object:
     raise TypeError(f"cannot log a value of type {type(value).__name__}")
 
 
-def _finite_only(value: Any) -> Any:
-    """A copy of ``value`` with every non-finite float replaced by None (after numpy conversion)."""
+def finite_only(value: Any) -> Any:
+    """A copy of ``value`` with every non-finite float replaced by None (after numpy conversion): strict JSON
+    has no NaN, and a missing number is what a NaN means here. Also the `evaluate --json` output's rule."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {key: _finite_only(item) for key, item in value.items()}
+        return {key: finite_only(item) for key, item in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite_only(item) for item in value]
+        return [finite_only(item) for item in value]
     if isinstance(value, np.ndarray | np.generic):
-        return _finite_only(_default(value))
+        return finite_only(_default(value))
     return value
 
 
@@ -50,7 +51,7 @@ def encode_message(message: dict[str, Any], t_ns: int) -> bytes:
     try:
         text = json.dumps(message, separators=(",", ":"), allow_nan=False, default=_default)
     except ValueError:  # a NaN or infinity somewhere: rare, so the slow walk is fine
-        text = json.dumps(_finite_only(message), separators=(",", ":"), allow_nan=False, default=_default)
+        text = json.dumps(finite_only(message), separators=(",", ":"), allow_nan=False, default=_default)
     return text.encode()
 
 
