@@ -19,5 +19,6 @@ Public API (what the training system's collector builds on):
   — a device-model robot on a stand (tests, benchmarks).
 
 The rest of the robot side: ``robot.legs`` (leg model, smoothing, limits), ``robot.observation`` (12-d obs, 112-d
-input), ``robot.mdp`` (reward, termination), ``safety.supervisor`` / ``safety.safestop`` / ``safety.reasons``.
+input), ``robot.mdp`` (reward, termination), ``safety.supervisor`` / ``safety.reasons`` (the pure
+supervisor), and ``control.safestop`` (damp, then disable: the actuation procedure of every exit).
 """

@@ -41,6 +41,7 @@ from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.clock import LoopClock
 from minitaur_hil.control.devices import RobotIO
 from minitaur_hil.control.records import EpisodeBuilder, EpisodeResult, StepRecord
+from minitaur_hil.control.safestop import SafeStop, SafeStopReport
 from minitaur_hil.control.timing import CycleTiming, TimingStats, TimingSummary
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
 from minitaur_hil.robot.legs import CommandShaper, LegModel
@@ -48,7 +49,6 @@ from minitaur_hil.robot.mdp import RewardTerms, episode_outcome, step_reward
 from minitaur_hil.robot.observation import ACT_DIM, ObservationHistory, make_observation
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.safety.reasons import ReasonCode
-from minitaur_hil.safety.safestop import SafeStop, SafeStopReport
 from minitaur_hil.safety.supervisor import SafetyEvent, SafetySnapshot, Supervisor
 
 __all__ = ["ControlLoop", "LoopStatus", "Policy", "StandResult"]

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from minitaur_hil.control.safestop import SafeStopReport
 from minitaur_hil.control.timing import CycleTiming, TimingSummary
 from minitaur_hil.logs import channels
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
@@ -27,7 +28,6 @@ from minitaur_hil.robot.legs import CommandShaper
 from minitaur_hil.robot.mdp import RewardTerms
 from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM
 from minitaur_hil.safety.reasons import ReasonCode
-from minitaur_hil.safety.safestop import SafeStopReport
 from minitaur_hil.safety.supervisor import SafetyEvent
 
 __all__ = ["BoundedSink", "EpisodeBuilder", "EpisodeResult", "StepRecord"]

@@ -12,9 +12,9 @@ from minitaur_hil.can.devices import FrameEvent
 from minitaur_hil.config import SafeStopConfig
 from minitaur_hil.control.clock import LoopClock
 from minitaur_hil.control.devices import RobotIO
+from minitaur_hil.control.safestop import SafeStop
 from minitaur_hil.control.stand_rig import StandRig
 from minitaur_hil.safety.reasons import ReasonCode
-from minitaur_hil.safety.safestop import SafeStop
 
 PERIOD = 0.02
 
