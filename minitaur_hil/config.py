@@ -125,7 +125,7 @@ class RatesConfig(_Section):
 class GainsConfig(_Section):
     """MIT impedance gains for walking and standing (N·m/rad, N·m·s/rad).
 
-    The paper's kp = 0.3, kd = 0.003 are pybullet PWM units; ×8.6 N·m per unit duty (minitaur_sim.md §6) gives
+    The paper's kp = 0.3, kd = 0.003 are pybullet PWM units; ×8.6 N·m per unit duty (docs/reference/minitaur_sim.md §6) gives
     the defaults here, which the emulator maps back to the same PWM gains.
     """
 

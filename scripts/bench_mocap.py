@@ -37,7 +37,7 @@ from minitaur_hil.mocap.natnet_messages import ServerInfo, split_packet
 from minitaur_hil.mocap.natnet_server import NatNetServer, RigidBodyPose
 from minitaur_hil.mocap.natnet_session import NatNetSession
 
-FIXTURE = Path(__file__).resolve().parent.parent.parent / "shared/fixtures/natnet/mocapframe_packet_v3.bin"
+FIXTURE = Path(__file__).resolve().parent.parent / "tests/fixtures/natnet/mocapframe_packet_v3.bin"
 _RB = struct.Struct("<i3f4ffh")
 
 

@@ -87,7 +87,7 @@ def test_shipped_emulated_file_is_the_default() -> None:
     cal = default_calibration()
     assert cal.robot == "emulated"
     assert cal.motor_names() == EMULATOR_ORDER
-    # pybullet Minitaur: left-side motors are mirrored (minitaur_sim.md §3), no offsets by construction.
+    # pybullet Minitaur: left-side motors are mirrored (docs/reference/minitaur_sim.md §3), no offsets by construction.
     assert [m.direction for m in cal.motors] == [-1, -1, -1, -1, 1, 1, 1, 1]
     assert all(m.offset == 0.0 for m in cal.motors)
     assert [m.can_id for m in cal.motors] == list(range(8, 16))
@@ -315,7 +315,7 @@ def test_save_refuses_shipped_files_and_existing_file(tmp_path: Path) -> None:
         with pytest.raises(CalibrationError, match="shipped read-only calibration file"):
             save_calibration(cal, shipped / name, overwrite=True)
         assert (shipped / name).read_bytes() == before
-    # A new file beside them is the user's own (DESIGN: calibrate writes calibration/<robot>.toml).
+    # A new file beside them is the user's own (docs/DESIGN.md: calibrate writes calibration/<robot>.toml).
     assert not is_shipped_file(shipped / "my_robot.toml")
 
     target = tmp_path / "robot.toml"

@@ -1,4 +1,4 @@
-"""MIT codec against vectors worked out by hand from the bit layout (mit_motor_can.md §2, §4, §5).
+"""MIT codec against vectors worked out by hand from the bit layout (docs/reference/mit_motor_can.md §2, §4, §5).
 
 Each expected byte string below was computed on paper: raw = trunc((x - min) * (2^n - 1) / span), then
 packed p16 | v12 | kp12 | kd12 | t12 MSB first. Ranges: ±12.5 rad, ±50 rad/s, 0..500, 0..5, ±18 N·m.

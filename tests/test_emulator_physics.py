@@ -43,7 +43,7 @@ def hold(w: MinitaurWorld, angles: np.ndarray, kp: float = HOLD_KP, kd: float = 
 
 
 def legs_to_motors(swing: np.ndarray, extension: np.ndarray) -> np.ndarray:
-    """The new-generation leg model (minitaur_sim.md §10)."""
+    """The new-generation leg model (docs/reference/minitaur_sim.md §10)."""
     m = np.zeros(8)
     for i in range(4):
         s = (-1) ** (i // 2)

@@ -1,5 +1,5 @@
 """Fuzzing the NatNet and Vicon readers: random and mutated datagrams never raise out of the receive path
-and never yield a sample unless the datagram passed the consistency gate (natnet.md §14, issue 3 item 6).
+and never yield a sample unless the datagram passed the consistency gate (docs/reference/natnet.md §14, issue 3 item 6).
 
 More than 10,000 datagrams in all: random bytes with a frame header, and mutations (byte flips, int32
 overwrites with boundary values, truncation, extension) of real captured and synthetic 3.x/4.1 frames.

@@ -1,4 +1,4 @@
-"""One test per malformed-input case of natnet.md §14, through the reader's receive path.
+"""One test per malformed-input case of docs/reference/natnet.md §14, through the reader's receive path.
 
 Datagrams go into an unstarted :class:`NatNetClient` via ``handle_datagram`` (what its receive thread
 calls for every datagram), so the drop counters, flags and published samples are the user-visible ones.

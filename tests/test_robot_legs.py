@@ -15,7 +15,7 @@ actions = st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=8).map(np.array)
 
 
 def test_reference_formula() -> None:
-    # m[2i] = ext − (−1)^(i//2)·swing, m[2i+1] = ext + (−1)^(i//2)·swing (minitaur_sim.md §10).
+    # m[2i] = ext − (−1)^(i//2)·swing, m[2i+1] = ext + (−1)^(i//2)·swing (docs/reference/minitaur_sim.md §10).
     swing = np.array([0.1, -0.2, 0.3, -0.4])
     ext = np.array([2.0, 1.8, 2.2, 1.9])
     m = LegModel.leg_pose_to_motor_angles(swing, ext)

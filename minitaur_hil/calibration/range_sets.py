@@ -44,7 +44,7 @@ class RangeSet(Frozen):
         return self
 
 
-# Vendor ranges (mit_motor_can.md §6, CubeMars manual V1.0.8). Firmware versions differ: a motor whose
+# Vendor ranges (docs/reference/mit_motor_can.md §6, CubeMars manual V1.0.8). Firmware versions differ: a motor whose
 # firmware uses other ranges gets its own named set in the file's [range_sets] table.
 BUILTIN_RANGE_SETS: Mapping[str, RangeSet] = {
     "mit-default": RangeSet(p_min=-12.5, p_max=12.5, v_min=-50.0, v_max=50.0, t_min=-18.0, t_max=18.0),

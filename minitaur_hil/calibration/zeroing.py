@@ -1,7 +1,7 @@
 """The firmware zero (``FF..FE``), done safely: preconditions, the reference's warnings, verification.
 
 ``MotorBus.zero`` (drivers) sends the frame, waits out the motor's silence and checks ``|position|``. Around it
-this module adds what an operator-facing command needs (``mit_motor_can.md`` §9, "Zero"):
+this module adds what an operator-facing command needs (``docs/reference/mit_motor_can.md`` §9, "Zero"):
 
 - refuse unless the motors are disabled, every motor to be zeroed answers a zero-gain poll, reports no fault
   and is still (the zero is taken wherever the joint is at that instant);

@@ -2,7 +2,7 @@
 
 ``MotorBus`` (MIT mode) is the one implementation today. A moteus (CAN-FD, revolutions, kp/kd scales,
 latched watchdog fault) or ODrive CANSimple (cyclic broadcasts, gains out of band) backend would implement
-the same methods in SI joint units with its own lifecycle quirks behind them (``mit_motor_can.md`` §12).
+the same methods in SI joint units with its own lifecycle quirks behind them (``docs/reference/mit_motor_can.md`` §12).
 
 Usage::
 

@@ -5,7 +5,7 @@ Usage::
     b = motor_bus_budget(rate_hz=500, bitrate=1_000_000, motors=8, reply_len=8, imu_rate_hz=100)
     b.load, b.cycle_time_s, b.max_rate_hz(0.7), b.over(0.7)
 
-Worst-case bit counts (standard IDs: 47 + 8n + floor((33 + 8n) / 4), ``can_bus_budget.md`` §1): 135 bits for
+Worst-case bit counts (standard IDs: 47 + 8n + floor((33 + 8n) / 4), ``docs/reference/can_bus_budget.md`` §1): 135 bits for
 an 8-byte frame, 115 for 6 bytes. No host or adapter latency is included.
 """
 

@@ -7,7 +7,7 @@ Usage::
     motors[0].can_id, motors[0].ranges.p_max  # 8, 12.5
 
 Ranges, sign and temperature scaling are per-motor configuration, not per-model constants: firmware
-versions of the same motor model disagree (``mit_motor_can.md`` §6, §8).
+versions of the same motor model disagree (``docs/reference/mit_motor_can.md`` §6, §8).
 
 Joint side vs motor side: ``motor = direction * joint + offset`` for angles, ``motor = direction * joint``
 for velocities and torques. The bus applies this in both directions; the device models and the DBC work on
@@ -20,7 +20,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-#: Emulator (pybullet Minitaur) motor order and sign convention (``minitaur_sim.md`` §3).
+#: Emulator (pybullet Minitaur) motor order and sign convention (``docs/reference/minitaur_sim.md`` §3).
 MINITAUR_MOTOR_NAMES: tuple[str, ...] = ("FL-L", "FL-R", "BL-L", "BL-R", "FR-L", "FR-R", "BR-L", "BR-R")
 MINITAUR_MOTOR_DIRECTIONS: tuple[int, ...] = (-1, -1, -1, -1, 1, 1, 1, 1)
 
@@ -79,7 +79,7 @@ class MotorConfig(BaseModel):
     #: 6 (mbed firmware, AK V1.x) or 8 (AK V2.x: + temperature and error bytes).
     reply_len: Literal[6, 8] = 8
     #: Temperature °C = raw byte * temperature_scale + temperature_offset. Undocumented by the vendor
-    #: (``mit_motor_can.md`` §8); the default reads the raw byte as °C, like TMCC. The scale is positive (a
+    #: (``docs/reference/mit_motor_can.md`` §8); the default reads the raw byte as °C, like TMCC. The scale is positive (a
     #: hotter motor must read hotter: 0 or NaN would blind the over-temperature watchdog).
     temperature_scale: float = Field(default=1.0, gt=0.0, le=10.0)
     temperature_offset: float = Field(default=0.0, ge=-100.0, le=100.0)
@@ -114,7 +114,7 @@ class MotorConfig(BaseModel):
 
 
 class ImuConfig(BaseModel):
-    """Identifiers, byte order and staleness of the Xsens MTi-600-style CAN IMU (``can_imu.md``)."""
+    """Identifiers, byte order and staleness of the Xsens MTi-600-style CAN IMU (``docs/reference/can_imu.md``)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
@@ -124,7 +124,7 @@ class ImuConfig(BaseModel):
     sample_time_id: int = Field(default=0x005, ge=0, le=0x7FF)
     status_id: int = Field(default=0x011, ge=0, le=0x7FF)
     error_id: int = Field(default=0x001, ge=0, le=0x7FF)
-    #: Byte order is an assumption until checked on the device by tilting it (``can_imu.md`` §3).
+    #: Byte order is an assumption until checked on the device by tilting it (``docs/reference/can_imu.md`` §3).
     byte_order: Literal["big", "little"] = "big"
     #: A sample older than this (s, receive time) is reported with ``fresh = False``.
     stale_after_s: float = Field(default=0.05, gt=0, le=5.0)

@@ -16,7 +16,7 @@ Lockstep usage (physics advances once per full set of 8 commands)::
     host.on_after_frame(step)
     host.start()        # or call host.poll() from the control thread for a single-thread lockstep
 
-Firmware behaviour reproduced (``mit_motor_can.md`` §4–§11): replies packed before the command is applied,
+Firmware behaviour reproduced (``docs/reference/mit_motor_can.md`` §4–§11): replies packed before the command is applied,
 truncating conversions with wrap, enter/exit/zero per firmware profile, the stored command surviving into
 motor mode (STM32: the "initial kick"), the 25 ms command watchdog going limp while staying enabled,
 error and temperature bytes in 8-byte replies.

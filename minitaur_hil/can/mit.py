@@ -225,7 +225,7 @@ class MitCodec:
 
 
 def pack_command_raw(p: int, v: int, kp: int, kd: int, t: int) -> bytes:
-    """Pack raw fields MSB first: p 16 | v 12 | kp 12 | kd 12 | t 12 (``mit_motor_can.md`` §2)."""
+    """Pack raw fields MSB first: p 16 | v 12 | kp 12 | kd 12 | t 12 (``docs/reference/mit_motor_can.md`` §2)."""
     return _CMD.pack(p << 48 | v << 36 | kp << 24 | kd << 12 | t)
 
 

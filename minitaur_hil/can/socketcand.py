@@ -9,7 +9,7 @@ Usage::
     with SocketcandServer("virtual:robot", port=0) as server:     # or SocketcandServer(bus)
         print(server.port)       # then, in another process: open_bus(f"socketcand:127.0.0.1:{port}")
 
-Protocol subset (as the python-can 4.6 client speaks it, ``can_transports.md`` §4): ``< hi >`` alone in its
+Protocol subset (as the python-can 4.6 client speaks it, ``docs/reference/can_transports.md`` §4): ``< hi >`` alone in its
 own packet, ``< open CH >`` → ``< ok >``, ``< rawmode >`` → ``< ok >``, ``< send ID DLC b0 .. >`` from the
 client, ``< frame ID SEC.USEC HEX >`` to it. Malformed client input is counted and dropped, never raised.
 """

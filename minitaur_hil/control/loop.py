@@ -1,4 +1,4 @@
-"""The fixed-rate control loop: the core of data collection (DESIGN §3).
+"""The fixed-rate control loop: the core of data collection (docs/DESIGN.md §3).
 
 Usage (the training system's collector)::
 

@@ -4,7 +4,7 @@ must pass before motors are enabled.
 Checks: every motor replies (to limp commands: kp = kd = 0, harmless while disabled), no fault codes, motor
 temperatures below the limit, joint angles inside the limits (a folded leg would be pulled hard on enable), the
 IMU live and the robot upright, mocap live / tracked / inside the workspace, the calibration loaded, and the
-estimated bus load below ``bus.max_load`` (worst-case stuffed frame lengths, can_bus_budget.md §1–2).
+estimated bus load below ``bus.max_load`` (worst-case stuffed frame lengths, docs/reference/can_bus_budget.md §1–2).
 """
 
 from __future__ import annotations
@@ -177,7 +177,7 @@ def _temperature_row(names: list[str], temps: np.ndarray, limit: float | None) -
 
 
 def _watchdog_row(session: RobotSession) -> CheckRow:
-    """The STM32 firmware goes limp after 25 ms without a command (mit_motor_can.md §9): on hardware the bus must
+    """The STM32 firmware goes limp after 25 ms without a command (docs/reference/mit_motor_can.md §9): on hardware the bus must
     repeat set-points at least twice per watchdog period, so one late cycle does not drop the robot."""
     cfg = session.config
     period_ms = 1e3 / cfg.rates.bus_hz

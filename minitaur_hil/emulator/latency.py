@@ -2,7 +2,7 @@
 
 The world keeps one entry per sim step (newest at the write index); a delay of ``d`` seconds is ``k`` whole
 steps plus a fraction ``f``, and the delayed value is the linear interpolation between the entries ``k`` and
-``k + 1`` steps back, as in the sim-to-real Minitaur env (``minitaur_sim.md`` §7).
+``k + 1`` steps back, as in the sim-to-real Minitaur env (``docs/reference/minitaur_sim.md`` §7).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 The robot's motors are voltage-driven (PWM) brushless DC motors with a direct drive; Tan et al. (2018)
 identified a model in the PWM ("duty cycle") domain: ``pwm = -kp_pwm·(q - q_des) - kd_pwm·q̇``, clipped to
 [-1, 1], then a DC motor with back-EMF, a voltage clip and a measured current → torque table
-(``minitaur_sim.md`` §6). Our wire protocol is the MIT impedance law, which is torque-domain:
+(``docs/reference/minitaur_sim.md`` §6). Our wire protocol is the MIT impedance law, which is torque-domain:
 ``τ_cmd = kp·(p_des - θ) + kd·(v_des - ω) + t_ff`` with kp in N·m/rad, kd in N·m·s/rad and t_ff in N·m.
 
 Unit mapping (one constant, the no-load stall torque per unit duty cycle on the table's first segment)::

@@ -2,7 +2,7 @@
 
 Each range is ``(low, high)``; a range with low == high is a fixed value, and ``RandomizationRanges()`` with
 ``enabled=False`` (the default) gives the nominal robot. The v0 Minitaur env's randomiser used ±20 % masses,
-14.8–16.8 V battery, 0–0.01 viscous damping and 0.8–1.5 foot friction (``minitaur_sim.md`` §11); those are
+14.8–16.8 V battery, 0–0.01 viscous damping and 0.8–1.5 foot friction (``docs/reference/minitaur_sim.md`` §11); those are
 the values of :meth:`RandomizationRanges.minitaur_v0`.
 """
 

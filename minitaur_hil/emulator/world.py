@@ -1,6 +1,6 @@
 """The pybullet Minitaur: world, closed-chain legs, DC-motor model, latency, pushes.
 
-Conventions (``minitaur_sim.md`` §3–5):
+Conventions (``docs/reference/minitaur_sim.md`` §3–5):
 
 * Motor order FL-L, FL-R, BL-L, BL-R, FR-L, FR-R, BR-L, BR-R (pybullet joints 14, 17, 20, 23, 4, 1, 10, 7);
   the left motors are negated. Every angle, velocity and torque this class takes or returns is in the

@@ -1,4 +1,4 @@
-"""Motive's Y-up world to the robot's Z-up world and back (natnet.md §9).
+"""Motive's Y-up world to the robot's Z-up world and back (docs/reference/natnet.md §9).
 
 The change of basis is C = +90° about X: p_z = C p_y = (x, −z, y). Orientations are re-expressed in the
 new basis on both sides, R_z = C R_y Cᵀ, so a body defined in Motive with its axes along the Y-up world

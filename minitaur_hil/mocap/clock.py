@@ -1,4 +1,4 @@
-"""Mocap server clock -> local clock, from NatNet echo requests (Cristian's algorithm, natnet.md §8).
+"""Mocap server clock -> local clock, from NatNet echo requests (Cristian's algorithm, docs/reference/natnet.md §8).
 
 Each echo gives (t0 local send, server ticks at receipt, t2 local receive). The server read its clock
 somewhere in [t0, t2]; assuming the middle, offset = ticks/f − (t0 + t2)/2 with an error of at most

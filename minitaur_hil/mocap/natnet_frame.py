@@ -1,4 +1,4 @@
-"""NAT_FRAMEOFDATA codec for the NatNet 3.0/3.1/4.0 layout and the 4.1+ layout (natnet.md §5).
+"""NAT_FRAMEOFDATA codec for the NatNet 3.0/3.1/4.0 layout and the 4.1+ layout (docs/reference/natnet.md §5).
 
 Decoding walks every section (the suffix sits behind them) and applies the consistency gate: the walk
 must consume exactly the payload, and on 4.1+ every section's byte count must equal the bytes walked.

@@ -1,4 +1,4 @@
-"""NAT_FRAMEOFDATA item types, layouts and wire constants (natnet.md §5); the codec is in natnet_frame."""
+"""NAT_FRAMEOFDATA item types, layouts and wire constants (docs/reference/natnet.md §5); the codec is in natnet_frame."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ SUFFIX_TAIL = struct.Struct("<hi")  # frame params, end-of-data tag
 SUFFIX_BYTES_3 = SUFFIX_HEAD.size + SUFFIX_TAIL.size  # 46
 SUFFIX_BYTES_41 = SUFFIX_BYTES_3 + PRECISION.size  # 54
 
-# Minimal item sizes for "count x size <= remaining" checks before any loop (natnet.md §5).
+# Minimal item sizes for "count x size <= remaining" checks before any loop (docs/reference/natnet.md §5).
 MIN_MARKER_SET = 5
 MIN_SKELETON = 8
 MIN_ASSET = 12

@@ -1,6 +1,6 @@
 """NatNet packet header and the non-frame messages: connect, server info, echo, requests, model definitions.
 
-Layouts from natnet.md §3, §4, §7. Decoders raise :class:`ParseError`; encoders build whole datagrams.
+Layouts from docs/reference/natnet.md §3, §4, §7. Decoders raise :class:`ParseError`; encoders build whole datagrams.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class MessageId(IntEnum):
     UNRECOGNIZED_REQUEST = 100
 
 
-#: Some sources give NAT_UNRECOGNIZED_REQUEST as 0x100; Motive 2.1 sends 100 (natnet.md §3).
+#: Some sources give NAT_UNRECOGNIZED_REQUEST as 0x100; Motive 2.1 sends 100 (docs/reference/natnet.md §3).
 UNRECOGNIZED_REQUEST_ALT = 0x100
 
 Version = tuple[int, int, int, int]
@@ -79,7 +79,7 @@ def _name_field(name: str, raw: bytes | None) -> bytes:
 
 
 def _name_from_field(field: bytes) -> str:
-    # Real Motive leaves garbage after the NUL (natnet.md §4.2): read up to the first NUL only.
+    # Real Motive leaves garbage after the NUL (docs/reference/natnet.md §4.2): read up to the first NUL only.
     nul = field.find(b"\0")
     return (field if nul < 0 else field[:nul]).decode("utf-8", errors="replace")
 
@@ -194,7 +194,7 @@ def decode_c_string(payload: bytes) -> str:
     return (payload if nul < 0 else payload[:nul]).decode("utf-8", errors="replace")
 
 
-# -- model definitions (natnet.md §7) ----------------------------------------------------------------------
+# -- model definitions (docs/reference/natnet.md §7) ----------------------------------------------------------------------
 
 
 @dataclass(frozen=True, slots=True)

@@ -271,7 +271,7 @@ class NatNetServer:
 
     def _wire_body(self, body: RigidBodyPose, faults: NatNetFaults) -> RigidBodyData:
         if not body.tracked or body.id in faults.occluded:
-            # Motive keeps the last tracked pose and clears tracking-valid (natnet.md §6).
+            # Motive keeps the last tracked pose and clears tracking-valid (docs/reference/natnet.md §6).
             last = self._last_tracked.get(body.id)
             if last is not None:
                 return last._replace(params=0)

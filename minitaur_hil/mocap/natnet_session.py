@@ -66,7 +66,7 @@ _IGNORED_IDS = frozenset(
 
 
 def version_supported(version: tuple[int, int, int, int]) -> bool:
-    """NatNet 3.0 up to 4.x; 0.0.0.0, 2.x and 5+ are refused (natnet.md §14 case 16)."""
+    """NatNet 3.0 up to 4.x; 0.0.0.0, 2.x and 5+ are refused (docs/reference/natnet.md §14 case 16)."""
     return 3 <= version[0] < 5
 
 

@@ -1,4 +1,4 @@
-"""Vicon Tracker "UDP Object Stream" reader behind :class:`MocapSource` (vicon_qualisys.md §1).
+"""Vicon Tracker "UDP Object Stream" reader behind :class:`MocapSource` (docs/reference/vicon_qualisys.md §1).
 
 No handshake: the Vicon PC pushes one datagram per frame to a configured address. Each datagram is
 ``uint32 frame; uint8 items`` then items ``uint8 id; uint16 size; char name[24]; 3 x float64 mm;

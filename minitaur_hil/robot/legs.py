@@ -1,6 +1,6 @@
 """Leg model: policy action ↔ swing/extension ↔ the 8 motor angles, plus smoothing and limits.
 
-Convention (the pybullet "new generation" leg model, minitaur_sim.md §10; chosen because its nominal pose and
+Convention (the pybullet "new generation" leg model, docs/reference/minitaur_sim.md §10; chosen because its nominal pose and
 scales are those of the 112-d history env the paper's set-up used):
 
 * Motors 0..7 are FL-L, FL-R, BL-L, BL-R, FR-L, FR-R, BR-L, BR-R; leg i ∈ {FL, BL, FR, BR} = {0, 1, 2, 3} owns

@@ -1,4 +1,4 @@
-"""The 12-d observation and the 112-d history input of the policy (minitaur_sim.md §9, the paper).
+"""The 12-d observation and the 112-d history input of the policy (docs/reference/minitaur_sim.md §9, the paper).
 
 ``o_t = [roll, pitch, roll rate, pitch rate, m0 … m7]`` (the reactive/extended env order, :data:`OBS_NAMES`), angles
 in rad, rates in rad/s, motor angles joint side and direction corrected (robot.legs).

@@ -2,7 +2,7 @@
 
 A *terminal* reason is a property of the robot's state (it fell, it folded a leg): the learner must not bootstrap
 past it. Every other reason (time limit, a lost sensor, the operator, a host problem) says nothing about the
-state, so the transition is a truncation and the learner bootstraps (DESIGN §5: terminal vs time-limit).
+state, so the transition is a truncation and the learner bootstraps (docs/DESIGN.md §5: terminal vs time-limit).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-r"""The safety supervisor: every watchdog of DESIGN §7, each with a threshold in config, a reason code and a log entry.
+r"""The safety supervisor: every watchdog of docs/DESIGN.md §7, each with a threshold in config, a reason code and a log entry.
 
 The control loop builds one :class:`SafetySnapshot` per bus cycle from the drivers' replies, the IMU, the mocap
 pose and its own timing, and calls :meth:`Supervisor.check`; before sending new set-points it calls

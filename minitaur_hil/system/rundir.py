@@ -1,4 +1,4 @@
-"""The run directory (DESIGN §9)::
+"""The run directory (docs/DESIGN.md §9)::
 
 runs/<name>/
   config.toml        the effective robot and training config, with the run's config hash
