@@ -54,7 +54,8 @@ def test_answers() -> None:
 
 
 def test_frame_budget() -> None:
-    assert worst_case_frame_bits(8) == 135 and worst_case_frame_bits(6) == 115  # docs/reference/can_bus_budget.md §1
+    # docs/reference/can_bus_budget.md §1
+    assert worst_case_frame_bits(8) == 135 and worst_case_frame_bits(6) == 115
 
 
 def test_preflight_passes_on_a_healthy_emulator(fresh: RobotSession) -> None:
