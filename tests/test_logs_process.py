@@ -12,10 +12,10 @@ import pytest
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.episodes import iter_episode_arrays
-from minitaur_hil.logs.pipe_codec import PipeCodecError, pack, unpacker
 from minitaur_hil.logs.process_recorder import DROP_WRITER_GONE, ProcessEpisodeRecorder
 from minitaur_hil.logs.reader import read_episode
 from minitaur_hil.logs.recover import recover_file
+from minitaur_hil.msgpack_arrays import ArrayCodecError, packb, unpacker
 
 
 def test_numpy_arrays_cross_the_pipe_as_raw_little_endian_bytes() -> None:
@@ -27,8 +27,8 @@ def test_numpy_arrays_cross_the_pipe_as_raw_little_endian_bytes() -> None:
         "nan": np.array([np.nan]),
         "scalar": np.float32(0.5),
     }
-    stream = unpacker()
-    stream.feed(pack(["m", "/x", 1, values]))
+    stream = unpacker(max_buffer_bytes=1 << 20)
+    stream.feed(packb(["m", "/x", 1, values]))
     (item,) = list(stream)
     got = item[3]
     for key in ("f4", "i8_2d", "bool"):
@@ -41,14 +41,21 @@ def test_numpy_arrays_cross_the_pipe_as_raw_little_endian_bytes() -> None:
 def test_a_forged_array_header_is_refused() -> None:
     import msgpack
 
-    stream = unpacker()
-    stream.feed(msgpack.packb(msgpack.ExtType(1, b"<f8\x003\x00" + bytes(8))))  # says 3 values, has 1
-    with pytest.raises(PipeCodecError, match="needs 24 bytes"):
+    stream = unpacker(max_buffer_bytes=1 << 20)
+    # says 3 values, has 1
+    stream.feed(msgpack.packb({"__nd__": True, "dtype": "<f8", "shape": [3], "data": bytes(8)}))
+    with pytest.raises(ArrayCodecError, match="needs 24 bytes"):
         list(stream)
-    stream = unpacker()
-    stream.feed(msgpack.packb(msgpack.ExtType(1, b"|O\x001\x00" + bytes(8))))  # object arrays: never
-    with pytest.raises(PipeCodecError, match="not allowed"):
+    stream = unpacker(max_buffer_bytes=1 << 20)
+    # object arrays: never
+    stream.feed(msgpack.packb({"__nd__": True, "dtype": "|O", "shape": [1], "data": bytes(8)}))
+    with pytest.raises(ArrayCodecError, match="not allowed"):
         list(stream)
+
+
+def test_an_array_of_a_dtype_outside_the_allow_list_is_a_clear_error() -> None:
+    with pytest.raises(ArrayCodecError, match="'<U1' is not allowed"):
+        packb(["m", "/x", 1, {"names": np.array(["a", "b"])}])
 
 
 def test_the_process_recorder_writes_the_same_episode_files(tmp_path: Path) -> None:

@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Any, Self
 
 from minitaur_hil.logs import channels
-from minitaur_hil.logs.pipe_codec import pack
 from minitaur_hil.logs.queue_front import QueueFront
 from minitaur_hil.logs.recorder import RecorderStats
+from minitaur_hil.msgpack_arrays import packb
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ class ProcessEpisodeRecorder(QueueFront):
             target=self._read_reports, name="episode-recorder-reports", daemon=True
         )
         self._reader.start()
-        self._write_all(pack(["config", config]))
+        self._write_all(packb(["config", config]))
         if not self._ready.wait(start_timeout_s) or self._exited.is_set():
             self._proc.kill()
             self._proc.wait()
@@ -227,7 +227,7 @@ class ProcessEpisodeRecorder(QueueFront):
                     closing = closing or kind == "x"
                     continue
                 try:
-                    batch += pack(item)
+                    batch += packb(item)
                 except (TypeError, ValueError) as exc:  # an unloggable value: that message only
                     self._error = f"cannot pack a {item[1]!r} message: {exc}"
                     self._drop(str(item[1]) if kind == "m" else channels.CAN)

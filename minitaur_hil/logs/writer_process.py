@@ -6,6 +6,9 @@ object a line: ``{"ready": ...}`` once, ``{"file": path}`` per finished file, ``
 flush and ``{"closed": true, ...}`` at the end, each with the current counters. End of input (the parent
 closed the pipe or died, even by kill -9) finishes the files normally: a crash of the control process loses
 only what had not yet left it.
+
+Items are msgpack arrays (``["m", channel, t_ns, message]``, ``["c", t_ns, id, data, extended, rx]``, ...)
+in :mod:`minitaur_hil.msgpack_arrays`'s encoding (numpy arrays as checked raw bytes, never pickle).
 """
 
 from __future__ import annotations
@@ -19,12 +22,13 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from minitaur_hil.logs.pipe_codec import PipeCodecError, unpacker
 from minitaur_hil.logs.recorder import EpisodeRecorder
+from minitaur_hil.msgpack_arrays import unpacker
 
 log = logging.getLogger("minitaur_hil.logs.writer_process")
 _out_lock = threading.Lock()
 _parent_gone = False
+_MAX_BUFFER_BYTES = 64 * 1024 * 1024  # the largest item the pipe carries
 
 
 def _report(payload: dict[str, Any]) -> None:
@@ -54,7 +58,7 @@ def _dispatch(rec: EpisodeRecorder, item: list[Any]) -> bool:
     """Apply one item; True at the closing item. A malformed item is reported and skipped."""
     try:
         return _apply(rec, item)
-    except (PipeCodecError, IndexError, TypeError, ValueError) as exc:
+    except (IndexError, TypeError, ValueError) as exc:  # ValueError: also msgpack_arrays.ArrayCodecError
         log.error("skipped a malformed item: %s", exc)
         return False
 
@@ -75,7 +79,7 @@ def _apply(rec: EpisodeRecorder, item: list[Any]) -> bool:
     elif kind == "x":
         return True
     else:
-        raise PipeCodecError(f"unknown item kind {kind!r}")
+        raise ValueError(f"unknown item kind {kind!r}")
     return False
 
 
@@ -83,7 +87,7 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING, format="log writer process: %(levelname)s %(message)s")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the log ends
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # finish the files, then go
-    stream = unpacker()
+    stream = unpacker(max_buffer_bytes=_MAX_BUFFER_BYTES)
     items = iter(stream)
     config: dict[str, Any] | None = None
     while config is None:
