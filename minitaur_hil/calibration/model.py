@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import tomllib
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -36,6 +35,7 @@ from pydantic import (
 
 from minitaur_hil import __version__
 from minitaur_hil.calibration.range_sets import BUILTIN_RANGE_SETS, FiniteFloat, Frozen, RangeSet
+from minitaur_hil.durable import write_atomic
 
 __all__ = [
     "BUILTIN_RANGE_SETS",
@@ -403,7 +403,7 @@ def shipped_calibration_dir() -> Path | None:
 
 
 def save_calibration(cal: Calibration, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
-    """Write ``cal`` atomically (temporary file, then rename) and return the path written.
+    """Write ``cal`` atomically (:func:`minitaur_hil.durable.write_atomic`) and return the path written.
 
     :raises CalibrationError: when ``path`` is a shipped read-only file, or exists and ``overwrite`` is False.
     """
@@ -417,17 +417,7 @@ def save_calibration(cal: Calibration, path: str | os.PathLike[str], *, overwrit
         raise CalibrationError(f"{target}: exists; pass overwrite=True (CLI: --force) to replace it")
     text = dump_calibration(cal)
     target.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as out:
-            out.write(text)
-            out.flush()
-            os.fsync(out.fileno())
-        Path(tmp_name).replace(target)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    return target
+    return write_atomic(target, text)
 
 
 def shipped_calibration(filename: str) -> Calibration:

@@ -16,6 +16,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
+from minitaur_hil.durable import fsync_dir
 from minitaur_hil.logs.channels import CHANNELS, MESSAGE_ENCODING, SCHEMA_ENCODING
 
 PART_SUFFIX = ".part"
@@ -35,20 +36,6 @@ _MEDIA_TYPES = {
 def media_type(name: str) -> str:
     """A media type for an attachment, from its file name."""
     return _MEDIA_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
-
-
-def fsync_dir(path: Path) -> None:
-    """fsync a directory so that a rename in it survives a power cut (no-op where unsupported)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def free_log_path(directory: Path, stem: str) -> Path:

@@ -20,7 +20,8 @@ from mcap.records import Attachment, Channel, DataEnd, Footer, Header, McapRecor
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from minitaur_hil.logs.mcap_file import LIBRARY, PART_SUFFIX, free_log_path, fsync_dir
+from minitaur_hil.durable import fsync_dir
+from minitaur_hil.logs.mcap_file import LIBRARY, PART_SUFFIX, free_log_path
 
 log = logging.getLogger(__name__)
 

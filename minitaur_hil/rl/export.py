@@ -8,14 +8,13 @@ version, the observation and action specs, the config hash, the layer sizes and 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from minitaur_hil.rl._durable import atomic_open
 from minitaur_hil.rl.numpy_policy import POLICY_FORMAT, POLICY_FORMAT_VERSION
 
 if TYPE_CHECKING:
@@ -87,14 +86,6 @@ def export_policy(
     arrays = policy_arrays(agent, obs_spec, action_spec, config_hash)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy stubs read ** as allow_pickle
-            f.flush()
-            os.fsync(f.fileno())
-        Path(tmp).replace(out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(out) as f:
+        np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy stubs read ** as allow_pickle
     return out

@@ -17,13 +17,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from minitaur_hil.rl._durable import atomic_open, fsync_dir
 
 FORMAT_VERSION = 1
 _FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")
@@ -86,14 +87,6 @@ def make_episode(
         if not np.isfinite(arr).all():
             raise ValueError(f"non-finite values in {name}")
     return Episode(o, a, r, no, term, trunc)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _sha256(path: Path) -> str:
@@ -307,7 +300,7 @@ class ReplayBuffer:
             for f in (self.path / "episodes").glob(".tmp-*"):
                 f.unlink()
             (self.path / "index.jsonl").unlink(missing_ok=True)
-            _fsync_dir(self.path)
+            fsync_dir(self.path)
         self.transitions_added = 0
         self.episodes_added = 0
         self._pending = []
@@ -356,9 +349,8 @@ class ReplayBuffer:
             if found != meta:
                 raise ValueError(f"replay at {root} has {found}, expected {meta}")
         else:
-            tmp = meta_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(meta))
-            tmp.replace(meta_path)
+            with atomic_open(meta_path) as fh:
+                fh.write(json.dumps(meta).encode())
         records = self._read_index(root)
         # Adopt files whose index line was lost (killed between rename and index append).
         known = {r["file"] for r in records}
@@ -417,9 +409,8 @@ class ReplayBuffer:
         if len(records) != len(lines):
             # Rewrite without the torn tail so later appends start on a clean line; the episode whose line
             # was torn is adopted again from its file.
-            tmp = index.with_suffix(".tmp")
-            tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-            tmp.replace(index)
+            with atomic_open(index) as fh:
+                fh.write("".join(json.dumps(r, sort_keys=True) + "\n" for r in records).encode())
         return records
 
     @staticmethod
@@ -439,16 +430,7 @@ class ReplayBuffer:
     def _write_episode(self, root: Path, episode_id: int, start: int, ep: Episode) -> None:
         name = f"{episode_id:08d}.npz"
         final = root / "episodes" / name
-        fd, tmp_name = tempfile.mkstemp(dir=root / "episodes", prefix=".tmp-", suffix=".npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **{name_: getattr(ep, name_) for name_ in _FIELDS})
-                f.flush()
-                os.fsync(f.fileno())
-            Path(tmp_name).replace(final)
-        except BaseException:
-            Path(tmp_name).unlink(missing_ok=True)
-            raise
-        _fsync_dir(root / "episodes")
+        with atomic_open(final) as f:
+            np.savez(f, **{name_: getattr(ep, name_) for name_ in _FIELDS})
         rec = {"id": episode_id, "file": name, "start": start, "length": len(ep), "sha256": _sha256(final)}
         self._append_index(root, rec)

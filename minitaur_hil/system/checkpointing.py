@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from minitaur_hil.durable import copy_atomic
 from minitaur_hil.system.trainer import TrainerError
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ def save_run_checkpoint(learner: Learner, extra: dict[str, Any]) -> Path:
     )
     episodes = learner.counters["episodes"]
     if episodes and episodes % learner.train.checkpoint_keep_every == 0:
-        shutil.copyfile(target, target.with_name(f"episode_{episodes:06d}.pt"))
+        copy_atomic(target, target.with_name(f"episode_{episodes:06d}.pt"))
     return target
 
 

@@ -11,9 +11,10 @@ import datetime
 import ipaddress
 import os
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
+
+from minitaur_hil.durable import copy_atomic
 
 
 class CurveKeyError(ValueError):
@@ -117,11 +118,7 @@ def allow_client(allow_dir: Path, public_key_file: Path) -> Path:
     target = allow_dir / public_key_file.name
     if not target.name.endswith(".key"):
         target = target.with_name(target.name + ".key")  # the authenticator reads *.key only
-    tmp = target.with_name(f".{target.name}.tmp")
-    shutil.copyfile(public_key_file, tmp)
-    tmp.chmod(0o644)
-    tmp.replace(target)
-    return target
+    return copy_atomic(public_key_file, target, mode=0o644)
 
 
 def load_keypair(secret_file: Path) -> tuple[bytes, bytes]:

@@ -8,10 +8,10 @@ buffer can always be rebuilt from it) and deduplicates by (collector_id, seq).
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
+from minitaur_hil.durable import write_atomic  # also spool.write_atomic for callers (and tests that patch it)
 from minitaur_hil.system.wire import WireError, pack, unpack
 
 # A letter or digit first (so never "." or "..", a hidden file or an option), then letters, digits, _ . -
@@ -40,26 +40,6 @@ def check_collector_id(collector_id: object) -> str:
             "digit, hold no '__' and not end in '_'"
         )
     return collector_id
-
-
-def write_atomic(path: Path, payload: bytes) -> None:
-    """Write ``payload`` to ``path`` through a temporary file, fsynced, then renamed. On failure (a full
-    disk) the temporary file is removed and the error raised: ``path`` is left as it was."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with tmp.open("wb") as fh:
-            fh.write(payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    tmp.replace(path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 class Spool:

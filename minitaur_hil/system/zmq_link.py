@@ -28,8 +28,9 @@ from typing import Any, Self
 
 import zmq
 
+from minitaur_hil.durable import write_atomic
 from minitaur_hil.system.keys import CurveKeys, EndpointError, require_curve_off_loopback, tcp_endpoint
-from minitaur_hil.system.spool import CollectorIdError, check_collector_id, write_atomic
+from minitaur_hil.system.spool import CollectorIdError, check_collector_id
 from minitaur_hil.system.wire import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, WireError, pack, unpack
 
 __all__ = ["COLLECTOR_KEYS_FILE", "EndpointError", "LearnerEndpoints", "LearnerServer", "LinkRefusedError"]
