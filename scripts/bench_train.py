@@ -132,14 +132,16 @@ def main() -> None:
             f"{'steps':>8} {'episodes':>9} {'mean speed m/s':>15} {'best speed m/s':>15} {'mean return':>12}"
         )
         bins: dict[int, list[dict[str, str]]] = defaultdict(list)
-        for row in r["rows"]:
+        count: dict[int, int] = {}  # episodes so far at the end of each bin (rows are one per episode)
+        for n, row in enumerate(r["rows"], start=1):
             bins[(int(row["total_steps"]) - 1) // args.bin].append(row)
+            count[(int(row["total_steps"]) - 1) // args.bin] = n
         for b in sorted(bins):
             rs = bins[b]
             speeds = [float(x["speed_m_s"]) for x in rs]
             returns = [float(x["return"]) for x in rs]
             print(
-                f"{(b + 1) * args.bin:>8} {int(rs[-1]['episode']):>9} {sum(speeds) / len(speeds):>15.3f} "
+                f"{(b + 1) * args.bin:>8} {count[b]:>9} {sum(speeds) / len(speeds):>15.3f} "
                 f"{max(speeds):>15.3f} {sum(returns) / len(returns):>12.3f}"
             )
         print(f"{'part (this process)':<40} {'seconds':>9} {'share of wall':>14} {'calls':>9}")

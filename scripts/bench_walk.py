@@ -120,7 +120,7 @@ def summarise(runs: Path, seeds: list[int], target: float, milestones: tuple[int
         rows = metrics(runs, seed)
         points = snapshot_speeds(reports)
         first = next((steps for steps, speed in points if speed >= target), None)
-        episodes_at = {int(r["total_steps"]): int(r["episode"]) for r in rows}
+        episodes_at = {int(r["total_steps"]): n for n, r in enumerate(rows, start=1)}  # one row per episode
         falls = sum(int(r["terminated"]) for r in rows)
         per_seed[seed] = {
             "points": points,

@@ -257,22 +257,22 @@ def test_a_stop_during_the_reset_is_a_clean_operator_stop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """SIGTERM (a scheduler's time limit) between episodes: exit 3, one line, nothing stored, resumable."""
-    from minitaur_hil.system.bench_flow import BenchFlow
+    from minitaur_hil.control.operator_flow import OperatorFlow
 
     robot, train, run = tmp_path / "robot.toml", tmp_path / "train.toml", tmp_path / "run"
     robot.write_text(ROBOT_TOML)
     train.write_text(TRAIN_TOML)
     args = ["train", "--robot", str(robot), "--config", str(train), "--run-dir", str(run)]
-    reset = BenchFlow.reset_before_episode
+    reset = OperatorFlow.reset_before_episode
     resets: list[int] = []
 
-    def reset_then_sigterm(self: BenchFlow) -> None:
+    def reset_then_sigterm(self: OperatorFlow) -> None:
         reset(self)
         resets.append(1)
         if len(resets) == 2:
             os.kill(os.getpid(), signal.SIGTERM)  # lands in the operator's handler, before the next stand-up
 
-    monkeypatch.setattr(BenchFlow, "reset_before_episode", reset_then_sigterm)
+    monkeypatch.setattr(OperatorFlow, "reset_before_episode", reset_then_sigterm)
     runner = CliRunner()
     stopped = runner.invoke(app, [*args, "--steps", "1000"])
     assert stopped.exit_code == 3, stopped.output
@@ -284,7 +284,7 @@ def test_a_stop_during_the_reset_is_a_clean_operator_stop(
     monkeypatch.undo()
     resumed = runner.invoke(app, [*args, "--steps", "21", "--resume"])
     assert resumed.exit_code == 0, resumed.output
-    assert [int(r["episode"]) for r in read_csv(run / "metrics.csv")] == [1, 2]
+    assert [int(r["episode"]) for r in read_csv(run / "metrics.csv")] == [0, 1]
     assert len(Inbox(run / "replay")) == 2
 
 

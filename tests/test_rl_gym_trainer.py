@@ -67,7 +67,7 @@ def test_resume_from_run_dir_matches_uninterrupted(tmp_path: Path) -> None:
     for a, b in zip(params(full.agent), params(resumed.agent), strict=True):
         assert torch.equal(a, b)
     rows = list(csv.DictReader((tmp_path / "b" / "metrics.csv").open()))
-    assert [int(float(r["episode"])) for r in rows] == [1, 2, 3]
+    assert [int(float(r["episode"])) for r in rows] == [0, 1, 2]
     assert all(np.isfinite(float(rows[-1][k])) for k in ("critic_loss", "alpha", "entropy", "q1"))
 
 

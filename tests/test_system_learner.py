@@ -86,7 +86,7 @@ def test_duplicates_ignored_and_metrics_written(tmp_path: Path) -> None:
     assert learner.counters["episodes"] == 3 and learner.counters["env_steps"] == 90
     assert learner.counters["updates"] == 90 - 20
     rows = read_csv(tmp_path / "run" / "metrics.csv")
-    assert [r["episode"] for r in rows] == ["1", "2", "3"]
+    assert [r["episode"] for r in rows] == ["0", "1", "2"]
     assert len(read_csv(tmp_path / "run" / "updates.csv")) == 70
     with pytest.raises(FileExistsError, match="--resume"):
         make_learner(tmp_path / "run")

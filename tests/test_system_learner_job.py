@@ -93,7 +93,7 @@ def test_learner_kill9_and_restart_lose_nothing(tmp_path: Path) -> None:
     inbox = Inbox(run / "replay")
     assert sorted(seq for _, seq in inbox._seen) == list(range(6))
     rows = read_csv(run / "metrics.csv")
-    assert [int(r["episode"]) for r in rows] == [1, 2, 3, 4, 5, 6]  # no row written twice after the restart
+    assert [int(r["episode"]) for r in rows] == [0, 1, 2, 3, 4, 5]  # no row written twice after the restart
     assert int(rows[-1]["total_steps"]) == 180
     updates = read_csv(run / "updates.csv")
     assert [int(u["update"]) for u in updates] == list(range(1, 161))  # caught up, each update logged once

@@ -67,7 +67,7 @@ def test_train_resume_in_emulator(tmp_path: Path, schedule: list[str]) -> None:
     assert resumed.exit_code == 0, resumed.output
     rows = read_csv(run / "metrics.csv")
     episodes = [int(r["episode"]) for r in rows]
-    assert episodes == list(range(1, len(rows) + 1))  # the counters continue, none repeated
+    assert episodes == list(range(len(rows)))  # counted from 0 like the prompts; continued, none repeated
     assert int(rows[-1]["total_steps"]) >= 180
     assert int(rows[-1]["updates"]) == int(rows[-1]["total_steps"]) - 60
     versions = [int(r["policy_version"]) for r in rows if int(r["total_steps"]) > 60 + 40]

@@ -54,7 +54,7 @@ def both(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def test_both_schedules_keep_the_utd_accounting(both: dict[str, Path]) -> None:
     for root in both.values():
         table = rows(root)
-        assert [int(r["episode"]) for r in table] == list(range(1, 6))
+        assert [int(r["episode"]) for r in table] == list(range(5))
         last = table[-1]
         # Every update owed for the data and none ahead of it: UTD 1 × the steps past learning_starts.
         assert int(last["updates"]) == int(last["total_steps"]) - LEARNING_STARTS

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.preflight import PreflightReport
     from minitaur_hil.control.records import EpisodeResult, StepRecord
-    from minitaur_hil.control.session import RobotSession
+    from minitaur_hil.control.opened_robot import OpenedRobot
     from minitaur_hil.safety.operator import OperatorStop
 
 __all__ = [
@@ -282,7 +282,7 @@ def run_policies(
     say: Callable[[str], None] = print,
     show_preflight: Callable[[PreflightReport], None] | None = None,
     on_report: Callable[[EvaluationReport], None] | None = None,
-    session: RobotSession | None = None,
+    session: OpenedRobot | None = None,
     mass_kg: float | None = None,
     push: PushSpec | None = None,
     emulator_options: dict[str, Any] | None = None,
@@ -300,9 +300,9 @@ def run_policies(
     """
     from contextlib import nullcontext
 
-    from minitaur_hil.control.bench import run_bench
     from minitaur_hil.control.loop import ControlLoop
-    from minitaur_hil.control.session import open_robot
+    from minitaur_hil.control.operator_flow import run_episodes
+    from minitaur_hil.control.opened_robot import open_robot
 
     reports: list[EvaluationReport] = []
     opened = (
@@ -319,7 +319,7 @@ def run_policies(
         with loop.operator.signals():
             for name, env_steps, policy in policies:
                 meter.clear()
-                run = run_bench(
+                run = run_episodes(
                     robot, loop, policy, episodes, auto_reset=auto_reset,
                     first_index=config.legs.smoothing_episodes, ask=ask, say=say, show_preflight=show_preflight,
                 )  # fmt: skip

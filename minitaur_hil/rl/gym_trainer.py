@@ -218,7 +218,7 @@ def train_gymnasium(
                 run_updates(ep_len * cfg.utd_ratio, sums)
             counters["episodes"] += 1
             record: dict[str, float] = {
-                "episode": float(counters["episodes"]),
+                "episode": float(counters["episodes"] - 1),  # the episode's index, from 0
                 "env_steps": float(counters["env_steps"]),
                 "updates": float(counters["updates"]),
                 "return": ep_return,

@@ -14,25 +14,27 @@ import re
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import tomli_w
 
 from minitaur_hil.config import RobotConfig, config_hash
 from minitaur_hil.safety.operator import OperatorStop
+from minitaur_hil.system.episode_loop import (
+    NextPolicy,
+    TrainerError,
+    collector_seed,
+    log_attachments,
+    run_collection,
+)
 from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import CollectorIdError, Spool, check_collector_id, write_atomic
-from minitaur_hil.system.trainer import (
-    MAX_EMPTY_IN_A_ROW,
-    TrainerError,
-    collector_seed,
-    exploration_rng,
-    log_attachments,
-    open_robot_seeded,
-)
 from minitaur_hil.system.zmq_clients import CollectorClient
 from minitaur_hil.system.zmq_link import LearnerEndpoints
+
+if TYPE_CHECKING:
+    from minitaur_hil.system.collector import CollectedEpisode
 
 
 def default_collector_id(hostname: str) -> str:
@@ -62,6 +64,49 @@ def load_next_seq(run: RunDir, collector_id: str, spool: Spool) -> int:
     return spool.next_seq(floor)
 
 
+class _LinkSink:
+    """`collect`'s weights source and episode sink: the newest weights the learner sent, and the spool."""
+
+    def __init__(
+        self, client: CollectorClient, spool: Spool, run: RunDir, collector_id: str, cfg_hash: str, seq: int,
+        max_episodes: int | None, stop: threading.Event, console: Any | None,
+    ) -> None:  # fmt: skip
+        self.client, self.spool, self.run, self.collector_id = client, spool, run, collector_id
+        self.cfg_hash, self.seq, self.max_episodes, self.stop = cfg_hash, seq, max_episodes, stop
+        self.console = console
+        self.weights: dict[str, Any] | None = None
+        self.stored = 0
+
+    def next_index(self) -> int:
+        return self.seq
+
+    def wants_more(self) -> bool:
+        return not self.stop.is_set() and (self.max_episodes is None or self.stored < self.max_episodes)
+
+    def next_policy(self, index: int) -> NextPolicy:
+        self.client.service()
+        latest = self.client.poll_weights()
+        if latest is not None:
+            self.weights = latest
+        if self.weights is None:
+            return NextPolicy(None)
+        age = max(0.0, time.time() - float(self.weights["created_t"]))
+        return NextPolicy(self.weights["policy"], int(self.weights["policy_version"]), age)
+
+    def store(self, collected: CollectedEpisode) -> None:
+        episode = collected.episode
+        assert episode is not None
+        self.client.send_episode(self.seq, episode.to_envelope(self.cfg_hash))
+        self.seq += 1
+        write_atomic(_state_path(self.run, self.collector_id), json.dumps({"next_seq": self.seq}).encode())
+        self.stored += 1
+        if self.console is not None:
+            self.console.print(
+                f"episode {self.seq - 1}: {episode.steps} steps, {episode.end_reason}, policy v{episode.policy_version} "
+                f"(age {episode.policy_age_s:.1f} s), spooled {len(self.spool)}"
+            )
+
+
 def run_collector(
     robot: RobotConfig,
     run_root: Path,
@@ -78,18 +123,16 @@ def run_collector(
     handshake_wait_s: float = 2.0,
 ) -> int:
     """Collect until stopped (or ``max_episodes``); returns the number of episodes collected."""
+    from minitaur_hil.control.operator_flow import RunStopError, check_auto_reset
     from minitaur_hil.logs.recorder_api import open_recorder
-    from minitaur_hil.robot.observation import ACT_DIM
-    from minitaur_hil.system.bench_flow import BenchFlow, RunStopError
-    from minitaur_hil.system.collector import Collector
-    from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
 
     try:
         check_collector_id(collector_id)
+        check_auto_reset(auto_reset, robot.is_emulated)
     except CollectorIdError as exc:
         raise TrainerError(f"--id: {exc}", 2) from exc
-    if auto_reset and not robot.is_emulated:
-        raise TrainerError("--auto-reset is for the emulator only: on the robot a person resets it", 2)
+    except RunStopError as exc:
+        raise TrainerError(str(exc), exc.exit_code) from exc
     run = RunDir(run_root)
     run.root.mkdir(parents=True, exist_ok=True)
     cfg_hash = config_hash(robot)
@@ -102,76 +145,24 @@ def run_collector(
         {"config_hash": cfg_hash, "collector": collector_id},
         writer="thread" if robot.is_emulated else "process",
     )
-    operator = OperatorStop()
     stop = stop or threading.Event()
-    weights: dict[str, Any] | None = None
-    collected = 0
-    empty_in_a_row = 0
+    say = console.print if console is not None else print
+    job = _LinkSink(client, spool, run, collector_id, cfg_hash, seq, max_episodes, stop, console)
     try:
         # A short wait for the handshake, so a collector with the wrong config fails before it moves the
         # robot; a learner that is simply away is not waited for.
         deadline = time.monotonic() + handshake_wait_s
         while not client.connected and time.monotonic() < deadline:
             client.service(timeout_s=0.05)
-        with (
-            operator.signals(),
-            open_robot_seeded(robot, collector_seed(seed, collector_id) + seq) as session,
-        ):
-            say = console.print if console is not None else print
-            flow = BenchFlow(session, operator, auto_reset, ask=input, say=say)
-            collector = Collector(session, robot, collector_id, recorder, operator=operator)
-            try:
-                flow.before_first()
-                while not stop.is_set():
-                    if max_episodes is not None and collected >= max_episodes:
-                        break
-                    client.service()
-                    latest = client.poll_weights()
-                    if latest is not None:
-                        weights = latest
-                    rng = exploration_rng(seed, seq, collector_id)
-                    policy: Any
-                    if weights is None:
-                        policy, age = UniformRandomPolicy(ACT_DIM, rng), 0.0
-                    else:
-                        policy = GaussianNumpyPolicy(weights["policy"], rng, int(weights["policy_version"]))
-                        age = max(0.0, time.time() - float(weights["created_t"]))
-                    flow.reset_before_episode()
-                    done = collector.run_episode(
-                        policy, episode_index=seq, seq=seq, policy_version=policy.version, policy_age_s=age
-                    )
-                    if done.episode is None:  # a stop or a trip before the first step: nothing to send
-                        say(done.no_steps_line())
-                        empty_in_a_row += 1
-                        more = max_episodes is None or collected < max_episodes
-                        if not flow.after_episode(done.result, seq, more):
-                            break
-                        if auto_reset and empty_in_a_row >= MAX_EMPTY_IN_A_ROW:
-                            raise TrainerError(
-                                f"{empty_in_a_row} episodes in a row ended before their first step; the last: "
-                                f"{done.no_steps_line()}"
-                            )
-                        continue
-                    empty_in_a_row = 0
-                    client.send_episode(seq, done.episode.to_envelope(cfg_hash))
-                    seq += 1
-                    write_atomic(_state_path(run, collector_id), json.dumps({"next_seq": seq}).encode())
-                    collected += 1
-                    more = max_episodes is None or collected < max_episodes
-                    if not flow.after_episode(done.result, seq, more):
-                        break
-                    if console is not None:
-                        console.print(
-                            f"episode {seq - 1}: {done.episode.steps} steps, {done.episode.end_reason}, "
-                            f"policy v{policy.version} (age {age:.1f} s), spooled {len(spool)}"
-                        )
-            finally:
-                collector.close()
-        client.flush(flush_timeout_s)
-    except RunStopError as exc:
-        client.flush(flush_timeout_s)
-        raise TrainerError(str(exc), exc.exit_code) from exc
+        try:
+            run_collection(
+                robot, collector_id=collector_id, seed=seed, emulator_seed=collector_seed(seed, collector_id) + seq,
+                recorder=recorder, operator=OperatorStop(), source=job, sink=job, auto_reset=auto_reset, say=say,
+                announce=False,
+            )  # fmt: skip
+        finally:
+            client.flush(flush_timeout_s)
     finally:
         client.close()
         recorder.close()
-    return collected
+    return job.stored

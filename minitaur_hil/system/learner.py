@@ -126,6 +126,21 @@ def check_transitions(tr: Transitions) -> Transitions:
     return tr
 
 
+def _episodes_written(path: Path) -> int:
+    """How many episodes a run's metrics.csv already has a row for. Rows carry the episode's index, counted from
+    0; files written before that change counted from 1, and their last value is already the count."""
+    if not path.exists():
+        return 0
+    from minitaur_hil.system.metrics import read_csv
+
+    rows = read_csv(path)
+    try:
+        first, last = int(rows[0]["episode"]), int(rows[-1]["episode"])
+    except (IndexError, KeyError, ValueError):
+        return 0
+    return last if first == 1 else last + 1
+
+
 def _last_int(path: Path, column: str) -> int:
     """The last row's ``column`` of a metrics CSV (0 when there is none)."""
     if not path.exists():
@@ -173,7 +188,7 @@ class Learner:
         self._pending_rows: list[dict[str, Any]] = []
         self.unusable_episodes = 0
         # After a crash, episodes past the last checkpoint are ingested again: their rows are already written.
-        self._rows_done = _last_int(run.metrics, "episode")
+        self._rows_done = _episodes_written(run.metrics)
         self._updates_done = _last_int(run.updates, "update")
         self.episodes_log = CsvLog(run.metrics, EPISODE_COLUMNS)
         self.updates_log = CsvLog(run.updates, UPDATE_COLUMNS)
@@ -269,7 +284,7 @@ class Learner:
                         ep.index, ep.collector_id, tr.stale_steps)  # fmt: skip
         self._pending_rows.append(
             {
-                "episode": self.counters["episodes"],
+                "episode": self.counters["episodes"] - 1,  # this episode's index in the run, from 0
                 "collector": ep.collector_id,
                 "seq": ep.seq,
                 "steps": ep.steps,
@@ -325,9 +340,9 @@ class Learner:
 
     def _finish_row(self, row: dict[str, Any], wall_s: float, update_s: float) -> None:
         self._fill_row(row, wall_s, update_s)
-        if int(row["episode"]) > self._rows_done:
+        if int(row["episode"]) >= self._rows_done:
             self.episodes_log.write(row)
-            self._rows_done = int(row["episode"])
+            self._rows_done = int(row["episode"]) + 1
 
     def _fill_row(self, row: dict[str, Any], wall_s: float, update_s: float) -> None:
         u = self.last_update

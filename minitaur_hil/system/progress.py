@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import Any, Self
@@ -52,8 +53,9 @@ class TrainProgress:
                 self._progress.start()
 
     def say(self, text: str) -> None:
+        """Print plain text: no rich markup, so a message's "[...]" shows as written."""
         if self.console is not None:
-            self.console.print(text)
+            self.console.print(text, markup=False, highlight=False)
         else:
             sys.stdout.write(text + "\n")
 
@@ -68,9 +70,22 @@ class TrainProgress:
         self._t_last = now
         if self._progress is None:
             return
-        info = (
-            f"ep {counters['episodes']} | R {float(row.get('return', 0.0)):+.3f} | "
-            f"v {float(row.get('speed_m_s', 0.0)):+.3f} m/s | alpha {float(row.get('alpha', float('nan'))):.3g} | "
-            f"H {float(row.get('entropy', float('nan'))):+.2f} | {per_episode:.1f} s/ep | {row.get('end_reason', '')}"
+        self._progress.update(
+            self._task, completed=min(counters["env_steps"], self._total), info=episode_info(row, per_episode)
         )
-        self._progress.update(self._task, completed=min(counters["env_steps"], self._total), info=info)
+
+
+def episode_info(row: dict[str, Any], per_episode_s: float) -> str:
+    """The bar's text for one metrics row: the episode's index (from 0, as the prompts and metrics.csv count),
+    return, speed, and alpha and entropy once learning has produced them (nothing shown before that)."""
+    parts = [
+        f"ep {int(row.get('episode', 0))}",
+        f"R {float(row.get('return', 0.0)):+.3f}",
+        f"v {float(row.get('speed_m_s', 0.0)):+.3f} m/s",
+    ]
+    for label, key, spec in (("alpha", "alpha", ".3g"), ("H", "entropy", "+.2f")):
+        value = float(row.get(key, math.nan))
+        if math.isfinite(value) and int(row.get("updates", 0)) > 0:
+            parts.append(f"{label} {value:{spec}}")
+    parts += [f"{per_episode_s:.1f} s/ep", str(row.get("end_reason", ""))]
+    return " | ".join(parts)

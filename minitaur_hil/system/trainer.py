@@ -10,30 +10,45 @@ and stops after its checkpoint; ``--resume`` continues where it stopped.
 from __future__ import annotations
 
 import time
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from minitaur_hil.config import RobotConfig, config_hash
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.config import TrainConfig, run_config_hash
+from minitaur_hil.system.episode_loop import (
+    MAX_EMPTY_IN_A_ROW,
+    NextPolicy,
+    TrainerError,
+    collector_seed,
+    exploration_rng,
+    log_attachments,
+    open_robot_seeded,
+    run_collection,
+)
 from minitaur_hil.system.rundir import RunDir
-from minitaur_hil.system.schedules import Schedule
+from minitaur_hil.system.schedules import LearnerSide, Schedule
 from minitaur_hil.system.timing_split import TimeSplit
 
+if TYPE_CHECKING:
+    from minitaur_hil.system.collector import CollectedEpisode
+
+__all__ = [
+    "COLLECTOR_ID",
+    "MAX_EMPTY_IN_A_ROW",
+    "TrainSummary",
+    "TrainerError",
+    "collector_seed",
+    "exploration_rng",
+    "log_attachments",
+    "open_robot_seeded",
+    "train_in_process",
+    "write_run_config",
+]
+
 COLLECTOR_ID = "local"
-# With auto-reset, this many episodes in a row without a single step (each tripped during the stand-up) end the
-# run instead of retrying forever.
-MAX_EMPTY_IN_A_ROW = 3
-
-
-class TrainerError(RuntimeError):
-    def __init__(self, message: str, exit_code: int = 1) -> None:
-        super().__init__(message)
-        self.exit_code = exit_code
+LEARNER_SPLIT = "learner (accept, and train or wait)"
 
 
 @dataclass
@@ -53,17 +68,6 @@ class TrainSummary:
             f"{status}: {self.episodes} episodes, {self.env_steps} steps, {self.updates} updates in "
             f"{self.wall_s:.0f} s; last episode {self.last_speed_m_s:.3f} m/s; run in {self.run_dir}"
         )
-
-
-def exploration_rng(seed: int, episode_index: int, collector_id: str = COLLECTOR_ID) -> np.random.Generator:
-    """One generator per (collector, episode), derived from the seed: a resumed run explores as an
-    uninterrupted one, and two robots on the same seed never share a noise sequence."""
-    return np.random.default_rng([seed, episode_index, zlib.crc32(collector_id.encode())])
-
-
-def collector_seed(seed: int, collector_id: str) -> int:
-    """The emulator seed of one collector: the run's seed mixed with the collector's id."""
-    return (seed + zlib.crc32(collector_id.encode())) % 2**31
 
 
 def _stored_run_hash(path: Path) -> object:
@@ -118,19 +122,46 @@ def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume
     return run_hash
 
 
-def log_attachments(robot: RobotConfig, config_toml: bytes) -> dict[str, bytes]:
-    """What every MCAP log carries: the effective config, the DBC files and the calibration in force."""
-    from minitaur_hil.resources import data_dir
+class _LearnerSink:
+    """`train`'s weights source and episode sink: the learner of this run, behind its schedule."""
 
-    files: dict[str, bytes] = {"config.toml": config_toml}
-    for name in ("mit_motor.dbc", "imu.dbc"):
-        entry = data_dir("drivers").joinpath(name)
-        if entry.is_file():
-            files[name] = entry.read_bytes()
-    calibration = robot.calibration or Path(str(data_dir("calibration").joinpath("emulated.toml")))
-    if Path(calibration).is_file():
-        files["calibration.toml"] = Path(calibration).read_bytes()
-    return files
+    def __init__(
+        self, side: LearnerSide, train: TrainConfig, link_hash: str, progress: Any, split: TimeSplit,
+        max_episodes: int | None,
+    ) -> None:  # fmt: skip
+        self.side, self.train, self.link_hash = side, train, link_hash
+        self.progress, self.split, self.max_episodes = progress, split, max_episodes
+        self.stored = 0
+        self.rows: list[dict[str, Any]] = []
+
+    def _show(self, ready: list[dict[str, Any]]) -> None:
+        self.rows += ready
+        self.progress.rows(ready, self.side.counters)
+
+    def next_index(self) -> int:
+        return self.side.counters["episodes"]
+
+    def wants_more(self) -> bool:
+        return self.side.counters["env_steps"] < self.train.total_steps and (
+            self.max_episodes is None or self.stored < self.max_episodes
+        )
+
+    def next_policy(self, index: int) -> NextPolicy:
+        if self.side.counters["env_steps"] < self.side.learning_starts:
+            return NextPolicy(None)
+        (version, arrays), ready = self.side.weights_for_next(self.link_hash)
+        self._show(ready)
+        return NextPolicy(arrays, version)
+
+    def store(self, collected: CollectedEpisode) -> None:
+        assert collected.episode is not None
+        with self.split.measure(LEARNER_SPLIT):
+            ready = self.side.submit(
+                COLLECTOR_ID, collected.result.index, collected.episode.to_envelope(self.link_hash),
+                collected.wall_s,
+            )  # fmt: skip
+        self.stored += 1
+        self._show(ready)
 
 
 def train_in_process(
@@ -149,17 +180,16 @@ def train_in_process(
     ``schedule`` (system.schedules): ``"sync"`` collects and trains one after the other (the paper's);
     ``"overlap"`` trains in a process of its own on each episode while the next is collected.
     """
+    from minitaur_hil.control.operator_flow import RunStopError, check_auto_reset, preflight_table
     from minitaur_hil.logs.recorder_api import open_recorder
-    from minitaur_hil.robot.observation import ACT_DIM
-    from minitaur_hil.system.bench_flow import BenchFlow, RunStopError, print_preflight
-    from minitaur_hil.system.collector import Collector
     from minitaur_hil.system.learner_process import LearnerProcessError
-    from minitaur_hil.system.policies import GaussianNumpyPolicy, UniformRandomPolicy
     from minitaur_hil.system.progress import TrainProgress
     from minitaur_hil.system.schedules import open_learner_side
 
-    if auto_reset and not robot.is_emulated:
-        raise TrainerError("--auto-reset is for the emulator only: on the robot a person resets it", 2)
+    try:
+        check_auto_reset(auto_reset, robot.is_emulated)
+    except RunStopError as exc:
+        raise TrainerError(str(exc), exc.exit_code) from exc
     run = RunDir(run_root)
     if resume and not run.config.exists():
         raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", 2)
@@ -183,94 +213,29 @@ def train_in_process(
     operator = OperatorStop()
     split = TimeSplit()
     started = time.monotonic()
-    episodes_this_run = 0
     progress = TrainProgress(console, train.total_steps, side.counters["env_steps"])
-    stopped = False
-    empty_in_a_row = 0
-    rows: list[dict[str, Any]] = []
+    learner = _LearnerSink(side, train, link_hash, progress, split, max_episodes)
     try:
-        with operator.signals(), open_robot_seeded(robot, train.seed) as session, progress:
-            flow = BenchFlow(session, operator, auto_reset, ask=progress.ask, say=progress.say,
-                             show_preflight=print_preflight(console) if console is not None else None)  # fmt: skip
-            collector = Collector(session, robot, COLLECTOR_ID, recorder, operator=operator)
-            try:
-                flow.before_first()
-                while side.counters["env_steps"] < train.total_steps and not stopped:
-                    if max_episodes is not None and episodes_this_run >= max_episodes:
-                        break
-                    index = side.counters["episodes"]
-                    rng = exploration_rng(train.seed, index)
-                    policy: Any
-                    if side.counters["env_steps"] < side.learning_starts:
-                        policy = UniformRandomPolicy(ACT_DIM, rng)
-                    else:
-                        (version, arrays), ready = side.weights_for_next(link_hash)
-                        progress.rows(ready, side.counters)
-                        policy = GaussianNumpyPolicy(arrays, rng, version)
-                    with split.measure("reset"):
-                        flow.reset_before_episode()
-                    collected = collector.run_episode(
-                        policy,
-                        episode_index=index,
-                        seq=index,
-                        policy_version=policy.version,
-                        policy_age_s=0.0,
-                    )
-                    split.add_collect(collected.result, collected.wall_s)
-                    if collected.episode is None:  # a stop or a trip before the first step: nothing to learn
-                        progress.say(collected.no_steps_line())
-                        stopped = not flow.after_episode(collected.result, index, True)
-                        empty_in_a_row += 1
-                        if not stopped and flow.auto_reset and empty_in_a_row >= MAX_EMPTY_IN_A_ROW:
-                            raise TrainerError(
-                                f"{empty_in_a_row} episodes in a row ended before their first step; the last: "
-                                f"{collected.no_steps_line()}"
-                            )
-                        continue
-                    empty_in_a_row = 0
-                    with split.measure("learner (accept, and train or wait)"):
-                        ready = side.submit(
-                            COLLECTOR_ID, index, collected.episode.to_envelope(link_hash), collected.wall_s
-                        )
-                    rows += ready
-                    progress.rows(ready, side.counters)
-                    episodes_this_run += 1
-                    more = side.counters["env_steps"] < train.total_steps and (
-                        max_episodes is None or episodes_this_run < max_episodes
-                    )
-                    stopped = (
-                        not flow.after_episode(collected.result, side.counters["episodes"], more) and more
-                    )
-            finally:
-                collector.close()
-        with split.measure("learner (accept, and train or wait)"):
-            ready = side.end(side.counters["env_steps"] >= train.total_steps, link_hash)
-        rows += ready
-        progress.rows(ready, side.counters)
-    except RunStopError as exc:
-        raise TrainerError(str(exc), exc.exit_code) from exc
+        with progress:
+            outcome = run_collection(
+                robot, collector_id=COLLECTOR_ID, seed=train.seed, emulator_seed=train.seed,
+                recorder=recorder, operator=operator, source=learner, sink=learner, auto_reset=auto_reset,
+                ask=progress.ask, say=progress.say, announce=False, split=split,
+                show_preflight=None if console is None else lambda report: console.print(preflight_table(report)),
+            )  # fmt: skip
+        with split.measure(LEARNER_SPLIT):
+            learner._show(side.end(side.counters["env_steps"] >= train.total_steps, link_hash))
     except LearnerProcessError as exc:
         raise TrainerError(str(exc), exc.exit_code) from exc
     finally:
         recorder.close()
         side.close()
     last = side.counters
-    speed = float(rows[-1]["speed_m_s"]) if episodes_this_run and rows else 0.0
+    rows = [row for row in learner.rows if "speed_m_s" in row]
+    speed = float(rows[-1]["speed_m_s"]) if learner.stored and rows else 0.0
     totals = split.totals()
     totals["collection waited for the learner"] = side.waited_s
     return TrainSummary(
         run.root, last["episodes"], last["env_steps"], last["updates"], time.monotonic() - started, speed,
-        stopped or operator.requested, totals,
+        outcome.stopped or operator.requested, totals,
     )  # fmt: skip
-
-
-def open_robot_seeded(robot: RobotConfig, seed: int) -> Any:
-    """Open the robot (the emulator seeded by the run's seed); a failure to open is a TrainerError."""
-    from minitaur_hil.control.session import open_robot
-
-    if robot.is_emulated:
-        robot = robot.model_copy(update={"emulator": robot.emulator.model_copy(update={"seed": seed})})
-    try:
-        return open_robot(robot)
-    except (OSError, ValueError, RuntimeError) as exc:
-        raise TrainerError(f"cannot open the robot {robot.name!r}: {exc}") from exc

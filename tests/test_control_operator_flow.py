@@ -1,4 +1,4 @@
-"""Bench workflow: the pre-flight table, the reset prompt (Enter / s / r), --auto-reset only in emulation."""
+"""The operator flow: the pre-flight table, the reset prompt (Enter / s / r), --auto-reset only in emulation."""
 
 from __future__ import annotations
 
@@ -11,10 +11,17 @@ import pytest
 
 from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.config import RobotConfig, parse_robot_config
-from minitaur_hil.control.bench import BenchError, ResetChoice, parse_reset_answer, reset_prompt, run_bench
 from minitaur_hil.control.loop import ControlLoop
+from minitaur_hil.control.opened_robot import OpenedRobot as RobotSession
+from minitaur_hil.control.opened_robot import open_robot
+from minitaur_hil.control.operator_flow import (
+    ResetChoice,
+    RunStopError,
+    parse_reset_answer,
+    reset_prompt,
+    run_episodes,
+)
 from minitaur_hil.control.preflight import bus_load, run_preflight, worst_case_frame_bits
-from minitaur_hil.control.session import RobotSession, open_robot
 from tests.emulated_robot import clean, merged_config
 
 pytest.importorskip("pybullet")
@@ -113,7 +120,7 @@ def test_prompt_enter_rerun_preflight_then_stop(fresh: RobotSession) -> None:
         asked.append(text)
         return next(answers)
 
-    run = run_bench(fresh, loop, zeros, 5, ask=ask, say=lambda text: None)
+    run = run_episodes(fresh, loop, zeros, 5, ask=ask, say=lambda text: None)
     assert len(run.results) == 2 and run.stopped_by_operator
     assert len(run.preflights) == 2  # before the first episode, and on 'r'
     assert "time limit reached" in asked[0] and "press Enter for episode 1" in asked[0]
@@ -124,12 +131,12 @@ def test_prompt_says_what_ended_the_episode(fresh: RobotSession) -> None:
     loop = ControlLoop(config(safety={"fall_pitch_rad": 1e-4}), fresh.io, fresh.clock)
     result = loop.run_episode(zeros)
     text = reset_prompt(result, 1)
-    assert "fall_tilt" in text and "terminal (fall)" in text and "Enter" in text
+    assert "fall_tilt" in text and "terminal: a fall" in text and "Enter" in text
 
 
 def test_auto_reset_runs_all_episodes(fresh: RobotSession) -> None:
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
-    run = run_bench(
+    run = run_episodes(
         fresh, loop, zeros, 3, auto_reset=True, first_index=7, ask=lambda t: "s", say=lambda t: None
     )
     assert [r.index for r in run.results] == [7, 8, 9]
@@ -138,8 +145,8 @@ def test_auto_reset_runs_all_episodes(fresh: RobotSession) -> None:
 def test_auto_reset_refused_on_hardware(fresh: RobotSession) -> None:
     hardware = dataclasses.replace(fresh, emulator=None)
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
-    with pytest.raises(BenchError, match="emulator only"):
-        run_bench(hardware, loop, zeros, 1, auto_reset=True)
+    with pytest.raises(RunStopError, match="emulator only"):
+        run_episodes(hardware, loop, zeros, 1, auto_reset=True)
 
 
 def test_watchdog_margin_on_hardware(fresh: RobotSession) -> None:
@@ -169,7 +176,7 @@ def test_key_stop_ends_one_episode_ctrl_c_at_the_prompt_ends_the_run(fresh: Robo
         loop.operator.request("ctrl-c")  # pressed while the prompt waits
         return ""
 
-    run = run_bench(fresh, loop, policy, 3, ask=ask, say=lambda text: None)
+    run = run_episodes(fresh, loop, policy, 3, ask=ask, say=lambda text: None)
     assert run.results[0].reason.value == "operator_stop" and len(prompts) == 1
     assert len(run.results) == 1 and run.stopped_by_operator
 
