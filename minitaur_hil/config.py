@@ -26,8 +26,6 @@ Units: angles rad, rates rad/s, time s, lengths m, gains N·m/rad and N·m·s/ra
 
 from __future__ import annotations
 
-import hashlib
-import json
 import tomllib
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
@@ -36,6 +34,7 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from minitaur_hil.can.config import ImuConfig, MotorConfig, check_unique_ids, default_motor_configs
+from minitaur_hil.rl.config import canonical_hash  # stdlib only: no torch on the robot
 
 __all__ = [
     "BusConfig",
@@ -557,5 +556,4 @@ def load_robot_config(path: str | Path | None) -> RobotConfig:
 
 def config_hash(config: RobotConfig) -> str:
     """A stable short hash of the effective config, for records, logs and link handshakes."""
-    canonical = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+    return canonical_hash(config.model_dump(mode="json"))

@@ -16,6 +16,13 @@ from typing import Any, Literal
 AlphaLoss = Literal["log_alpha", "alpha"]
 
 
+def canonical_hash(data: Any) -> str:
+    """sha256 (hex, 16 chars) of ``data`` as canonical JSON (sorted keys, no spaces): the one config hash of
+    the package (SAC, robot and run configs). Here because ``rl/`` imports nothing else of ours."""
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 @dataclass(frozen=True)
 class SACConfig:
     """Hyperparameters of soft actor-critic with automatic temperature (Algorithm 1 of the paper).
@@ -127,6 +134,5 @@ class SACConfig:
         return cls(**kwargs)
 
     def config_hash(self) -> str:
-        """sha256 (hex, 16 chars) of the canonical JSON of this config."""
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        """sha256 (hex, 16 chars) of the canonical JSON of this config (:func:`canonical_hash`)."""
+        return canonical_hash(self.to_dict())

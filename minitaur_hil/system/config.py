@@ -7,8 +7,6 @@ covers both, so a collector whose robot file differs from the learner's is refus
 
 from __future__ import annotations
 
-import hashlib
-import json
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -16,6 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from minitaur_hil.config import RobotConfig
+from minitaur_hil.rl.config import canonical_hash
 
 
 class TrainConfigError(ValueError):
@@ -92,12 +91,9 @@ NOT_HASHED = frozenset({"total_steps", "torch_threads", "device", "policy_snapsh
 
 def run_config_hash(robot: RobotConfig, train: TrainConfig) -> str:
     """The run's identity: robot and training settings as canonical JSON, less :data:`NOT_HASHED`."""
-    blob = json.dumps(
+    return canonical_hash(
         {
             "robot": robot.model_dump(mode="json"),
             "train": train.model_dump(mode="json", exclude=set(NOT_HASHED)),
-        },
-        sort_keys=True,
-        separators=(",", ":"),
+        }
     )
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
