@@ -20,8 +20,10 @@ __all__ = [
     "ACT_DIM",
     "HISTORY_LENGTH",
     "INPUT_DIM",
+    "MOTOR_COLUMNS",
     "OBS_DIM",
     "OBS_NAMES",
+    "ROLL_COLUMN",
     "ObservationHistory",
     "make_observation",
 ]
@@ -31,6 +33,9 @@ ACT_DIM = 8
 HISTORY_LENGTH = 5
 INPUT_DIM = OBS_DIM + HISTORY_LENGTH * (OBS_DIM + ACT_DIM)  # 112
 OBS_NAMES = ("roll", "pitch", "roll_rate", "pitch_rate", *(f"motor_{i}" for i in range(8)))
+#: Where the reward's inputs sit in an observation (derived from OBS_NAMES, so the two cannot disagree).
+ROLL_COLUMN = OBS_NAMES.index("roll")
+MOTOR_COLUMNS = slice(OBS_NAMES.index("motor_0"), OBS_NAMES.index("motor_7") + 1)
 
 FloatArray = NDArray[np.float64]
 
@@ -41,7 +46,7 @@ def make_observation(
     """One 12-d observation from IMU angles/rates and the 8 motor angles."""
     obs = np.empty(OBS_DIM)
     obs[0:4] = (roll, pitch, roll_rate, pitch_rate)
-    obs[4:] = np.asarray(motor_angles, dtype=np.float64).reshape(ACT_DIM)
+    obs[MOTOR_COLUMNS] = np.asarray(motor_angles, dtype=np.float64).reshape(ACT_DIM)
     return obs
 
 

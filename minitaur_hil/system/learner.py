@@ -21,7 +21,7 @@ import numpy as np
 
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.robot.mdp import episode_rewards
-from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM
+from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, MOTOR_COLUMNS, OBS_DIM, ROLL_COLUMN
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.episode import Episode, EpisodeLimits
 from minitaur_hil.system.join import interpolate_poses
@@ -32,8 +32,6 @@ from minitaur_hil.system.wire import PROTOCOL_VERSION, WireError
 
 log = logging.getLogger(__name__)
 
-ROLL_COLUMN = 0  # robot.observation.OBS_NAMES: roll, pitch, roll rate, pitch rate, 8 motor angles
-MOTOR_COLUMNS = slice(4, 12)
 
 
 @dataclass
@@ -387,13 +385,11 @@ class Learner:
         multiple = self.counters["env_steps"] // every
         if multiple <= self._snapshot_multiple:
             return None
-        import shutil
+        from minitaur_hil.durable import copy_atomic
 
         self.export_weights(cfg_hash)
         target = self.run.policy_snapshot(self.counters["env_steps"])
-        tmp = target.with_name(f".tmp-{target.name}")
-        shutil.copyfile(self.run.policy_latest, tmp)
-        tmp.replace(target)
+        copy_atomic(self.run.policy_latest, target)
         self._snapshot_multiple = multiple
         return target
 
@@ -408,7 +404,9 @@ class Learner:
     def checkpoint(self, extra: dict[str, Any] | None = None) -> Path:
         from minitaur_hil.system.checkpointing import save_run_checkpoint
 
-        return save_run_checkpoint(self, extra or {})
+        return save_run_checkpoint(
+            self.run, self.agent, self.replay, self.counters, self.train.checkpoint_keep_every, extra or {}
+        )
 
     def _resume(self) -> None:
         from minitaur_hil.system.checkpointing import load_run_checkpoint
@@ -421,7 +419,16 @@ class Learner:
                 len(self.inbox),
             )
             return
-        self.resume_extra = load_run_checkpoint(self)
+
+        def rebuild(count: int) -> int:
+            before = self.unusable_episodes
+            self.replay_from_inbox(count)
+            return self.unusable_episodes - before
+
+        counters, self.resume_extra = load_run_checkpoint(
+            self.run, self.agent, self.replay, len(self.inbox), rebuild
+        )
+        self.counters.update(counters)
 
     def close(self) -> None:
         for csv_log in (self.episodes_log, self.updates_log):
