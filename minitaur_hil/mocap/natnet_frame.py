@@ -10,6 +10,8 @@ datagram byte for byte.
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
+from typing import Any
 
 from minitaur_hil.mocap.drops import DropReason, ParseError
 from minitaur_hil.mocap.natnet_frame_types import (
@@ -106,7 +108,10 @@ def _cstr(buf: bytes, off: int, end: int) -> tuple[str, int]:
     return buf[off:nul].decode("utf-8", errors="replace"), nul + 1
 
 
-def _rigid_bodies(buf: bytes, off: int, end: int, n: int) -> tuple[tuple[RigidBodyData, ...], int]:
+def _rigid_bodies(
+    buf: bytes, off: int, end: int, n: int, detail: bool = True
+) -> tuple[tuple[RigidBodyData, ...], int]:
+    """The rigid bodies, whatever ``detail`` says: they are the poses every caller wants."""
     stop = off + n * _RB_SIZE
     if stop > end:
         raise ParseError(DropReason.TRUNCATED, f"{n} rigid bodies")
@@ -196,6 +201,22 @@ def _check_section(start: int, off: int, declared: int, what: str) -> None:
         )
 
 
+# The frame's sections in wire order: name, least bytes per item (bounds the count), reader, 4.1+ only. On 4.1+
+# each starts with its count and a byte count that must match what was walked; before 4.1 with the count only.
+_SECTIONS: tuple[
+    tuple[str, int, Callable[[bytes, int, int, int, bool], tuple[tuple[Any, ...], int]], bool], ...
+] = (
+    ("marker sets", MIN_MARKER_SET, _marker_sets, False),
+    ("other markers", 12, _points, False),
+    ("rigid bodies", _RB_SIZE, _rigid_bodies, False),
+    ("skeletons", MIN_SKELETON, _skeletons, False),
+    ("assets", MIN_ASSET, _assets, True),
+    ("labeled markers", _LM_SIZE, _labeled_markers, False),
+    ("force plates", MIN_ANALOG, _analog, False),
+    ("devices", MIN_ANALOG, _analog, False),
+)
+
+
 def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -> FrameOfData:
     """Decode a NAT_FRAMEOFDATA payload (the ``nDataBytes`` after the 4-byte header).
 
@@ -208,61 +229,22 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
     frame_number = _i32(buf, 0, end)
     off = 4
 
-    n_sets = _count(buf, off, end, MIN_MARKER_SET, "marker sets")
-    declared = _byte_count(buf, off + 4, end, "marker sets") if v41 else 0
-    start = off = off + head
-    marker_sets, off = _marker_sets(buf, off, end, n_sets, detail)
-    if v41:
-        _check_section(start, off, declared, "marker sets")
-
-    n_other = _count(buf, off, end, 12, "other markers")
-    declared = _byte_count(buf, off + 4, end, "other markers") if v41 else 0
-    start = off = off + head
-    other, off = _points(buf, off, end, n_other, detail)
-    if v41:
-        _check_section(start, off, declared, "other markers")
-
-    n_bodies = _count(buf, off, end, _RB_SIZE, "rigid bodies")
-    declared = _byte_count(buf, off + 4, end, "rigid bodies") if v41 else 0
-    start = off = off + head
-    bodies, off = _rigid_bodies(buf, off, end, n_bodies)
-    if v41:
-        _check_section(start, off, declared, "rigid bodies")
-
-    n_skeletons = _count(buf, off, end, MIN_SKELETON, "skeletons")
-    declared = _byte_count(buf, off + 4, end, "skeletons") if v41 else 0
-    start = off = off + head
-    skeletons, off = _skeletons(buf, off, end, n_skeletons, detail)
-    assets: tuple[Asset, ...] = ()
-    n_assets = 0
-    if v41:
-        _check_section(start, off, declared, "skeletons")
-        n_assets = _count(buf, off, end, MIN_ASSET, "assets")
-        declared = _byte_count(buf, off + 4, end, "assets")
+    sections: list[tuple[Any, ...]] = []
+    counts: list[int] = []
+    for what, min_item, read, v41_only in _SECTIONS:
+        if v41_only and not v41:
+            sections.append(())
+            counts.append(0)
+            continue
+        n = _count(buf, off, end, min_item, what)
+        declared = _byte_count(buf, off + 4, end, what) if v41 else 0
         start = off = off + head
-        assets, off = _assets(buf, off, end, n_assets, detail)
-        _check_section(start, off, declared, "assets")
-
-    n_labeled = _count(buf, off, end, _LM_SIZE, "labeled markers")
-    declared = _byte_count(buf, off + 4, end, "labeled markers") if v41 else 0
-    start = off = off + head
-    labeled, off = _labeled_markers(buf, off, end, n_labeled, detail)
-    if v41:
-        _check_section(start, off, declared, "labeled markers")
-
-    n_plates = _count(buf, off, end, MIN_ANALOG, "force plates")
-    declared = _byte_count(buf, off + 4, end, "force plates") if v41 else 0
-    start = off = off + head
-    plates, off = _analog(buf, off, end, n_plates, detail)
-    if v41:
-        _check_section(start, off, declared, "force plates")
-
-    n_devices = _count(buf, off, end, MIN_ANALOG, "devices")
-    declared = _byte_count(buf, off + 4, end, "devices") if v41 else 0
-    start = off = off + head
-    devices, off = _analog(buf, off, end, n_devices, detail)
-    if v41:
-        _check_section(start, off, declared, "devices")
+        items, off = read(buf, off, end, n, detail)
+        if v41:
+            _check_section(start, off, declared, what)
+        sections.append(items)
+        counts.append(n)
+    marker_sets, other, bodies, skeletons, assets, labeled, plates, devices = sections
 
     # The precision stamp is detected by what is left, so 4.1 servers that omit it are accepted too.
     remaining = end - off
@@ -295,7 +277,7 @@ def decode_frame(payload: bytes, layout: FrameLayout, *, detail: bool = False) -
         labeled,
         plates,
         devices,
-        (n_sets, n_other, n_bodies, n_skeletons, n_assets, n_labeled, n_plates, n_devices),
+        tuple(counts),
     )
 
 
