@@ -1,4 +1,6 @@
-"""``inproc:NAME``: an in-process bus like python-can's ``virtual``, built for lockstep training speed.
+"""``inproc:NAME``: an in-process bus like python-can's ``virtual``, built for speed where frames are many
+(``scripts/bench_can.py``, ``bench_emulator.py``, ``StandRig(transport="inproc")``). ``train`` and the built-in
+emulator open ``virtual:`` buses, not this one.
 
 python-can's virtual bus deep-copies every frame per receiver into a ``queue.Queue``; this bus builds one
 fresh ``can.Message`` per send, shares it between receivers and uses ``queue.SimpleQueue``. Receivers must

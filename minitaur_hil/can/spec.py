@@ -4,8 +4,8 @@
 Usage::
 
     from minitaur_hil.can.spec import open_bus, SocketcandServer
-    bus = open_bus("virtual:robot")                  # in-process (tests, the built-in emulator)
-    bus = open_bus("inproc:robot")                   # in-process, no per-frame deep copy (training)
+    bus = open_bus("virtual:robot")                  # in-process (tests, train's built-in emulator)
+    bus = open_bus("inproc:robot")                   # in-process, no per-frame deep copy (benchmarks)
     bus = open_bus("socketcan:can0")                 # the robot; vcan0 for a separate emulator process
     with SocketcandServer("virtual:robot") as srv:   # cross-process without kernel CAN, 127.0.0.1 only
         client = open_bus(f"socketcand:127.0.0.1:{srv.port}")

@@ -157,7 +157,7 @@ class Episode:
     policy_age_s: float
     t: F64  # (T+1,) step times on the common clock
     policy_input: F32  # (T+1, D) the policy's input at each step (112-d history by default)
-    observation: F32  # (T+1, 12) motor angles, roll, pitch, roll rate, pitch rate
+    observation: F32  # (T+1, 12) in robot.observation.OBS_NAMES order: roll, pitch, their rates, motors 0-7
     action: F32  # (T, 8) in [-1, 1]
     terminated: bool
     truncated: bool
