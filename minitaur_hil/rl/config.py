@@ -7,13 +7,22 @@ temperature, gamma 0.99, tau 0.005, batch 256, target entropy -|A|, alpha = exp(
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
-from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
 AlphaLoss = Literal["log_alpha", "alpha"]
+
+
+def describe_errors(exc: ValidationError) -> str:
+    """A pydantic error as ``field: message`` per problem, "unknown field" for a name that is not a setting."""
+
+    def message(error: Any) -> str:
+        return "unknown field (a typo?)" if error["type"] == "extra_forbidden" else str(error["msg"])
+
+    return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'config'}: {message(e)}" for e in exc.errors())
 
 
 def canonical_hash(data: Any) -> str:
@@ -23,13 +32,15 @@ def canonical_hash(data: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-@dataclass(frozen=True)
-class SACConfig:
+class SACConfig(BaseModel):
     """Hyperparameters of soft actor-critic with automatic temperature (Algorithm 1 of the paper).
 
-    Every field is a plain JSON value so the config can be hashed, stored in checkpoints and exported
-    policies, and sent in link handshakes.
+    A frozen pydantic model like every configuration of the package (unknown fields are an error). Every field
+    is a plain JSON value so the config can be hashed, stored in checkpoints and exported policies, and sent in
+    link handshakes. An invalid value raises ``ValueError`` (pydantic's ``ValidationError``).
     """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
 
     hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layer widths of the policy and of each of the two Q networks (ReLU)."""
@@ -73,12 +84,18 @@ class SACConfig:
     """Environment steps of uniform random actions before the first update (paper-era code: 1000)."""
     replay_capacity: int = 1_000_000
     """Transitions kept in the replay buffer."""
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = Field(default_factory=dict)
     """Free-form JSON-able notes (e.g. the environment id); part of the hash."""
 
-    def __post_init__(self) -> None:
-        if not self.hidden_sizes or any(h <= 0 for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be positive widths, got {self.hidden_sizes}")
+    @field_validator("hidden_sizes")
+    @classmethod
+    def _positive_widths(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if not value or any(h <= 0 for h in value):
+            raise ValueError(f"hidden_sizes must be positive widths, got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SACConfig:
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
         if not 0.0 < self.tau <= 1.0:
@@ -87,13 +104,11 @@ class SACConfig:
             raise ValueError("batch_size, utd_ratio and actor_update_interval must be >= 1")
         if not 0.0 <= self.critic_dropout < 1.0:
             raise ValueError(f"critic_dropout must be in [0, 1), got {self.critic_dropout}")
-        if self.alpha_loss not in ("log_alpha", "alpha"):
-            raise ValueError(f"alpha_loss must be 'log_alpha' or 'alpha', got {self.alpha_loss!r}")
         if self.log_std_min >= self.log_std_max:
             raise ValueError("log_std_min must be below log_std_max")
         if self.learning_starts < 0 or self.replay_capacity <= 0:
             raise ValueError("learning_starts must be >= 0 and replay_capacity >= 1")
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        return self
 
     @classmethod
     def droq(cls, utd_ratio: int = 20, **overrides: Any) -> SACConfig:
@@ -111,27 +126,31 @@ class SACConfig:
         # The generated hash would fail on the ``extra`` dict; hash the canonical JSON instead.
         return hash(self.config_hash())
 
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, SACConfig) and self.to_dict() == other.to_dict()
+
     def resolved_target_entropy(self, act_dim: int) -> float:
         """The entropy target H in nats: the configured value or -|A|."""
         return float(-act_dim) if self.target_entropy is None else float(self.target_entropy)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict (tuples become lists)."""
-        d = dataclasses.asdict(self)
-        d["hidden_sizes"] = list(self.hidden_sizes)
-        return d
+        return self.model_dump(mode="json")
+
+    def overrides(self) -> dict[str, Any]:
+        """The fields given when this config was made (JSON-able): what a run's ``[sac]`` table said."""
+        return self.model_dump(mode="json", exclude_unset=True)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SACConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error so typos do not pass silently."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown SACConfig fields: {sorted(unknown)}")
-        kwargs = dict(data)
-        if "hidden_sizes" in kwargs:
-            kwargs["hidden_sizes"] = tuple(kwargs["hidden_sizes"])
-        return cls(**kwargs)
+        """Inverse of :meth:`to_dict`; unknown keys are an error so typos do not pass silently.
+
+        :raises ValueError: naming each bad or unknown field.
+        """
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise ValueError(describe_errors(exc)) from exc
 
     def config_hash(self) -> str:
         """sha256 (hex, 16 chars) of the canonical JSON of this config (:func:`canonical_hash`)."""

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import tomli_w
 
 from minitaur_hil.config import RobotConfig, config_hash
+from minitaur_hil.durable import write_atomic
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.episode_loop import (
     NextPolicy,
@@ -29,7 +30,7 @@ from minitaur_hil.system.episode_loop import (
 )
 from minitaur_hil.system.keys import CurveKeys
 from minitaur_hil.system.rundir import RunDir
-from minitaur_hil.system.spool import CollectorIdError, Spool, check_collector_id, write_atomic
+from minitaur_hil.system.spool import CollectorIdError, Spool, check_collector_id
 from minitaur_hil.system.zmq_clients import CollectorClient
 from minitaur_hil.system.zmq_link import LearnerEndpoints
 

@@ -11,10 +11,10 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer
 
 from minitaur_hil.config import RobotConfig
-from minitaur_hil.rl.config import canonical_hash
+from minitaur_hil.rl.config import SACConfig, canonical_hash, describe_errors
 
 
 class TrainConfigError(ValueError):
@@ -48,20 +48,19 @@ class TrainConfig(BaseModel):
     )
     device: Literal["cpu", "cuda", "auto"] = "cpu"
     torch_threads: int | None = Field(default=None, ge=1, le=256, description="torch intra-op threads")
-    sac: dict[str, Any] = Field(
-        default_factory=dict, description="overrides of minitaur_hil.rl.config.SACConfig"
+    sac: SACConfig = Field(
+        default_factory=SACConfig,
+        description="the [sac] table: overrides of minitaur_hil.rl.config.SACConfig's paper defaults",
     )
 
-    def sac_config(self) -> Any:
-        from minitaur_hil.rl.config import SACConfig
+    @field_serializer("sac")
+    def _sac_as_written(self, sac: SACConfig) -> dict[str, Any]:
+        # Only the fields the [sac] table gave: config.toml reads as the user wrote it, and the run's hash does
+        # not change when a SAC default does not.
+        return sac.overrides()
 
-        fields = dict(self.sac)
-        if "hidden_sizes" in fields:
-            fields["hidden_sizes"] = tuple(fields["hidden_sizes"])
-        try:
-            return SACConfig(**fields)
-        except (TypeError, ValueError) as exc:
-            raise TrainConfigError(f"[sac]: {exc}") from exc
+    def sac_config(self) -> SACConfig:
+        return self.sac
 
 
 def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
@@ -79,9 +78,7 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
     try:
         cfg = TrainConfig(**data)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-        raise TrainConfigError(f"{path or '<train config>'}: {problems}") from exc
-    cfg.sac_config()  # validate the SAC overrides now, not at the first update
+        raise TrainConfigError(f"{path or '<train config>'}: {describe_errors(exc)}") from exc
     return cfg
 
 
