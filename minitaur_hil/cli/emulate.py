@@ -121,7 +121,11 @@ def emulate(
         )
         emulator = Emulator(config)
     except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
+        from pydantic import ValidationError
+
+        from minitaur_hil.rl.config import describe_errors
+
+        typer.echo(f"error: {describe_errors(exc) if isinstance(exc, ValidationError) else exc}", err=True)
         raise typer.Exit(EXIT_USAGE) from None
     try:
         emulator.start()

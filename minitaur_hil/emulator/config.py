@@ -27,8 +27,9 @@ Clocks (``clock``):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from minitaur_hil.can.config import ImuConfig, MotorConfig, default_motor_configs
 from minitaur_hil.emulator.randomization import RandomizationRanges
@@ -36,9 +37,11 @@ from minitaur_hil.emulator.randomization import RandomizationRanges
 ClockMode = Literal["lockstep", "realtime"]
 
 
-@dataclass
-class EmulatorConfig:
-    """One emulated robot. Times in seconds, rates in Hz."""
+class EmulatorConfig(BaseModel):
+    """One emulated robot. Times in seconds, rates in Hz. A pydantic model like every configuration of the
+    package: unknown fields and out-of-range values raise ``ValueError`` (pydantic's ``ValidationError``)."""
+
+    model_config = ConfigDict(extra="forbid")
 
     #: Bus spec (see the module docstring).
     can: str = "virtual:minitaur-emulator"
@@ -66,11 +69,11 @@ class EmulatorConfig:
     #: Firmware profile of the emulated MIT controllers and their command watchdog (0 = off).
     firmware: Literal["stm32", "mbed"] = "stm32"
     watchdog_s: float = 0.025
-    motors: list[MotorConfig] = field(default_factory=default_motor_configs)
-    imu: ImuConfig = field(default_factory=ImuConfig)
-    randomization: RandomizationRanges = field(default_factory=RandomizationRanges)
+    motors: list[MotorConfig] = Field(default_factory=default_motor_configs, min_length=8, max_length=8)
+    imu: ImuConfig = Field(default_factory=ImuConfig)
+    randomization: RandomizationRanges = Field(default_factory=RandomizationRanges)
     #: The settle pose (joint frame, rad) held after each reset, and for how long.
-    settle_angles: tuple[float, ...] = (math.pi / 2.0,) * 8
+    settle_angles: tuple[float, ...] = Field(default=(math.pi / 2.0,) * 8, min_length=8, max_length=8)
     settle_s: float = 0.5
     overheat_protection: bool = False
     #: Serve CAN from a thread of the emulator's own (default). False: the caller pumps ``Emulator.poll``,
@@ -80,13 +83,8 @@ class EmulatorConfig:
     control_port: int | None = None
     control_host: str = "127.0.0.1"
 
-    def __post_init__(self) -> None:
-        if self.clock not in ("lockstep", "realtime"):
-            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {self.clock!r}")
-        if len(self.motors) != 8:
-            raise ValueError(f"the Minitaur has 8 motors; got {len(self.motors)} motor configs")
-        if len(self.settle_angles) != 8:
-            raise ValueError("settle_angles needs 8 values")
+    @model_validator(mode="after")
+    def _consistent(self) -> EmulatorConfig:
         if not 0.0001 <= self.sim_dt_s <= 0.01:
             raise ValueError(f"sim_dt_s must be within 0.0001..0.01 s, got {self.sim_dt_s}")
         steps = self.control_period_s / self.sim_dt_s
@@ -99,6 +97,7 @@ class EmulatorConfig:
             raise ValueError(f"natnet_rate_hz must be within 1..1000, got {self.natnet_rate_hz}")
         if not 1 <= self.solver_iterations <= 1000:
             raise ValueError(f"solver_iterations must be within 1..1000, got {self.solver_iterations}")
+        return self
 
     @property
     def steps_per_period(self) -> int:

@@ -8,19 +8,22 @@ the values of :meth:`RandomizationRanges.minitaur_v0`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, model_validator
 
 from minitaur_hil.emulator.motor_model import NOMINAL_VOLTAGE_V, MotorParameters
 
 Range = tuple[float, float]
 
 
-@dataclass(frozen=True)
-class RandomizationRanges:
+class RandomizationRanges(BaseModel):
     """Ranges to draw from at each reset (relative scales are multipliers of the URDF value)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
     enabled: bool = False
     base_mass_scale: Range = (1.0, 1.0)
@@ -31,6 +34,14 @@ class RandomizationRanges:
     motor_strength: Range = (1.0, 1.0)
     observation_latency_s: Range = (0.0, 0.0)
     pd_latency_s: Range = (0.003, 0.003)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> RandomizationRanges:
+        for name in type(self).model_fields:
+            value = getattr(self, name)
+            if isinstance(value, tuple) and not (math.isfinite(value[0]) and value[0] <= value[1]):
+                raise ValueError(f"{name}: (low, high) with low <= high, got {value}")
+        return self
 
     @classmethod
     def minitaur_v0(cls) -> RandomizationRanges:

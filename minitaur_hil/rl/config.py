@@ -20,9 +20,13 @@ def describe_errors(exc: ValidationError) -> str:
     """A pydantic error as ``field: message`` per problem, "unknown field" for a name that is not a setting."""
 
     def message(error: Any) -> str:
-        return "unknown field (a typo?)" if error["type"] == "extra_forbidden" else str(error["msg"])
+        if error["type"] == "extra_forbidden":
+            return "unknown field (a typo?)"
+        return str(error["msg"]).removeprefix("Value error, ")
 
-    return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'config'}: {message(e)}" for e in exc.errors())
+    return "; ".join(
+        f"{'.'.join(str(p) for p in e['loc'])}: {message(e)}" if e["loc"] else message(e) for e in exc.errors()
+    )
 
 
 def canonical_hash(data: Any) -> str:
