@@ -34,8 +34,8 @@ from minitaur_hil.mocap.natnet_frame import (
     encode_frame,
 )
 from minitaur_hil.mocap.natnet_messages import ServerInfo, split_packet
+from minitaur_hil.mocap.natnet_protocol import NatNetProtocol
 from minitaur_hil.mocap.natnet_server import NatNetServer, RigidBodyPose
-from minitaur_hil.mocap.natnet_session import NatNetSession
 
 FIXTURE = Path(__file__).resolve().parent.parent / "tests/fixtures/natnet/mocapframe_packet_v3.bin"
 _RB = struct.Struct("<i3f4ffh")
@@ -98,7 +98,7 @@ def _decode_call(datagram: bytes, layout: FrameLayout) -> Callable[[], object]:
 
 def _reader_call(datagram: bytes, layout: FrameLayout) -> Callable[[], object]:
     """The client's whole per-datagram path: header, gate, ordering, Z-up conversion, MocapSample objects."""
-    session = NatNetSession(lambda reason: None, lambda name, n: None)
+    session = NatNetProtocol(lambda reason: None, lambda name, n: None)
     version = (4, 1, 0, 0) if layout is FrameLayout.V41 else (3, 0, 0, 0)
     info = ServerInfo("Motive", (3, 1, 0, 0), version, 10_000_000, 1511, False, "239.255.42.99")
     session.handle(info.encode(), 0.0)

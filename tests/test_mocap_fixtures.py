@@ -33,7 +33,7 @@ from minitaur_hil.mocap.natnet_messages import (
     packet,
     split_packet,
 )
-from minitaur_hil.mocap.natnet_session import NatNetSession, software_latency, system_latency
+from minitaur_hil.mocap.natnet_protocol import NatNetProtocol, software_latency, system_latency
 from minitaur_hil.mocap.sample import MocapSample
 
 SERVER_IP = "192.168.0.106"
@@ -189,7 +189,7 @@ class Replay:
     frames: list[FrameOfData] = field(default_factory=list)
     drops: dict[str, int] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
-    session: NatNetSession | None = None
+    protocol: NatNetProtocol | None = None
 
 
 def _replay(capture: Capture) -> Replay:
@@ -202,7 +202,7 @@ def _replay(capture: Capture) -> Replay:
     def count(name: str, n: int) -> None:
         replay.counts[name] = replay.counts.get(name, 0) + n
 
-    session = NatNetSession(drop, count)
+    session = NatNetProtocol(drop, count)
     pending: dict[int, float] = {}
     for ts, source, datagram in capture.datagrams:
         if source == CLIENT_IP:
@@ -214,7 +214,7 @@ def _replay(capture: Capture) -> Replay:
         message_id, payload = split_packet(datagram)
         if message_id == MessageId.FRAMEOFDATA:
             replay.frames.append(decode_frame(payload, FrameLayout.V3, detail=True))
-    replay.session = session
+    replay.protocol = session
     return replay
 
 
@@ -230,7 +230,7 @@ def test_all_518_captured_frames_decode_through_the_reader(capture: Capture) -> 
     first = replay.samples[0]
     # Motive Y-up (0.174447, 1.447131, -0.734304) -> Z-up (x, -z, y)
     assert first.pos == pytest.approx((0.174447, 0.734304, 1.447131), abs=1e-6)
-    assert replay.session is not None and replay.session.clock.count == 9
+    assert replay.protocol is not None and replay.protocol.clock.count == 9
     # With the echo clock offset the latency is exposure -> receive: system latency plus transit.
     latencies = [s.latency for s in replay.samples if s.latency is not None]
     assert len(latencies) == 518

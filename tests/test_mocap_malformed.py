@@ -258,16 +258,16 @@ def test_19_short_server_info_is_refused_and_garbage_after_the_name_ignored() ->
 
 def test_models_changed_flag_asks_for_new_model_definitions() -> None:
     c = client()
-    c.session.modeldef_wanted = False
-    c.session.modeldef_received = True
+    c.protocol.modeldef_wanted = False
+    c.protocol.modeldef_received = True
     feed(c, frame(1, params=FRAME_PARAM_MODELS_CHANGED))
-    assert c.session.modeldef_wanted
+    assert c.protocol.modeldef_wanted
 
 
 def test_latency_uses_the_echo_clock_offset_when_there_is_one() -> None:
     c = client()
     # server clock = local + 100 s (an echo with a 0.2 ms round trip, stamped in the middle)
-    assert c.session.clock.add(10.0, 10.0002, int(110.0001 * F), F)
+    assert c.protocol.clock.add(10.0, 10.0002, int(110.0001 * F), F)
     (sample,) = feed(c, frame(1, mid=111 * F, transmit=111 * F + 40_000), t=11.01)
     assert sample.t_local == pytest.approx(11.0, abs=1e-6)  # exposure at server 111 s = local 11 s
     assert sample.latency == pytest.approx(0.01, abs=1e-6)

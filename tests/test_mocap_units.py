@@ -144,7 +144,7 @@ def test_urls_open_the_right_sources_with_defaults() -> None:
         1511,
         "10.1.2.4",
     )
-    assert multicast.session.configured_version == (3, 1)
+    assert multicast.protocol.configured_version == (3, 1)
     vicon = open_source("vicon://")
     assert isinstance(vicon, ViconSource) and (vicon.bind_ip, vicon.port) == ("127.0.0.1", 51001)
     vicon2 = open_source("vicon://127.0.0.1:6000?sender=10.0.0.9")

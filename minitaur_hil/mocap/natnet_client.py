@@ -24,7 +24,7 @@ from minitaur_hil.mocap.natnet_messages import (
     encode_echo_request,
     packet,
 )
-from minitaur_hil.mocap.natnet_session import NatNetSession, UpAxis
+from minitaur_hil.mocap.natnet_protocol import NatNetProtocol, UpAxis
 from minitaur_hil.mocap.source import DEFAULT_QUEUE_SIZE, Clock, MocapSource
 
 log = logging.getLogger(__name__)
@@ -99,7 +99,7 @@ class NatNetClient(MocapSource):
         self.keepalive_s = keepalive_s
         self.echo_interval_s = echo_interval_s
         self.connect_retry_s = connect_retry_s
-        self.session = NatNetSession(self._drop, self._count, version=version, up_axis=up_axis)
+        self.protocol = NatNetProtocol(self._drop, self._count, version=version, up_axis=up_axis)
         self._pending_echo: dict[int, float] = {}
         self._echoes_sent = 0
         self._cmd: socket.socket | None = None
@@ -112,17 +112,17 @@ class NatNetClient(MocapSource):
 
     @property
     def server_info(self) -> ServerInfo | None:
-        return self.session.server_info
+        return self.protocol.server_info
 
     @property
     def names(self) -> dict[int, str]:
         """Rigid-body names from the server's model definitions, by id."""
-        return dict(self.session.names)
+        return dict(self.protocol.names)
 
     @property
     def clock_offset(self) -> float | None:
         """Estimated server clock − local clock in seconds (None before the first echo)."""
-        return self.session.clock.offset
+        return self.protocol.clock.offset
 
     def wait_connected(self, timeout: float) -> bool:
         """Block until NAT_SERVERINFO arrived (or, without a server, the sockets are up)."""
@@ -214,15 +214,15 @@ class NatNetClient(MocapSource):
     def _periodic(
         self, now: float, n_connect: float, n_keep: float, n_echo: float, n_model: float
     ) -> tuple[float, float, float, float]:
-        session = self.session
-        if session.server_info is None:
+        protocol = self.protocol
+        if protocol.server_info is None:
             if now >= n_connect:
                 self._send(ConnectRequest(name="minitaur-hil").encode(MessageId.CONNECT))
                 self._count("connect_sent", 1)
                 n_connect = now + self.connect_retry_s
         else:
             self._connected.set()
-            if session.modeldef_wanted and now >= n_model:
+            if protocol.modeldef_wanted and now >= n_model:
                 self._send(packet(MessageId.REQUEST_MODELDEF))
                 n_model = now + 0.5
             if self.echo_interval_s > 0 and now >= n_echo:
@@ -275,7 +275,7 @@ class NatNetClient(MocapSource):
             self._drop(DropReason.FOREIGN_SOURCE)
             return
         try:
-            samples = self.session.handle(datagram, t_receive, self._pending_echo)
+            samples = self.protocol.handle(datagram, t_receive, self._pending_echo)
         except Exception:  # defence in depth: a decoder bug drops this datagram, not the stream
             self._drop(DropReason.INTERNAL_ERROR)
             log.exception("NatNet datagram handling failed")

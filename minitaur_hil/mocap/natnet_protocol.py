@@ -86,7 +86,7 @@ def software_latency(frame: FrameOfData, frequency: float) -> float | None:
     return (tx - received) / frequency
 
 
-class NatNetSession:
+class NatNetProtocol:
     """Decodes datagrams from one NatNet server into :class:`MocapSample` s.
 
     :param drop: called with the reason whenever a datagram or frame is thrown away.
