@@ -109,8 +109,10 @@ def test_prompted_resets_continue_rerun_preflight_and_stop(
     assert summary.stopped_by_operator
     assert summary.episodes == 3  # Enter after 1, r + Enter after 2, s after 3
     assert len(prompts) == 4 and all("Reset the robot" in p for p in prompts)
-    assert "Episode 0 ended after 40 steps" in prompts[0]
-    assert len(read_csv(tmp_path / "run" / "metrics.csv")) == 3
+    assert "Episode 0 ended after 40 steps, time limit reached (truncated); return" in prompts[0]
+    # One count everywhere: the prompts name episodes 0, 1, 2 and ask for the next; metrics.csv rows say the same.
+    assert "press Enter for episode 1" in prompts[0] and "Episode 2 ended" in prompts[3]
+    assert [int(r["episode"]) for r in read_csv(tmp_path / "run" / "metrics.csv")] == [0, 1, 2]
 
 
 TINY_ROBOT_TOML = """
