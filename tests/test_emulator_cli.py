@@ -22,6 +22,7 @@ from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
 from minitaur_hil.cli.main import app
 from minitaur_hil.mocap.urls import open_source
+from tests.helpers import wait_until
 
 runner = CliRunner()
 HOLD = [MotorCommand.hold(math.pi / 2, 8.6, 0.13)] * 8
@@ -130,11 +131,10 @@ def test_separate_process_serves_the_motor_bus_and_natnet(emulator_process: dict
         with open_source(emulator_process["natnet"]) as mocap:
             for _ in range(20):
                 states = motors.cycle(HOLD)
-            time.sleep(0.1)
-            sample = mocap.latest("minitaur")
+            sample = wait_until(lambda: mocap.latest("minitaur"), what="a mocap sample")
         assert all(s.fresh for s in states)
         assert states[0].q == pytest.approx(math.pi / 2, abs=0.1)
-        assert sample is not None and 0.13 < sample.pos[2] < 0.18
+        assert 0.13 < sample.pos[2] < 0.18
 
         control = emulator_process["control"]
         result = runner.invoke(

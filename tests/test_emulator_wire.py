@@ -21,7 +21,9 @@ from minitaur_hil.emulator import Emulator, EmulatorConfig
 from minitaur_hil.emulator.control_channel import ControlClient, ControlError
 from minitaur_hil.mocap.natnet_frame import FrameLayout, FrameOfData, decode_frame
 from minitaur_hil.mocap.natnet_messages import MessageId, packet, split_packet
+from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.mocap.urls import open_source
+from tests.helpers import wait_until
 
 HOLD = [MotorCommand.hold(math.pi / 2, 8.6, 0.13)] * 8
 PERIOD = 0.02
@@ -208,9 +210,16 @@ def test_natnet_client_reads_the_base_pose_in_z_up(rig: Rig) -> None:
             rig.motors.cycle(HOLD)
         for _ in range(5):
             rig.motors.cycle(HOLD)
-        time.sleep(0.05)
-        sample = source.latest("minitaur")
-    assert sample is not None and sample.tracked
+        # a frame sent during those cycles: stamped (sim time) within a frame period of now
+        since = rig.emu.sim_time - 1.5 / rig.emu.config.natnet_rate_hz
+
+        def recent() -> MocapSample | None:
+            latest = source.latest("minitaur")
+            fresh = latest is not None and latest.t_mocap is not None and latest.t_mocap >= since
+            return latest if fresh else None
+
+        sample = wait_until(recent, what="a mocap frame from the last cycles")
+    assert sample.tracked
     pos, _ = rig.emu.world.base_pose()
     assert sample.pos == pytest.approx(pos, abs=0.01)
     assert sample.t_mocap == pytest.approx(rig.emu.sim_time, abs=0.01)
@@ -295,8 +304,11 @@ def test_fault_imu_dropout(rig: Rig) -> None:
         rig.motors.cycle(HOLD)
     assert mid > before  # one sample (4 frames) per lockstep period ...
     assert rig.motors.stats.imu_frames == mid  # ... and none while the IMU is out
-    time.sleep(rig.emu.config.imu.stale_after_s + 0.01)
-    assert not rig.imu.latest().fresh
+    wait_until(
+        lambda: not rig.imu.latest().fresh,
+        rig.emu.config.imu.stale_after_s + 5.0,
+        what="the IMU sample to go stale",
+    )
 
 
 def test_fault_mocap_loss_occlusion_and_nan(rig: Rig) -> None:
@@ -336,11 +348,12 @@ def test_fault_reply_latency_makes_replies_late() -> None:
             assert not states[1].fresh and states[0].fresh
             assert r.motors.stats.missing_by_motor["FL-R"] == before + 1
             emu.flush()
-            time.sleep(0.1)  # the host thread sends the held-back reply 60 ms after its command
-            emu.clear_faults()
+            emu.clear_faults()  # the reply already held back still leaves 60 ms after its command
             late = r.motors.stats.late
-            r.motors.cycle(HOLD)
-            assert r.motors.stats.late == late + 1  # it did arrive, after its deadline
+            wait_until(
+                lambda: (r.motors.cycle(HOLD), r.motors.stats.late > late)[1], what="the held-back reply"
+            )
+            assert r.motors.stats.late == late + 1  # it did arrive, after its deadline, and once
         finally:
             r.close()
 
@@ -437,10 +450,7 @@ def test_realtime_clock_runs_physics_without_commands() -> None:
     with make(clock="realtime", natnet=False) as emu:
         tap = open_bus(emu.can_spec)
         try:
-            deadline = time.monotonic() + 10.0
-            while emu.sim_time < 0.2 and time.monotonic() < deadline:
-                time.sleep(0.02)
-            assert emu.sim_time >= 0.2
+            wait_until(lambda: emu.sim_time >= 0.2, 10.0, what="0.2 s of sim time", interval_s=0.02)
             sample_times: list[float] = []
             end = time.monotonic() + 2.0
             while len(sample_times) < 5 and time.monotonic() < end:

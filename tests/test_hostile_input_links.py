@@ -40,8 +40,7 @@ from minitaur_hil.system.spool import Inbox, Spool
 from minitaur_hil.system.wire import ALLOWED_DTYPES, PROTOCOL_VERSION, pack
 from minitaur_hil.system.zmq_clients import CollectorClient, PosePublisher
 from minitaur_hil.system.zmq_link import LearnerServer
-from tests.test_system_learner import SMALL_SAC, make_learner, synthetic_episode
-from tests.test_system_links import hello, ipc_endpoints, raw_dealer
+from tests.helpers import SMALL_SAC, hello, ipc_endpoints, make_learner, raw_dealer, synthetic_episode
 
 TRAIN = TrainConfig(seed=3, sac=SMALL_SAC, torch_threads=1)
 

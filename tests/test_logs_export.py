@@ -2,7 +2,6 @@
 
 import csv
 import re
-import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ from minitaur_hil.logs.export import export_candump, export_csv
 from minitaur_hil.logs.reader import read_episode
 from minitaur_hil.logs.recorder import EpisodeRecorder
 from minitaur_hil.resources import read_data_text
+from tests.helpers import wait_until
 
 # candump -L as can-utils writes and reads it: (sec.usec) iface id#data, 3 or 8 hex digits of id.
 CANDUMP_LINE = re.compile(r"^\((\d+)\.(\d{6})\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#((?:[0-9A-F]{2})*)( [RT])?$")
@@ -110,11 +110,12 @@ def test_frames_tapped_from_a_virtual_bus_export_like_candump(tmp_path: Path, mi
                 sender.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
             sent = can.Message(arbitration_id=0x1ABCDE0, data=b"\x01\x02", is_extended_id=True)
             sender.send(sent)
-            for _ in range(500):  # wait for the notifier thread to hand every frame over
+
+            def handed_over() -> bool:  # the notifier thread hands every frame over
                 assert rec.flush()
-                if len(read_episode_part(tmp_path)) >= len(frames) + 1:
-                    break
-                time.sleep(0.01)
+                return len(read_episode_part(tmp_path)) >= len(frames) + 1
+
+            wait_until(handed_over, what="every frame in the log", interval_s=0.01)
         finally:
             notifier.stop()
     rec.end_episode({})

@@ -16,6 +16,7 @@ from minitaur_hil.logs.process_recorder import DROP_WRITER_GONE, ProcessEpisodeR
 from minitaur_hil.logs.reader import read_episode
 from minitaur_hil.logs.recover import recover_file
 from minitaur_hil.msgpack_arrays import ArrayCodecError, packb, unpacker
+from tests.helpers import wait_until
 
 
 def test_numpy_arrays_cross_the_pipe_as_raw_little_endian_bytes() -> None:
@@ -128,15 +129,19 @@ def test_kill_9_of_the_caller_leaves_a_finished_file_with_all_but_the_last_momen
     killed_at = time.time_ns()
     caller.send_signal(signal.SIGKILL)
     caller.wait(10)
-    for _ in range(200):  # the writer process sees the pipe close, finishes the file and exits
+
+    def writer_gone() -> bool:
         try:
             os.kill(writer_pid, 0)
         except ProcessLookupError:
-            break
-        time.sleep(0.05)
-    else:
+            return True
+        return False
+
+    try:  # the writer process sees the pipe close, finishes the file and exits
+        wait_until(writer_gone, 10, what="the writer process to exit after its caller died", interval_s=0.05)
+    except AssertionError:
         os.kill(writer_pid, signal.SIGKILL)
-        pytest.fail("the writer process did not exit after its caller died")
+        raise
     assert sorted(p.name for p in episodes.iterdir()) == ["000003.mcap"]  # finished, not .part
     log = read_episode(episodes / "000003.mcap")
     assert log.finished

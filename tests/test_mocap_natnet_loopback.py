@@ -10,8 +10,7 @@ from __future__ import annotations
 import math
 import socket
 import struct
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 
@@ -20,24 +19,16 @@ from minitaur_hil.mocap.natnet_messages import MessageId, packet, split_packet
 from minitaur_hil.mocap.natnet_server import NatNetServer, RigidBodyPose
 from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.mocap.urls import open_source
+from tests.helpers import wait_until
 
 WAIT_S = 5.0  # generous: the CI machine is shared; nothing here asserts on timing
-
-
-def _until(condition: Callable[[], object], timeout: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 def _connect(server: NatNetServer, **kw: object) -> NatNetClient:
     client = NatNetClient("127.0.0.1", server.command_port, **kw)  # type: ignore[arg-type]
     client.start()
     assert client.wait_connected(WAIT_S)
-    assert _until(lambda: len(server.clients) == 1)
+    wait_until(lambda: len(server.clients) == 1)
     return client
 
 
@@ -85,7 +76,7 @@ def test_names_come_from_model_definitions_and_follow_changes(
 ) -> None:
     server, client = pair
     _exchange(server, client, [BASE])
-    assert _until(lambda: client.names == {1: "base"})
+    wait_until(lambda: client.names == {1: "base"})
     box = RigidBodyPose(9, "box", (1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
     server.send_frame([BASE, box])  # the server flags "models changed"; the client asks again
 
@@ -93,7 +84,7 @@ def test_names_come_from_model_definitions_and_follow_changes(
         server.send_frame([BASE, box])
         return client.names == {1: "base", 9: "box"}
 
-    assert _until(named)
+    wait_until(named)
 
     def box_sample() -> bool:
         # A frame decoded before the new names arrived carries no name: keep frames coming until one does.
@@ -101,7 +92,7 @@ def test_names_come_from_model_definitions_and_follow_changes(
         s = client.latest("box")
         return s is not None and s.body_id == 9
 
-    assert _until(box_sample)
+    wait_until(box_sample)
     latest = client.latest(9)
     assert latest is not None and latest.name == "box"
 
@@ -110,7 +101,7 @@ def test_echo_gives_a_clock_offset_and_latency_from_the_stamps(
     pair: tuple[NatNetServer, NatNetClient],
 ) -> None:
     server, client = pair
-    assert _until(lambda: client.clock_offset is not None)
+    wait_until(lambda: client.clock_offset is not None)
     (sample,) = _exchange(server, client, [BASE])
     # server ticks count from its start; the offset maps them onto the client's monotonic clock
     assert client.clock_offset is not None
@@ -165,11 +156,11 @@ def test_a_refused_server_version_drops_frames() -> None:
     with NatNetServer() as server:
         server.faults.announce_version = (0, 0, 0, 0)
         with NatNetClient("127.0.0.1", server.command_port, connect_retry_s=0.05) as client:
-            assert _until(lambda: client.drops.get("unsupported_version", 0) >= 1)
+            wait_until(lambda: client.drops.get("unsupported_version", 0) >= 1)
             assert client.server_info is None
-            assert _until(lambda: len(server.clients) == 1)  # keep-alive registers it all the same
+            wait_until(lambda: len(server.clients) == 1)  # keep-alive registers it all the same
             server.send_frame([BASE])
-            assert _until(lambda: client.drops.get("no_server_info", 0) == 1)
+            wait_until(lambda: client.drops.get("no_server_info", 0) == 1)
             assert client.drain() == []
 
 
@@ -177,9 +168,9 @@ def test_keepalive_registers_and_disconnect_removes_the_client() -> None:
     with NatNetServer(client_timeout_s=30.0) as server:
         client = _connect(server, keepalive_s=0.05)
         served = server.requests_served
-        assert _until(lambda: server.requests_served >= served + 3)  # keep-alives keep coming
+        wait_until(lambda: server.requests_served >= served + 3)  # keep-alives keep coming
         client.close()
-        assert _until(lambda: server.clients == [])
+        wait_until(lambda: server.clients == [])
 
 
 def test_streaming_thread_sends_at_its_rate_from_the_provider() -> None:
@@ -190,8 +181,8 @@ def test_streaming_thread_sends_at_its_rate_from_the_provider() -> None:
         return [RigidBodyPose(2, "robot", (len(calls) * 0.001, 0.0, 0.2), (0.0, 0.0, 0.0, 1.0))]
 
     with NatNetServer(pose_provider=provider, rate_hz=200.0) as server, open_source(server.url) as source:
-        assert _until(lambda: len(source.drain()) > 0 and source.latest("robot") is not None)
-        assert _until(lambda: source.counters.get("frames", 0) >= 20)
+        wait_until(lambda: len(source.drain()) > 0 and source.latest("robot") is not None)
+        wait_until(lambda: source.counters.get("frames", 0) >= 20)
         frames = [s.frame for s in source.drain()]
         assert frames == sorted(frames)
 
@@ -214,7 +205,7 @@ def test_multicast_on_loopback() -> None:
         with source:
             assert source.wait_connected(WAIT_S)
             assert server.clients == []  # multicast: nobody to register
-            assert _until(lambda: (server.send_frame([BASE]), source.latest(1))[1] is not None)
+            wait_until(lambda: (server.send_frame([BASE]), source.latest(1))[1] is not None)
             sample = source.latest(1)
             assert sample is not None and sample.pos == pytest.approx(BASE.pos, abs=1e-6)
             assert source.drops == {}
@@ -269,7 +260,7 @@ def test_duplicated_frames_are_dropped_by_the_client(pair: tuple[NatNetServer, N
     assert client.wait_for_sample(WAIT_S)
     samples += client.drain()
     assert [s.frame for s in samples] == list(range(samples[0].frame, samples[0].frame + 4))
-    assert _until(lambda: client.drops.get("duplicate_frame", 0) == 4)
+    wait_until(lambda: client.drops.get("duplicate_frame", 0) == 4)
 
 
 def test_frames_can_go_to_a_fixed_client_data_port() -> None:

@@ -6,17 +6,16 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from minitaur_hil.system.spool import Inbox
-from tests.test_system_learner_job import TRAIN_TOML
-from tests.test_system_links import free_port_base
+from tests.helpers import TRAIN_TOML, free_port_base, wait_until
 
 ROBOT_TOML = """
 name = "dist-emulated"
@@ -65,6 +64,12 @@ def stop(proc: subprocess.Popen[bytes]) -> str:
     return proc.communicate(timeout=60)[0].decode()
 
 
+def listening(port: int) -> bool:
+    """Whether something accepts connections on 127.0.0.1:``port`` (the learner's episode socket)."""
+    with socket.socket() as probe:
+        return probe.connect_ex(("127.0.0.1", port)) == 0
+
+
 def received(s: dict[str, object]) -> dict[str, list[int]]:
     inbox = Inbox(Path(str(s["tmp"])) / "learner" / "replay")
     out: dict[str, list[int]] = {}
@@ -81,7 +86,9 @@ def test_two_collectors_feed_one_learner(setup: dict[str, object]) -> None:
         out_a, out_b = a.communicate(timeout=240)[0].decode(), b.communicate(timeout=240)[0].decode()
         assert a.returncode == 0, out_a
         assert b.returncode == 0, out_b
-        time.sleep(0.5)
+        # Read-only while the learner runs (an Inbox would sweep the learner's temporary files).
+        replay = Path(str(setup["tmp"])) / "learner" / "replay"
+        wait_until(lambda: len(list(replay.glob("*.msgpack"))) >= 6, 30, what="the learner to store all 6")
     finally:
         out = stop(learner)
     assert learner.returncode == 0, out
@@ -101,11 +108,12 @@ def test_collector_kill9_then_restart_delivers_spool(setup: dict[str, object]) -
     # The learner is away: the collector spools.
     c = collector_proc(setup, "emu-k", 50)
     state = tmp / "emu-k" / "collector-emu-k.json"
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        if state.exists() and json.loads(state.read_text())["next_seq"] >= 2:
-            break
-        time.sleep(0.1)
+    wait_until(
+        lambda: state.exists() and json.loads(state.read_text())["next_seq"] >= 2,
+        180,
+        what="two spooled episodes",
+        interval_s=0.1,
+    )
     os.kill(c.pid, signal.SIGKILL)
     c.wait(10)
     spooled = sorted(int(p.stem) for p in (tmp / "emu-k" / "spool" / "emu-k").glob("*.msgpack"))
@@ -131,7 +139,9 @@ def test_collector_with_other_config_is_refused(setup: dict[str, object]) -> Non
     other.write_text(ROBOT_TOML.format(steps=31))
     learner = learner_proc(setup)
     try:
-        time.sleep(1.0)
+        wait_until(
+            lambda: listening(int(str(setup["port"]))), 60, what="the learner to listen", interval_s=0.05
+        )
         c = collector_proc(setup, "emu-x", 2, robot=other)
         out_c = c.communicate(timeout=120)[0].decode()
     finally:

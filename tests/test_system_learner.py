@@ -12,34 +12,11 @@ import pytest
 from minitaur_hil.config import load_robot_config
 from minitaur_hil.robot.mdp import episode_rewards
 from minitaur_hil.system.config import TrainConfig
-from minitaur_hil.system.episode import Episode, MocapTrack
 from minitaur_hil.system.learner import Learner, episode_to_transitions
 from minitaur_hil.system.metrics import read_csv
-from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Inbox
 from minitaur_hil.system.wire import WireError
-
-SMALL_SAC = {"hidden_sizes": [32, 32], "batch_size": 16, "learning_starts": 20, "replay_capacity": 10_000}
-
-
-def synthetic_episode(
-    seq: int, steps: int = 30, speed: float = 0.3, gap: tuple[float, float] | None = None
-) -> Episode:
-    rng = np.random.default_rng(seq)
-    t = 0.02 * np.arange(steps + 1) + 100.0
-    mt = np.arange(t[0] - 0.01, t[-1] + 0.02, 1 / 120)
-    pos = np.stack([speed * (mt - t[0]), np.zeros_like(mt), np.full_like(mt, 0.2)], axis=1)
-    tracked = np.ones(len(mt), bool)
-    if gap is not None:
-        tracked &= ~((mt > gap[0] + t[0]) & (mt < gap[1] + t[0]))
-    return Episode(
-        collector_id="emu", seq=seq, index=seq, policy_version=0, policy_age_s=0.0, t=t,
-        policy_input=rng.standard_normal((steps + 1, 112)).astype(np.float32),
-        observation=(0.1 * rng.standard_normal((steps + 1, 12))).astype(np.float32),
-        action=rng.uniform(-1, 1, (steps, 8)).astype(np.float32),
-        terminated=seq % 2 == 1, truncated=seq % 2 == 0, end_reason="fall" if seq % 2 else "time_limit",
-        mocap=MocapTrack(mt, pos, tracked),
-    )  # fmt: skip
+from tests.helpers import make_learner, synthetic_episode
 
 
 def test_rewards_use_interpolated_progress() -> None:
@@ -65,11 +42,6 @@ def test_steps_without_fresh_pose_get_no_reward() -> None:
     assert 0 < tr.stale_steps < ep.steps
     assert len(tr.rewards) == ep.steps - tr.stale_steps
     assert np.all(np.isfinite(tr.rewards))
-
-
-def make_learner(root: Path, resume: bool = False) -> Learner:
-    train = TrainConfig(seed=3, sac=SMALL_SAC, torch_threads=1)
-    return Learner(RunDir(root).create(), load_robot_config(None), train, resume=resume)
 
 
 def drive(learner: Learner, seqs: range) -> None:

@@ -18,18 +18,8 @@ from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.spool import Inbox, Spool
 from minitaur_hil.system.zmq_clients import CollectorClient
 from minitaur_hil.system.zmq_link import LearnerEndpoints
-from tests.test_system_learner import synthetic_episode as learner_episode
-from tests.test_system_links import free_port_base
-
-TRAIN_TOML = """
-seed = 1
-torch_threads = 1
-[sac]
-hidden_sizes = [32, 32]
-batch_size = 16
-learning_starts = 20
-replay_capacity = 10000
-"""
+from tests.helpers import TRAIN_TOML, free_port_base, wait_until
+from tests.helpers import synthetic_episode as learner_episode
 
 
 def start_learner(run: Path, cfg: Path, port: int, resume: bool) -> subprocess.Popen[bytes]:
@@ -65,10 +55,9 @@ def test_learner_kill9_and_restart_lose_nothing(tmp_path: Path) -> None:
             client.send_episode(seq, synthetic_episode(seq).to_envelope(cfg_hash))
         wait_acked(client, 60)
         # let it train and checkpoint on those, then kill it without any chance to clean up
-        deadline = time.monotonic() + 60
-        while not (run / "checkpoints" / "latest.pt").exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert (run / "checkpoints" / "latest.pt").exists()
+        wait_until(
+            (run / "checkpoints" / "latest.pt").exists, 60, what="the first checkpoint", interval_s=0.1
+        )
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
         # the collector keeps going while the learner is away: episodes are spooled, never waited on
@@ -79,12 +68,12 @@ def test_learner_kill9_and_restart_lose_nothing(tmp_path: Path) -> None:
         assert len(client.spool) == 3
         proc = start_learner(run, cfg, port, resume=True)
         wait_acked(client, 60)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # training goes on from the checkpoint until it has caught up
+
+        def caught_up() -> bool:  # training goes on from the checkpoint until it has caught up
             updates = read_csv(run / "updates.csv")
-            if updates and int(updates[-1]["update"]) >= 160:
-                break
-            time.sleep(0.2)
+            return bool(updates) and int(updates[-1]["update"]) >= 160
+
+        wait_until(caught_up, 60, what="update 160 in updates.csv", interval_s=0.2)
     finally:
         client.close()
         proc.send_signal(signal.SIGTERM)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -26,7 +25,7 @@ from minitaur_hil.system.keys import (
     load_public_key,
 )
 from minitaur_hil.system.spool import Inbox, Spool
-from minitaur_hil.system.wire import PROTOCOL_VERSION, pack, unpack
+from minitaur_hil.system.wire import pack, unpack
 from minitaur_hil.system.zmq_clients import CollectorClient, PosePublisher
 from minitaur_hil.system.zmq_link import (
     MAX_POSE_BYTES,
@@ -34,18 +33,7 @@ from minitaur_hil.system.zmq_link import (
     LearnerServer,
     LinkRefusedError,
 )
-from tests.test_system_wire import make_episode
-
-
-def free_port_base() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-    return port if port < 65000 else 40000
-
-
-def ipc_endpoints(tmp_path: Path) -> LearnerEndpoints:
-    return LearnerEndpoints(f"ipc://{tmp_path}/ep", f"ipc://{tmp_path}/w", f"ipc://{tmp_path}/p")
+from tests.helpers import free_port_base, hello, ipc_endpoints, make_episode, raw_dealer, wait_until
 
 
 class Store:
@@ -58,13 +46,19 @@ class Store:
 
 
 def pump(server: LearnerServer, client: CollectorClient, until: Any, timeout_s: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        server.poll(0.02)
-        client.service(timeout_s=0.02)
-        if until():
-            return
-    raise AssertionError("condition not reached in time")
+    """Service both ends until ``until()`` holds."""
+    wait_until(
+        until, timeout_s, tick=lambda: (server.poll(0.02), client.service(timeout_s=0.02)), interval_s=0
+    )
+
+
+def subscribed(server: LearnerServer, client: CollectorClient) -> bool:
+    """Publish a probe (version -1) and say whether the client got weights: a PUB drops what it sends before a
+    SUB has joined, so call it until it is true (a probe still in flight then arrives before later weights)."""
+    server.publish_weights(
+        {"kind": "weights", "cfg_hash": client.cfg_hash, "policy_version": -1, "w": np.ones(1)}
+    )
+    return client.poll_weights() is not None
 
 
 def test_episodes_delivered_once_and_acked(tmp_path: Path) -> None:
@@ -122,14 +116,22 @@ def test_weights_latest_only(tmp_path: Path) -> None:
         CollectorClient(eps, "r", "h", Spool(tmp_path / "s")) as client,
     ):
         pump(server, client, lambda: client.connected)
-        time.sleep(0.2)  # let the SUB finish subscribing
+        wait_until(lambda: subscribed(server, client), what="the SUB to join")
         for version in range(20):
             server.publish_weights(
                 {"kind": "weights", "cfg_hash": "h", "policy_version": version, "w": np.ones(3)}
             )
-        time.sleep(0.2)
-        latest = client.poll_weights()
-        assert latest is not None and latest["policy_version"] == 19
+        seen: list[int] = []
+
+        def newest() -> bool:
+            latest = client.poll_weights()
+            if latest is not None:
+                seen.append(latest["policy_version"])
+            return bool(seen) and seen[-1] == 19
+
+        wait_until(newest, what="version 19")
+        # each poll gave the newest that had arrived (versions only go up), and 19 was the last
+        assert seen == sorted(seen) and len(set(seen)) == len(seen)
         assert client.poll_weights() is None
 
 
@@ -138,14 +140,19 @@ def test_poses_reach_learner(tmp_path: Path) -> None:
     poses: list[dict[str, Any]] = []
     with LearnerServer(eps, "h", Store(tmp_path / "i"), on_pose=poses.append) as server:
         pub = PosePublisher(eps.poses)
-        time.sleep(0.3)
+
+        def connected() -> bool:  # a PUSH drops what it sends before it is connected: probe until one lands
+            pub.publish({"t": -1.0, "pos": np.zeros(3), "tracked": False})
+            server.poll(0.02)
+            return bool(poses)
+
+        wait_until(connected, what="the pose link to connect")
         for i in range(5):
             pub.publish({"t": 0.01 * i, "pos": np.array([i, 0.0, 0.2]), "tracked": True})
-        deadline = time.monotonic() + 3
-        while len(poses) < 5 and time.monotonic() < deadline:
-            server.poll(0.05)
+        wait_until(lambda: len([p for p in poses if p["t"] >= 0]) == 5, tick=lambda: server.poll(0.02))
         pub.close()
-    assert [p["t"] for p in poses] == pytest.approx([0.0, 0.01, 0.02, 0.03, 0.04])
+    assert [p["t"] for p in poses if p["t"] >= 0] == pytest.approx([0.0, 0.01, 0.02, 0.03, 0.04])
+    assert poses[-5]["t"] == 0.0  # every probe came before the real poses
 
 
 def test_curve_required_off_loopback(tmp_path: Path) -> None:
@@ -178,20 +185,20 @@ def test_curve_peer_without_allowed_key_gets_nothing(tmp_path: Path) -> None:
             eps, "intruder", "h", Spool(tmp_path / "s1"), keys=client_keys(intruder_secret)
         ) as bad:
             bad.send_episode(0, make_episode().to_envelope("h"))
-            deadline = time.monotonic() + 2
-            while time.monotonic() < deadline:
-                server.poll(0.05)
-                bad.service(0.02)
+            wait_until(
+                lambda: server.stats.auth_failures >= 1,
+                what="the intruder's handshake to fail",
+                tick=lambda: (server.poll(0.02), bad.service(0.02)),
+            )
             assert not bad.connected and len(store.inbox) == 0
-            assert server.stats.auth_failures >= 1
-            server.publish_weights({"kind": "weights", "cfg_hash": "h", "policy_version": 1, "w": np.ones(2)})
-            time.sleep(0.3)
+            with CollectorClient(
+                eps, "robot", "h", Spool(tmp_path / "s2"), keys=client_keys(robot_secret)
+            ) as good:
+                good.send_episode(0, replace(make_episode(), collector_id="robot").to_envelope("h"))
+                pump(server, good, lambda: len(good.spool) == 0)
+                # weights that reach the allowed robot, published after the intruder could have subscribed
+                wait_until(lambda: subscribed(server, good), what="the allowed robot's weights")
             assert bad.poll_weights() is None  # no key, no weights either
-        with CollectorClient(
-            eps, "robot", "h", Spool(tmp_path / "s2"), keys=client_keys(robot_secret)
-        ) as good:
-            good.send_episode(0, replace(make_episode(), collector_id="robot").to_envelope("h"))
-            pump(server, good, lambda: len(good.spool) == 0)
         assert len(store.inbox) == 1
 
 
@@ -211,18 +218,6 @@ def test_restarted_collector_takes_over_a_half_open_id(tmp_path: Path) -> None:
 
 
 # -- issue 14: ids bound to connections, bounded messages, strict endpoints, key files --------------------------
-
-
-def raw_dealer(ctx: zmq.Context[zmq.Socket[bytes]], endpoint: str, identity: bytes) -> zmq.Socket[bytes]:
-    sock = ctx.socket(zmq.DEALER)
-    sock.linger = 0
-    sock.identity = identity
-    sock.connect(endpoint)
-    return sock
-
-
-def hello(cid: str, cfg_hash: str = "h") -> bytes:
-    return pack({"v": PROTOCOL_VERSION, "kind": "hello", "cfg_hash": cfg_hash, "collector_id": cid})
 
 
 def await_reply(server: LearnerServer, sock: zmq.Socket[bytes], timeout_s: float = 5.0) -> dict[str, Any]:
@@ -245,9 +240,7 @@ def test_a_peer_cannot_store_under_another_collectors_id(tmp_path: Path) -> None
         assert await_reply(server, other)["kind"] == "welcome"
         forged = make_episode(seq=3, steps=4)  # collector_id "robot-1"
         other.send(pack(forged.to_envelope("h")))
-        deadline = time.monotonic() + 5
-        while server.stats.spoofed < 1 and time.monotonic() < deadline:
-            server.poll(0.02)
+        wait_until(lambda: server.stats.spoofed >= 1, what="the forgery", tick=lambda: server.poll(0.02))
         assert server.stats.spoofed == 1 and len(store.inbox) == 0
         liar = raw_dealer(ctx, eps.episodes, b"liar")  # a hello naming another id than its connection's
         liar.send(hello("robot-1"))
@@ -314,11 +307,11 @@ def test_oversized_messages_are_cut_off_before_they_are_read(tmp_path: Path) -> 
 
     def publish_until_received(pub: PosePublisher, server: LearnerServer) -> None:
         seen = len(poses)
-        deadline = time.monotonic() + 5
-        while len(poses) == seen and time.monotonic() < deadline:
-            pub.publish({"t": 2.0, "pos": np.zeros(3), "tracked": True})
-            server.poll(0.05)
-        assert len(poses) > seen, "no pose came through"
+        wait_until(
+            lambda: len(poses) > seen,
+            what="a pose to come through",
+            tick=lambda: (pub.publish({"t": 2.0, "pos": np.zeros(3), "tracked": True}), server.poll(0.05)),
+        )
 
     ctx: zmq.Context[zmq.Socket[bytes]] = zmq.Context()
     with LearnerServer(eps, "h", on_episode, on_pose=poses.append, max_message_bytes=200_000) as server:
@@ -338,10 +331,11 @@ def test_oversized_messages_are_cut_off_before_they_are_read(tmp_path: Path) -> 
         huge = make_episode(seq=1, steps=400).to_envelope("h")  # ~ 220 kB
         assert len(pack(huge)) > 200_000
         big.send(pack(huge))
-        deadline = time.monotonic() + 5
-        while not monitor.poll(0) and time.monotonic() < deadline:
-            server.poll(0.02)
-        assert monitor.poll(0), "the learner kept the connection of an oversized message"
+        wait_until(
+            lambda: monitor.poll(0),
+            what="the learner to drop the connection of an oversized message",
+            tick=lambda: server.poll(0.02),
+        )
         big.disable_monitor()
         monitor.close()
         big.close()

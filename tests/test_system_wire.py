@@ -12,28 +12,7 @@ from minitaur_hil.system.episode import Episode, EpisodeLimits, MocapTrack
 from minitaur_hil.system.join import interpolate_poses
 from minitaur_hil.system.spool import CollectorIdError, Inbox, Spool, check_collector_id
 from minitaur_hil.system.wire import WireError, pack, unpack
-
-
-def make_episode(steps: int = 5, seq: int = 0) -> Episode:
-    rng = np.random.default_rng(seq)
-    t = 0.02 * np.arange(steps + 1)
-    return Episode(
-        collector_id="robot-1",
-        seq=seq,
-        index=seq,
-        policy_version=3,
-        policy_age_s=1.5,
-        t=t,
-        policy_input=rng.standard_normal((steps + 1, 112)).astype(np.float32),
-        observation=rng.standard_normal((steps + 1, 12)).astype(np.float32),
-        action=rng.uniform(-1, 1, (steps, 8)).astype(np.float32),
-        terminated=False,
-        truncated=True,
-        end_reason="time_limit",
-        mocap=MocapTrack(t=np.arange(0, 0.2, 1 / 120), pos=np.zeros((24, 3)), tracked=np.ones(24, bool)),
-        safety_events=[{"reason": "none"}],
-        stats={"overruns": 0.0},
-    )
+from tests.helpers import make_episode
 
 
 def test_arrays_round_trip_bit_exact() -> None:
