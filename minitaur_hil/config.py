@@ -34,7 +34,7 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from minitaur_hil.can.config import ImuConfig, MotorConfig, check_unique_ids, default_motor_configs
-from minitaur_hil.rl.config import canonical_hash  # stdlib only: no torch on the robot
+from minitaur_hil.rl.config import canonical_hash  # no torch there: safe on the robot
 
 __all__ = [
     "BusConfig",
