@@ -1,8 +1,10 @@
-"""Shared test fixtures. Area-specific fixtures live in the test modules that use them."""
+"""Shared test fixtures: those of several modules live here, area-specific ones in the module that uses them;
+shared plain helpers are in tests/helpers.py."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -10,6 +12,26 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parent.parent
 #: Real captured data, kept in the repository with its licence (tests/fixtures/README.md).
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
+
+
+def _open_buses() -> set[str]:
+    from can.interfaces import virtual
+
+    from minitaur_hil.can.inproc import open_channels
+
+    with virtual.channels_lock:
+        channels = {f"virtual:{name}" for name in virtual.channels}
+    return channels | {f"inproc:{name}" for name in open_channels()}
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_buses() -> Iterator[None]:
+    """Every virtual and inproc bus a test opens is shut down by its end (python-can's own suite checks the
+    same). Buses already open when the test began belong to a wider-scoped fixture and are not counted."""
+    before = _open_buses()
+    yield
+    leaked = _open_buses() - before
+    assert not leaked, f"buses left open: {sorted(leaked)}"
 
 
 @pytest.fixture(scope="session")
