@@ -9,7 +9,7 @@ import pytest
 from mcap.reader import make_reader
 
 from minitaur_hil.logs import channels, recorder
-from minitaur_hil.logs.episodes import episodes_in_file, iter_episode_arrays, replay_items
+from minitaur_hil.logs.episodes import episodes_in_file, iter_episode_arrays
 from minitaur_hil.logs.queue_front import DROP_CLOSED
 from minitaur_hil.logs.reader import read_episode
 from minitaur_hil.logs.recorder import EpisodeRecorder
@@ -167,7 +167,7 @@ def test_an_existing_log_is_never_overwritten(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["000000-1.mcap", "000000.mcap"]
 
 
-def test_per_episode_arrays_rebuild_the_replay_buffer(tmp_path: Path) -> None:
+def test_per_episode_arrays_hold_what_learning_needs(tmp_path: Path) -> None:
     from minitaur_hil.rl.replay import ReplayBuffer
 
     episodes_dir = tmp_path / "run" / "episodes"
@@ -189,8 +189,10 @@ def test_per_episode_arrays_rebuild_the_replay_buffer(tmp_path: Path) -> None:
     assert first.t_ns[1] - first.t_ns[0] == 20_000_000
     assert first.mocap_pos.shape == (7, 3) and first.mocap_tracked.all()
 
-    replay = ReplayBuffer(1000, obs_dim=112, act_dim=8)
-    assert replay.rebuild(replay_items(tmp_path / "run")) == 24
+    replay = ReplayBuffer(1000, obs_dim=112, act_dim=8)  # what the log holds is enough to learn from
+    for a in arrays:
+        if a.reward is not None and a.steps:
+            replay.add_episode(**a.transitions())
     assert len(replay) == 24
 
 

@@ -50,18 +50,18 @@ WORKER = textwrap.dedent(
 
     if mode in ("full", "first"):
         np.random.seed(0); random.seed(0); torch.manual_seed(0)
-        buf = ReplayBuffer(200, OBS, ACT, path=replay_dir, seed=1)  # 200 < 2N/5*25: the ring wraps
+        buf = ReplayBuffer(200, OBS, ACT, seed=1)  # 200 < 2N/5*25: the ring wraps
         agent = SACAgent(OBS, ACT, cfg, seed=2)
         counters = {"episodes": 0, "env_steps": 0, "updates": 0}
         for _ in range(4):
             add_episode(buf)
         run(agent, buf, 2 * n if mode == "full" else n, counters)
         if mode == "first":
-            save_checkpoint(ckpt, agent, replay=buf, counters=counters)
+            save_checkpoint(ckpt, agent, replay=buf, replay_contents=True, counters=counters)
             sys.exit(0)
     else:  # "second": a fresh process, different seeds everywhere, then restore
         np.random.seed(123); random.seed(123); torch.manual_seed(123)
-        buf = ReplayBuffer(200, OBS, ACT, path=replay_dir, seed=99)
+        buf = ReplayBuffer(200, OBS, ACT, seed=99)  # refilled from the checkpoint
         agent = SACAgent(OBS, ACT, cfg, seed=77)
         counters = load_checkpoint(ckpt, agent, replay=buf).counters
         run(agent, buf, n, counters)

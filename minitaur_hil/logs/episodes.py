@@ -74,7 +74,7 @@ class EpisodeArrays:
         return self.observation[1:]
 
     def transitions(self, *, use_policy_input: bool = True) -> dict[str, Any]:
-        """The six arrays ``ReplayBuffer.add_episode`` / ``rebuild`` take, by field name.
+        """The six arrays ``ReplayBuffer.add_episode`` takes, by field name.
 
         States are the policy input when logged (and ``use_policy_input``), else the 12-d observation.
         ``terminated`` / ``truncated`` are scalars: they mark the last transition only.
@@ -186,12 +186,3 @@ def iter_episode_arrays(run: Path | str, *, include_partial: bool = False) -> It
     """
     for path in log_files(run, include_partial=include_partial):
         yield from episodes_in_file(path)
-
-
-def replay_items(
-    run: Path | str, *, use_policy_input: bool = True, include_partial: bool = False
-) -> Iterator[dict[str, Any]]:
-    """``ReplayBuffer.rebuild(replay_items(run_dir))``: every episode with rewards and at least one step."""
-    for episode in iter_episode_arrays(run, include_partial=include_partial):
-        if episode.reward is not None and episode.steps > 0:
-            yield episode.transitions(use_policy_input=use_policy_input)

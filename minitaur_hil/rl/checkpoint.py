@@ -3,8 +3,9 @@
 A checkpoint holds the agent (policy, critics, target critics, log alpha, the Adam state of every objective
 including the temperature's, the agent's sampling generator and update count), the global RNG states of torch
 (CPU and CUDA), numpy and Python, the caller's counters (env steps, episodes, ...), the replay buffer's counters
-and sampler state, and the config with its hash. The replay contents are not copied: they are the durable replay
-directory (or are rebuilt from the episode logs). Loading it into a fresh process continues bit for bit.
+and sampler state, and the config with its hash. The replay's contents are copied only on request
+(``replay_contents``, the gymnasium trainer's choice): the robot's training refills the buffer from its durable
+episode store instead. Loading it into a fresh process continues bit for bit.
 """
 
 from __future__ import annotations
@@ -79,6 +80,7 @@ def save_checkpoint(
     agent: SACAgent,
     *,
     replay: ReplayBuffer | None = None,
+    replay_contents: bool = False,
     counters: Mapping[str, int] | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> Path:
@@ -86,6 +88,7 @@ def save_checkpoint(
 
     :param counters: the caller's integer counters, e.g. ``{"env_steps": ..., "episodes": ...}`` (the episode
         count also drives the first-episodes action smoothing, so it must survive a restart).
+    :param replay_contents: also store the replay's transitions (:meth:`ReplayBuffer.contents`).
     :param extra: further weights-only-loadable values (tensors, numbers, strings, lists, dicts).
     """
     payload: dict[str, Any] = {
@@ -100,6 +103,8 @@ def save_checkpoint(
         "replay": replay.state_dict() if replay is not None else None,
         "extra": dict(extra or {}),
     }
+    if replay is not None and replay_contents:
+        payload["replay_contents"] = {k: torch.from_numpy(v) for k, v in replay.contents().items()}
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(out) as f:
@@ -117,7 +122,8 @@ def load_checkpoint(
 ) -> CheckpointInfo:
     """Restore ``agent`` (and the replay's sampler, the global RNGs) from a checkpoint, weights-only.
 
-    :param replay: a buffer already reopened from its directory; its sampler state and counters are restored.
+    :param replay: its sampler state is restored; its contents too when the checkpoint carries them, else it
+        must already hold (refilled by the caller) at least the transitions the checkpoint saw.
     :param strict_config: refuse a checkpoint whose config hash differs from the agent's.
     :raises ValueError: for a file of another format, other dimensions or (strict) another config.
     """
@@ -133,6 +139,8 @@ def load_checkpoint(
     agent.load_state_dict(payload["agent"])
     if restore_rng:
         set_rng_state(payload["rng"])
+    if replay is not None and payload.get("replay_contents") is not None:
+        replay.restore({k: v.numpy() for k, v in payload["replay_contents"].items()})
     if replay is not None and payload["replay"] is not None:
         replay.load_state_dict(payload["replay"])
     return CheckpointInfo(

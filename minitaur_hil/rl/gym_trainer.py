@@ -113,9 +113,10 @@ def train_gymnasium(
     :param eval_every: evaluate every this many env steps (besides ``eval_at`` and the end of training).
     :param stop_at_return: stop early once an evaluation's mean return reaches this.
     :param torch_threads: ``torch.set_num_threads`` for the run (None leaves it).
-    :param run_dir: if set, the durable replay lives in ``run_dir/replay``, a checkpoint is written to
+    :param run_dir: if set, a checkpoint (agent, RNGs and the replay's contents) is written to
         ``run_dir/checkpoints/latest.pt`` every ``checkpoint_every_episodes`` episodes, per-episode metrics go
-        to ``run_dir/metrics.csv``, and an existing checkpoint there is resumed.
+        to ``run_dir/metrics.csv``, and an existing checkpoint there is resumed: the run goes on from that
+        checkpoint's episode (a simulated task's episodes are cheap to collect again, and seeded by index).
     :param on_metrics: called with ("update" | "episode" | "eval", values) as they happen.
     :param keep_update_metrics_every: keep every k-th update's metrics in the result (0 keeps none).
     """
@@ -140,7 +141,6 @@ def train_gymnasium(
         cfg.replay_capacity,
         obs_dim,
         act_dim,
-        path=root / "replay" if root else None,
         seed=seed + 1,
     )
     warmup_rng = np.random.default_rng(seed + 2)
@@ -150,14 +150,14 @@ def train_gymnasium(
         info = load_checkpoint(ckpt_path, agent, replay=replay)
         counters.update(info.counters)
         warmup_rng.bit_generator.state = info.extra["warmup_rng"]
-        # Episodes that finished after this checkpoint (before a crash) stay in the replay and are trained on;
-        # the counters continue from the checkpoint.
     result = TrainResult(agent=agent, evals=[], episode_metrics=[])
     eval_points = set(eval_at)
     if eval_every:
         eval_points |= set(range(eval_every, total_steps + 1, eval_every))
     eval_points.add(total_steps)
     t_start = time.perf_counter()
+    if root is not None:
+        root.mkdir(parents=True, exist_ok=True)
     csv_file = (root / "metrics.csv").open("a", newline="") if root else None
     writer: Any = None
 
@@ -243,6 +243,7 @@ def train_gymnasium(
                     ckpt_path,
                     agent,
                     replay=replay,
+                    replay_contents=True,
                     counters=counters,
                     extra={"warmup_rng": warmup_rng.bit_generator.state, "env_id": env_id},
                 )
