@@ -26,11 +26,11 @@ from rich.console import Console
 from rich.table import Table
 
 from minitaur_hil.can.config import MitRanges, default_motor_configs
-from minitaur_hil.can.demo import DemoRobot
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.mit import MitCodec
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 
 COMMANDS = [MotorCommand.hold(0.1 * i, 5.0, 0.2) for i in range(8)]
 
@@ -142,7 +142,8 @@ def bench_in_process(
 ) -> tuple[tuple[float, float], tuple[float, float], int, float]:
     channel = f"bench-{uuid.uuid4().hex[:8]}"
     dev_time: list[float] = []
-    with DemoRobot(channel=channel, threaded=threaded, transport=transport) as robot:  # type: ignore[arg-type]
+    settings = RigSettings(step_s=0.002, threaded=threaded, transport=transport, channel=channel)  # type: ignore[arg-type]
+    with StandRig(settings) as robot:
         bus = open_bus(robot.spec)
 
         def pump() -> None:

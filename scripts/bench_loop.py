@@ -6,12 +6,13 @@ Aims (issue 5): p99 software time ≤ 1 ms, jitter p99 ≤ 0.5 ms, lockstep rate
 bus cycle, IMU, supervisor, 112-d observation, policy, leg model, command checks, a StepRecord to a BoundedSink.
 
 Real time, 50 Hz (RealTimeClock):
-* ``rig`` — StandRig in real time (device models + joints on a stand, served from the DeviceHost thread);
+* ``rig`` — the light rig (``can.stand_rig.StandRig``) in real time (device models + joints on a stand, served
+  from the DeviceHost thread);
 * ``pybullet`` — the emulator in real-time mode (physics thread at 1 kHz in this process, like ``train``).
   Baseline in the same run: the bare clock (RealTimeClock ticking an empty loop), whose jitter is the floor.
 
 Lockstep (SimClock, as fast as it goes):
-* ``rig`` — StandRig (device models, no physics engine): the loop + drivers + device models;
+* ``rig`` — the light rig (device models, no physics engine): the loop + drivers + device models;
 * ``pybullet`` — the emulator with one 1 ms physics step per bus cycle.
   Baseline in the same run: bare ``MotorBus.cycle`` on the same rig (no loop around it).
 
@@ -39,11 +40,12 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 from minitaur_hil.config import RobotConfig, parse_robot_config
 from minitaur_hil.control.clock import RealTimeClock, request_realtime_priority
+from minitaur_hil.control.devices import MotorBusAdapter, rig_clock, rig_io
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.records import BoundedSink, StepRecord
-from minitaur_hil.control.stand_rig import StandRig
 from minitaur_hil.control.timing import TimingSummary
 from minitaur_hil.rl.numpy_policy import NumpyPolicy
 
@@ -159,11 +161,11 @@ def bare_clock_jitter(period_s: float, cycles: int) -> float:
 
 def realtime_rig(steps: int) -> tuple[TimingSummary, float]:
     cfg = config(50.0)
-    rig = StandRig(1.0 / cfg.rates.bus_hz, realtime=True)
-    io = rig.robot_io(reply_timeout_s=0.01)
+    rig = StandRig(RigSettings(pose=2.0)).start()
+    io = rig_io(rig, reply_timeout_s=0.01)
     try:
         with control_priority():
-            timing, _, _ = run_loop(cfg, io, rig.clock(), steps)
+            timing, _, _ = run_loop(cfg, io, rig_clock(rig), steps)
     finally:
         io.close()
         rig.close()
@@ -171,7 +173,7 @@ def realtime_rig(steps: int) -> tuple[TimingSummary, float]:
 
 
 def realtime_pybullet(steps: int) -> tuple[TimingSummary, float]:
-    from minitaur_hil.control.session import open_robot
+    from minitaur_hil.control.opened_robot import open_robot
 
     cfg = config(50.0, clock="realtime")
     with open_robot(cfg) as robot, control_priority():
@@ -185,15 +187,15 @@ def lockstep_rig(steps: int) -> tuple[float, float, TimingSummary]:
     from minitaur_hil.can.motor_bus import MotorCommand
 
     cfg = config(500.0)
-    rig = StandRig(1.0 / cfg.rates.bus_hz)
-    io = rig.robot_io()
+    rig = StandRig(RigSettings(step_s=1.0 / cfg.rates.bus_hz, threaded=False, pose=2.0))
+    io = rig_io(rig)
     try:
-        timing, wall, cycles = run_loop(cfg, io, rig.clock(), steps)
-        assert rig.motor_bus is not None
+        timing, wall, cycles = run_loop(cfg, io, rig_clock(rig), steps)
+        assert isinstance(io.motors, MotorBusAdapter)
         commands = [MotorCommand.limp()] * 8
         t0 = time.perf_counter()
         for _ in range(steps):
-            rig.motor_bus.cycle(commands)
+            io.motors.bus.cycle(commands)
         bare = steps / (time.perf_counter() - t0)
     finally:
         io.close()
@@ -203,7 +205,7 @@ def lockstep_rig(steps: int) -> tuple[float, float, TimingSummary]:
 
 def lockstep_pybullet(steps: int) -> tuple[float, float, TimingSummary]:
     from minitaur_hil.can.motor_bus import MotorCommand
-    from minitaur_hil.control.session import open_robot
+    from minitaur_hil.control.opened_robot import open_robot
 
     cfg = config(1000.0)  # control period 1 ms = one physics step per bus cycle
     with open_robot(cfg) as robot:

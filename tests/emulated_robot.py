@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from minitaur_hil.config import RobotConfig, parse_robot_config
-from minitaur_hil.control.session import RobotSession
+from minitaur_hil.control.opened_robot import OpenedRobot
 
 
 def merged_config(base: dict[str, Any], **sections: dict[str, Any]) -> RobotConfig:
@@ -17,7 +17,7 @@ def merged_config(base: dict[str, Any], **sections: dict[str, Any]) -> RobotConf
     return parse_robot_config(data)
 
 
-def clean(robot: RobotSession) -> RobotSession:
+def clean(robot: OpenedRobot) -> OpenedRobot:
     """Clear every fault knob and reset the emulated robot; returns it for use as a fixture value."""
     assert robot.emulator is not None
     robot.emulator.clear_faults()

@@ -1,5 +1,5 @@
 """``minitaur-hil calibrate motors | imu | show`` through the root app, scripted (flags) and interactive
-(answers on stdin), against the bench rig's device models."""
+(answers on stdin), against the light rig's device models."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from minitaur_hil.calibration.apply import apply_to_motor_configs
-from minitaur_hil.calibration.bench_rig import BenchRig, RigSettings
 from minitaur_hil.calibration.model import default_calibration, load_calibration, shipped_calibration_dir
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 from minitaur_hil.cli.main import app
 
 runner = CliRunner()
@@ -170,7 +170,7 @@ def test_robot_file_on_a_bus_with_an_operator_watching(tmp_path: Path) -> None:
     base = load_calibration(robot.calibration)
     configs = apply_to_motor_configs(base, robot.motors)
     hidden = {m.name: 0.1 * (i - 3) for i, m in enumerate(base.motors)}
-    with BenchRig(RigSettings(motors=configs, imu=robot.imu)) as rig:
+    with StandRig(RigSettings(motors=configs, imu=robot.imu)) as rig:
         for motor in base.motors:
             flip = -1 if motor.name == "FR-L" else 1
             rig.set_joint(motor.name, direction=flip * motor.direction, encoder_offset=hidden[motor.name])
@@ -186,7 +186,7 @@ def test_robot_file_on_a_bus_with_an_operator_watching(tmp_path: Path) -> None:
                 "--robot",
                 str(BENCH_ROBOT),
                 "--bus",
-                rig.bus_spec,
+                rig.spec,
                 "-o",
                 str(out),
                 *FAST,

@@ -1,4 +1,4 @@
-"""IMU calibration against the drivers' EmulatedImu on a virtual bus (the bench rig): bias and offsets
+"""IMU calibration against the drivers' EmulatedImu on a virtual bus (the light rig): bias and offsets
 recovered, motion and bad surfaces refused."""
 
 from __future__ import annotations
@@ -8,7 +8,6 @@ from collections.abc import Iterator
 import pytest
 
 from minitaur_hil.calibration.apply import raw_motor_configs
-from minitaur_hil.calibration.bench_rig import BenchRig, ImuTruth
 from minitaur_hil.calibration.imu import RestLimits, calibrate_imu, pump_through_motor_bus
 from minitaur_hil.calibration.model import ImuCalibration, default_calibration, provenance_now, with_imu
 from minitaur_hil.calibration.refusal import CalibrationRefusedError
@@ -16,6 +15,7 @@ from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.motor_bus import MotorBus
 from minitaur_hil.can.spec import open_bus
+from minitaur_hil.can.stand_rig import ImuTruth, StandRig
 
 LIMITS = RestLimits(duration_s=1.0, rate_hz=100.0)
 BASE = default_calibration()
@@ -23,10 +23,10 @@ NOISE = 0.0003, 0.004  # angle (rad), rate (rad/s) noise std of a device at rest
 
 
 @pytest.fixture
-def rig_bus() -> Iterator[tuple[BenchRig, MotorBus]]:
-    with BenchRig() as rig:
+def rig_bus() -> Iterator[tuple[StandRig, MotorBus]]:
+    with StandRig() as rig:
         bus = MotorBus(
-            open_bus(rig.bus_spec),
+            open_bus(rig.spec),
             raw_motor_configs(default_motor_configs()),
             reply_timeout_s=0.05,
             imu=Imu(),
@@ -40,7 +40,7 @@ def _reasons(error: CalibrationRefusedError) -> set[str]:
     return {p.reason for p in error.problems}
 
 
-def test_gyro_bias_and_level_offsets_are_recovered(rig_bus: tuple[BenchRig, MotorBus]) -> None:
+def test_gyro_bias_and_level_offsets_are_recovered(rig_bus: tuple[StandRig, MotorBus]) -> None:
     rig, bus = rig_bus
     truth = ImuTruth(
         roll_offset=0.021,
@@ -69,7 +69,7 @@ def test_gyro_bias_and_level_offsets_are_recovered(rig_bus: tuple[BenchRig, Moto
     assert all(m.counters.specials == 0 and not m.enabled for m in rig.motors)
 
 
-def test_axis_mapping_of_the_base_is_kept_and_applied(rig_bus: tuple[BenchRig, MotorBus]) -> None:
+def test_axis_mapping_of_the_base_is_kept_and_applied(rig_bus: tuple[StandRig, MotorBus]) -> None:
     rig, bus = rig_bus
     rig.set_imu(ImuTruth(roll_offset=0.02, pitch_offset=0.01, roll_rate_bias=0.008, pitch_rate_bias=0.0))
     rotated = with_imu(BASE, ImuCalibration(swap_roll_pitch=True, roll_sign=-1), provenance_now("manual"))
@@ -82,7 +82,7 @@ def test_axis_mapping_of_the_base_is_kept_and_applied(rig_bus: tuple[BenchRig, M
     assert imu.pitch_rate_bias == pytest.approx(0.008, abs=0.005)
 
 
-def test_refuses_when_the_robot_rocks(rig_bus: tuple[BenchRig, MotorBus]) -> None:
+def test_refuses_when_the_robot_rocks(rig_bus: tuple[StandRig, MotorBus]) -> None:
     rig, bus = rig_bus
     rig.set_imu(ImuTruth(wobble_rad=0.01, wobble_hz=1.5, angle_noise_std=NOISE[0], rate_noise_std=NOISE[1]))
     with pytest.raises(CalibrationRefusedError, match="keep the robot still") as info:
@@ -90,7 +90,7 @@ def test_refuses_when_the_robot_rocks(rig_bus: tuple[BenchRig, MotorBus]) -> Non
     assert _reasons(info.value) == {"moving"}
 
 
-def test_refuses_a_slow_tilt(rig_bus: tuple[BenchRig, MotorBus]) -> None:
+def test_refuses_a_slow_tilt(rig_bus: tuple[StandRig, MotorBus]) -> None:
     rig, bus = rig_bus
     # Over 1 s: the last quarter's mean 3.75 mrad above the first's (> 3), std 1.4 mrad (< 2): drift, not rocking.
     rig.set_imu(ImuTruth(tilt_rad_s=0.005))
@@ -99,7 +99,7 @@ def test_refuses_a_slow_tilt(rig_bus: tuple[BenchRig, MotorBus]) -> None:
     assert _reasons(info.value) == {"moving"}
 
 
-def test_refuses_a_tilted_surface_and_a_broken_gyro(rig_bus: tuple[BenchRig, MotorBus]) -> None:
+def test_refuses_a_tilted_surface_and_a_broken_gyro(rig_bus: tuple[StandRig, MotorBus]) -> None:
     rig, bus = rig_bus
     rig.set_imu(ImuTruth(pitch_offset=0.5, roll_rate_bias=0.3))
     with pytest.raises(CalibrationRefusedError) as info:
@@ -108,15 +108,15 @@ def test_refuses_a_tilted_surface_and_a_broken_gyro(rig_bus: tuple[BenchRig, Mot
     assert "level surface" in str(info.value) and "check the gyro" in str(info.value)
 
 
-def test_refuses_without_imu_frames(rig_bus: tuple[BenchRig, MotorBus]) -> None:
+def test_refuses_without_imu_frames(rig_bus: tuple[StandRig, MotorBus]) -> None:
     rig, bus = rig_bus
-    rig.imu_device.silent = True
+    rig.imu.silent = True
     with pytest.raises(CalibrationRefusedError, match="CAN output enabled") as info:
         calibrate_imu(pump_through_motor_bus(bus), BASE, limits=RestLimits(duration_s=0.3))
     assert _reasons(info.value) == {"no-reply"}
 
 
-def test_refuses_while_the_filter_is_invalid(rig_bus: tuple[BenchRig, MotorBus]) -> None:
+def test_refuses_while_the_filter_is_invalid(rig_bus: tuple[StandRig, MotorBus]) -> None:
     rig, bus = rig_bus
     rig.set_imu(ImuTruth(filter_valid=False))
     with pytest.raises(CalibrationRefusedError, match="filter-invalid"):
@@ -124,8 +124,8 @@ def test_refuses_while_the_filter_is_invalid(rig_bus: tuple[BenchRig, MotorBus])
 
 
 def test_pump_needs_an_imu_on_the_bus() -> None:
-    with BenchRig() as rig:
-        bus = MotorBus(open_bus(rig.bus_spec), raw_motor_configs(default_motor_configs()), owns_bus=True)
+    with StandRig() as rig:
+        bus = MotorBus(open_bus(rig.spec), raw_motor_configs(default_motor_configs()), owns_bus=True)
         with bus, pytest.raises(ValueError, match="no Imu attached"):
             pump_through_motor_bus(bus)
 

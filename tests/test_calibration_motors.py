@@ -1,4 +1,4 @@
-"""Motor calibration against the drivers' device models on a virtual bus (the bench rig).
+"""Motor calibration against the drivers' device models on a virtual bus (the light rig, can.stand_rig).
 
 The rig hides per-motor encoder offsets and mounting directions; calibration must recover the offsets within
 0.01 rad, detect a flipped direction, refuse noisy, moving, out-of-range, faulted or silent motors, and leave
@@ -14,7 +14,7 @@ from collections.abc import Iterator, Sequence
 import pytest
 
 from minitaur_hil.calibration.apply import apply_to_motor_configs, raw_motor_configs
-from minitaur_hil.calibration.bench_rig import BenchRig, RigObserver
+from minitaur_hil.calibration.direction_check import RigObserver
 from minitaur_hil.calibration.model import Calibration, default_calibration
 from minitaur_hil.calibration.motors import (
     DirectionCheckSettings,
@@ -25,6 +25,7 @@ from minitaur_hil.calibration.refusal import CalibrationRefusedError
 from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
+from minitaur_hil.can.stand_rig import StandRig
 
 FAST_CHECK = DirectionCheckSettings(duration_s=0.2, settle_s=0.1, rate_hz=200.0)
 LIMITS = ReadingLimits(samples=30, rate_hz=200.0)
@@ -32,19 +33,19 @@ BASE = default_calibration()
 
 
 @pytest.fixture
-def rig() -> Iterator[BenchRig]:
-    with BenchRig() as bench:
+def rig() -> Iterator[StandRig]:
+    with StandRig() as bench:
         for motor in BASE.motors:
             bench.set_joint(motor.name, direction=motor.direction)
         bench.pose(math.pi / 2)
         yield bench
 
 
-def _bus(rig: BenchRig, names: Sequence[str] | None = None) -> MotorBus:
+def _bus(rig: StandRig, names: Sequence[str] | None = None) -> MotorBus:
     configs = raw_motor_configs(apply_to_motor_configs(BASE, default_motor_configs()))
     if names is not None:
         configs = [c for c in configs if c.name in names]
-    return MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True)
+    return MotorBus(open_bus(rig.spec), configs, reply_timeout_s=0.05, owns_bus=True)
 
 
 def _reasons(error: CalibrationRefusedError) -> set[tuple[str, str]]:
@@ -55,7 +56,7 @@ def _yes(_message: str) -> bool:
     return True
 
 
-def test_offsets_are_recovered_within_10_mrad(rig: BenchRig) -> None:
+def test_offsets_are_recovered_within_10_mrad(rig: StandRig) -> None:
     rng = random.Random(4)
     hidden = {m.name: rng.uniform(-2.0, 2.0) for m in BASE.motors}
     for name, offset in hidden.items():
@@ -71,7 +72,7 @@ def test_offsets_are_recovered_within_10_mrad(rig: BenchRig) -> None:
     assert not any(rig.enabled().values())
 
 
-def test_a_non_default_reference_pose_is_honoured(rig: BenchRig) -> None:
+def test_a_non_default_reference_pose_is_honoured(rig: StandRig) -> None:
     pose = {m.name: 1.2 + 0.05 * i for i, m in enumerate(BASE.motors)}
     rig.pose(pose)
     rig.set_joint("FR-R", encoder_offset=0.7)
@@ -82,7 +83,7 @@ def test_a_non_default_reference_pose_is_honoured(rig: BenchRig) -> None:
     assert "1.3000" in cal.provenance.motors.notes
 
 
-def test_direction_check_detects_a_flipped_motor_and_recovers_its_offset(rig: BenchRig) -> None:
+def test_direction_check_detects_a_flipped_motor_and_recovers_its_offset(rig: StandRig) -> None:
     rig.set_joint("BR-L", direction=-1, encoder_offset=0.45)  # base says +1
     rig.set_joint("FL-R", encoder_offset=-0.3)
     observer = RigObserver(rig)
@@ -113,7 +114,7 @@ def test_direction_check_detects_a_flipped_motor_and_recovers_its_offset(rig: Be
     assert rig.joint_angle("BR-L") == pytest.approx(math.pi / 2, abs=0.02)
 
 
-def test_a_leg_that_can_only_close_is_checked_the_other_way(rig: BenchRig) -> None:
+def test_a_leg_that_can_only_close_is_checked_the_other_way(rig: StandRig) -> None:
     # Toes on the ground: no joint opens beyond the pose. FL-L is flipped, so its "open" step is "close".
     for motor in BASE.motors:
         rig.set_joint(motor.name, stop_above=math.pi / 2 + 0.005)
@@ -130,7 +131,7 @@ def test_a_leg_that_can_only_close_is_checked_the_other_way(rig: BenchRig) -> No
     assert sum("tip UP" in line for line in observer.log) == 1
 
 
-def test_calibration_applied_to_the_bus_reads_true_joint_angles(rig: BenchRig) -> None:
+def test_calibration_applied_to_the_bus_reads_true_joint_angles(rig: StandRig) -> None:
     rig.set_joint("FL-L", encoder_offset=1.1)
     rig.set_joint("FR-L", direction=-1, encoder_offset=-0.8)
     with _bus(rig) as bus:
@@ -144,13 +145,13 @@ def test_calibration_applied_to_the_bus_reads_true_joint_angles(rig: BenchRig) -
         ).calibration
     rig.pose({"FL-L": 2.0, "FR-L": 1.1})
     configs = apply_to_motor_configs(cal, default_motor_configs())
-    with MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True) as bus:
+    with MotorBus(open_bus(rig.spec), configs, reply_timeout_s=0.05, owns_bus=True) as bus:
         states = {s.name: s for s in bus.cycle([MotorCommand.limp()] * len(configs))}
     assert states["FL-L"].q == pytest.approx(2.0, abs=0.01)
     assert states["FR-L"].q == pytest.approx(1.1, abs=0.01)
 
 
-def test_declined_motion_skips_the_direction_check(rig: BenchRig) -> None:
+def test_declined_motion_skips_the_direction_check(rig: StandRig) -> None:
     with _bus(rig) as bus:
         result = calibrate_motors(
             bus,
@@ -167,7 +168,7 @@ def test_declined_motion_skips_the_direction_check(rig: BenchRig) -> None:
     assert all(m.counters.specials == 0 for m in rig.motors)  # never enabled
 
 
-def test_refuses_noisy_readings(rig: BenchRig) -> None:
+def test_refuses_noisy_readings(rig: StandRig) -> None:
     rig.set_joint("BL-R", noise_std=0.01)
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(bus, BASE, limits=LIMITS)
@@ -175,14 +176,14 @@ def test_refuses_noisy_readings(rig: BenchRig) -> None:
     assert {p.motor for p in info.value.problems} == {"BL-R"}
 
 
-def test_refuses_a_leg_that_is_being_moved(rig: BenchRig) -> None:
+def test_refuses_a_leg_that_is_being_moved(rig: StandRig) -> None:
     rig.set_joint("FR-R", hand_rate=0.3)
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(bus, BASE, limits=LIMITS)
     assert ("FR-R", "moving") in _reasons(info.value)
 
 
-def test_refuses_a_reading_near_the_wrap_edge(rig: BenchRig) -> None:
+def test_refuses_a_reading_near_the_wrap_edge(rig: StandRig) -> None:
     rig.set_joint("FR-L", encoder_offset=10.6)  # reads pi/2 + 10.6 = 12.17 rad of a +-12.5 range
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(bus, BASE, limits=LIMITS)
@@ -190,7 +191,7 @@ def test_refuses_a_reading_near_the_wrap_edge(rig: BenchRig) -> None:
     assert "firmware zero" in str(info.value)
 
 
-def test_refuses_a_motor_reporting_a_fault(rig: BenchRig) -> None:
+def test_refuses_a_motor_reporting_a_fault(rig: StandRig) -> None:
     rig.motor("BR-R").faults.fault_code = 1
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(bus, BASE, limits=LIMITS)
@@ -198,14 +199,14 @@ def test_refuses_a_motor_reporting_a_fault(rig: BenchRig) -> None:
     assert "over-temperature" in str(info.value)
 
 
-def test_refuses_a_silent_motor(rig: BenchRig) -> None:
+def test_refuses_a_silent_motor(rig: StandRig) -> None:
     rig.motor("FL-R").faults.silent = True
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(bus, BASE, limits=LIMITS)
     assert _reasons(info.value) == {("FL-R", "no-reply")}
 
 
-def test_refuses_a_jammed_leg_in_the_direction_check(rig: BenchRig) -> None:
+def test_refuses_a_jammed_leg_in_the_direction_check(rig: StandRig) -> None:
     rig.set_joint("FL-R", blocked=True)
     with _bus(rig, ["FL-L", "FL-R"]) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(
@@ -231,7 +232,7 @@ class _BlindObserver:
         return 0
 
 
-def test_refuses_when_the_motion_is_not_observed(rig: BenchRig) -> None:
+def test_refuses_when_the_motion_is_not_observed(rig: StandRig) -> None:
     with _bus(rig, ["BL-L"]) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(
             bus,
@@ -253,7 +254,7 @@ class _FaultInjectingObserver(RigObserver):
         self.rig.motor(motor).faults.fault_code = 2
 
 
-def test_a_fault_during_the_motion_stops_it_and_disables(rig: BenchRig) -> None:
+def test_a_fault_during_the_motion_stops_it_and_disables(rig: StandRig) -> None:
     with _bus(rig, ["FR-L", "FR-R"]) as bus, pytest.raises(CalibrationRefusedError) as info:
         calibrate_motors(
             bus,
@@ -268,7 +269,7 @@ def test_a_fault_during_the_motion_stops_it_and_disables(rig: BenchRig) -> None:
     assert not any(rig.enabled().values())
 
 
-def test_subset_calibration_keeps_the_other_motors(rig: BenchRig) -> None:
+def test_subset_calibration_keeps_the_other_motors(rig: StandRig) -> None:
     rig.set_joint("BR-R", encoder_offset=0.2)
     with _bus(rig, ["BR-R"]) as bus:
         cal: Calibration = calibrate_motors(bus, BASE, limits=LIMITS).calibration
@@ -277,7 +278,7 @@ def test_subset_calibration_keeps_the_other_motors(rig: BenchRig) -> None:
     assert cal.motor("FL-L") == BASE.motor("FL-L")
 
 
-def test_large_offset_change_against_a_measured_calibration_is_flagged(rig: BenchRig) -> None:
+def test_large_offset_change_against_a_measured_calibration_is_flagged(rig: StandRig) -> None:
     with _bus(rig) as bus:
         first = calibrate_motors(bus, BASE, limits=LIMITS)
         assert first.warnings == []  # the shipped file is not a measurement: nothing to compare with

@@ -1,5 +1,5 @@
 """The safe firmware zero against the drivers' EmulatedMotor (STM32 profile: disabled only, flash-write
-silence), on the bench rig: preconditions, warnings, verification, and offsets shifted into the new frame."""
+silence), on the light rig: preconditions, warnings, verification, and offsets shifted into the new frame."""
 
 from __future__ import annotations
 
@@ -9,37 +9,37 @@ from collections.abc import Iterator
 import pytest
 
 from minitaur_hil.calibration.apply import apply_to_motor_configs
-from minitaur_hil.calibration.bench_rig import BenchRig, RigSettings
 from minitaur_hil.calibration.model import default_calibration
 from minitaur_hil.calibration.refusal import CalibrationRefusedError
 from minitaur_hil.calibration.zeroing import ZERO_WARNINGS, ZeroSettings, safe_zero, shift_offsets_after_zero
 from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 
 BASE = default_calibration()
 SETTINGS = ZeroSettings(timeout_s=1.5, polls=8, poll_rate_hz=100.0)
 
 
 @pytest.fixture
-def rig() -> Iterator[BenchRig]:
-    with BenchRig(RigSettings(zero_silence_s=0.3)) as bench:
+def rig() -> Iterator[StandRig]:
+    with StandRig(RigSettings(zero_silence_s=0.3)) as bench:
         for motor in BASE.motors:
             bench.set_joint(motor.name, direction=motor.direction, encoder_offset=0.25)
         bench.pose(1.3)
         yield bench
 
 
-def _bus(rig: BenchRig) -> MotorBus:
+def _bus(rig: StandRig) -> MotorBus:
     configs = apply_to_motor_configs(BASE, default_motor_configs())
-    return MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True)
+    return MotorBus(open_bus(rig.spec), configs, reply_timeout_s=0.05, owns_bus=True)
 
 
 def _reasons(error: CalibrationRefusedError) -> set[tuple[str, str]]:
     return {(p.motor, p.reason) for p in error.problems}
 
 
-def test_zero_is_confirmed_verified_and_offsets_follow(rig: BenchRig) -> None:
+def test_zero_is_confirmed_verified_and_offsets_follow(rig: StandRig) -> None:
     shown: list[str] = []
 
     def confirm(message: str) -> bool:
@@ -70,13 +70,13 @@ def test_zero_is_confirmed_verified_and_offsets_follow(rig: BenchRig) -> None:
     assert shifted.provenance.motors.method == "firmware-zero-shift"
     rig.pose({"FL-L": 0.9, "BR-R": 2.0, "FR-L": 1.0})
     configs = apply_to_motor_configs(shifted, default_motor_configs())
-    with MotorBus(open_bus(rig.bus_spec), configs, reply_timeout_s=0.05, owns_bus=True) as bus:
+    with MotorBus(open_bus(rig.spec), configs, reply_timeout_s=0.05, owns_bus=True) as bus:
         states = {s.name: s for s in bus.cycle([MotorCommand.limp()] * len(configs))}
     for name, angle in {"FL-L": 0.9, "BR-R": 2.0, "FR-L": 1.0}.items():
         assert states[name].q == pytest.approx(angle, abs=0.01)
 
 
-def test_refuses_while_enabled_and_sends_nothing(rig: BenchRig) -> None:
+def test_refuses_while_enabled_and_sends_nothing(rig: StandRig) -> None:
     with _bus(rig) as bus:
         bus.enable()
         with pytest.raises(CalibrationRefusedError, match="disable them before") as info:
@@ -85,13 +85,13 @@ def test_refuses_while_enabled_and_sends_nothing(rig: BenchRig) -> None:
     assert all(m.zero_offset == pytest.approx(-0.25) for m in rig.motors)
 
 
-def test_declining_sends_nothing(rig: BenchRig) -> None:
+def test_declining_sends_nothing(rig: StandRig) -> None:
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError, match="declined"):
         safe_zero(bus, confirm=lambda _m: False, settings=SETTINGS)
     assert all(m.counters.specials == 0 for m in rig.motors)
 
 
-def test_refuses_a_moving_faulted_or_silent_motor(rig: BenchRig) -> None:
+def test_refuses_a_moving_faulted_or_silent_motor(rig: StandRig) -> None:
     rig.set_joint("FL-R", hand_rate=0.5)
     rig.motor("BL-L").faults.fault_code = 5
     rig.motor("FR-R").faults.silent = True
@@ -102,12 +102,12 @@ def test_refuses_a_moving_faulted_or_silent_motor(rig: BenchRig) -> None:
     assert all(m.counters.specials == 0 for m in rig.motors)
 
 
-def test_refuses_an_unknown_motor(rig: BenchRig) -> None:
+def test_refuses_an_unknown_motor(rig: StandRig) -> None:
     with _bus(rig) as bus, pytest.raises(CalibrationRefusedError, match="no such motor"):
         safe_zero(bus, ["TAIL"], confirm=lambda _m: True, settings=SETTINGS)
 
 
-def test_a_motor_that_stays_silent_fails_verification(rig: BenchRig) -> None:
+def test_a_motor_that_stays_silent_fails_verification(rig: StandRig) -> None:
     def confirm_then_motor_dies(_message: str) -> bool:
         rig.motor("BR-L").faults.silent = True
         return True
@@ -118,7 +118,7 @@ def test_a_motor_that_stays_silent_fails_verification(rig: BenchRig) -> None:
     assert "BR-L" in str(info.value)
 
 
-def test_reference_pose_zero_then_offsets_are_minus_direction_times_pose(rig: BenchRig) -> None:
+def test_reference_pose_zero_then_offsets_are_minus_direction_times_pose(rig: StandRig) -> None:
     rig.pose(math.pi / 2)
     with _bus(rig) as bus:
         reports = safe_zero(bus, confirm=lambda _m: True, settings=SETTINGS)

@@ -11,10 +11,10 @@ from typing import Any
 import can
 import pytest
 
-from minitaur_hil.can.demo import DemoRobot
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import SocketcandServer, open_bus
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 
 TIMEOUT = 0.03
 LIMP = [MotorCommand.limp()] * 8
@@ -29,9 +29,9 @@ def _no_leaked_virtual_channels() -> Iterator[None]:
 
 
 @pytest.fixture
-def rig() -> Iterator[tuple[DemoRobot, MotorBus, can.BusABC]]:
+def rig() -> Iterator[tuple[StandRig, MotorBus, can.BusABC]]:
     """Devices without dynamics, the MotorBus, and a third node on the bus that injects frames."""
-    robot = DemoRobot(physics=False).start()
+    robot = StandRig(RigSettings(physics=False)).start()
     bus = open_bus(robot.spec)
     injector = open_bus(robot.spec)
     motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=TIMEOUT, imu=Imu())
@@ -46,7 +46,7 @@ def rig() -> Iterator[tuple[DemoRobot, MotorBus, can.BusABC]]:
         robot.close()
 
 
-def truth(robot: DemoRobot) -> list[float]:
+def truth(robot: StandRig) -> list[float]:
     """Joint-side positions the device models report (direction applied, offset 0)."""
     return [m.config.direction * m.measured[0] for m in robot.motors]
 
@@ -172,7 +172,7 @@ def test_wrong_number_of_commands_is_counted(rig: Any) -> None:
 
 
 def test_socketcand_server_survives_malformed_clients() -> None:
-    robot = DemoRobot(physics=False).start()
+    robot = StandRig(RigSettings(physics=False)).start()
     with SocketcandServer(robot.spec) as server:
         raw = socket.create_connection(("127.0.0.1", server.port))
         assert raw.recv(64) == b"< hi >"
@@ -235,7 +235,7 @@ def test_a_client_that_never_reads_is_dropped_and_never_stalls_the_relay(
     """Issue 14.12: one stalled client (connected, in rawmode, never reading) froze the relay: ``sendall``
     blocked the bus thread, and every other client saw "no reply". It is now dropped, and the other client
     gets every reply meanwhile."""
-    robot = DemoRobot(physics=False).start()
+    robot = StandRig(RigSettings(physics=False)).start()
     flood = open_bus(
         robot.spec
     )  # a node on the relayed bus: traffic for the stalled client to fall behind on

@@ -1,4 +1,4 @@
-"""The drivers' CLI commands against the built-in device models (no robot configured)."""
+"""The drivers' CLI commands against the light rig (no robot configured)."""
 
 from __future__ import annotations
 
@@ -58,15 +58,15 @@ def test_enable_holds_then_disables() -> None:
 
 
 def test_enable_reports_fault_trip_exit_3(monkeypatch: pytest.MonkeyPatch) -> None:
-    from minitaur_hil.can import demo
+    from minitaur_hil.can import stand_rig
 
-    original = demo.DemoRobot.__init__
+    original = stand_rig.StandRig.__init__
 
-    def faulty(self: demo.DemoRobot, *a: object, **kw: object) -> None:
+    def faulty(self: stand_rig.StandRig, *a: object, **kw: object) -> None:
         original(self, *a, **kw)  # type: ignore[arg-type]
         self.motors[3].faults.fault_code = 1  # over-temperature from the first reply on
 
-    monkeypatch.setattr(demo.DemoRobot, "__init__", faulty)
+    monkeypatch.setattr(stand_rig.StandRig, "__init__", faulty)
     code, out = run("motors", "enable", "--yes", "--hold-s", "1.0")
     assert code == 3, out
     assert "over-temperature" in out
@@ -151,7 +151,7 @@ def test_help_states_units_and_defaults() -> None:
     assert "N·m/rad" in out and "default" in out
 
 
-def test_robot_file_in_emulator_mode_uses_the_device_models() -> None:
+def test_robot_file_in_emulator_mode_uses_the_light_rig() -> None:
     from pathlib import Path
 
     example = Path(__file__).resolve().parent.parent / "examples" / "emulator_realtime.toml"
@@ -159,7 +159,7 @@ def test_robot_file_in_emulator_mode_uses_the_device_models() -> None:
         pytest.skip("examples/emulator_realtime.toml not in this checkout")
     code, out = run("motors", "status", "--once", "--robot", str(example))
     assert code == 0, out
-    assert "built-in device models" in out
+    assert "the built-in emulated robot as the light rig" in out
 
 
 @pytest.mark.skipif(kernel_has_can()[0], reason="this kernel has AF_CAN")

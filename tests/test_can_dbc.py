@@ -12,11 +12,11 @@ import pytest
 
 from minitaur_hil.can.config import MitRanges, MotorConfig, default_motor_configs
 from minitaur_hil.can.dbc import SHIPPED, load_shipped, load_text, mit_dbc_text, shipped_texts
-from minitaur_hil.can.demo import DemoRobot
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.mit import MitCodec
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 from minitaur_hil.resources import read_data_text
 
 LSB = {
@@ -69,7 +69,7 @@ def test_every_frame_sent_decodes_within_one_lsb() -> None:
     imu_db = load_shipped("imu.dbc")
     rng = random.Random(7)
     # no dynamics: the devices hold what is set here, so each reply can be checked against it
-    with DemoRobot(step_s=None, zero_silence_s=0.01, physics=False) as robot:
+    with StandRig(RigSettings(zero_silence_s=0.01, physics=False)) as robot:
         for m in robot.motors:
             m.set_measured(
                 rng.uniform(-12, 12), rng.uniform(-40, 40), rng.uniform(-15, 15), rng.uniform(20, 60)

@@ -9,18 +9,18 @@ from dataclasses import dataclass
 import can
 import pytest
 
-from minitaur_hil.can.demo import DemoRobot
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.mit import MitCodec
 from minitaur_hil.can.motor_bus import MotorBus, MotorBusError, MotorCommand
 from minitaur_hil.can.spec import SocketcandServer, open_bus
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 
 TIMEOUT = 0.05  # generous: two loaded CPU cores shared by the whole team
 
 
 @dataclass
 class Rig:
-    robot: DemoRobot
+    robot: StandRig
     motors: MotorBus
 
 
@@ -34,7 +34,7 @@ def _no_leaked_virtual_channels() -> Iterator[None]:
 
 @pytest.fixture(params=["virtual", "socketcand"])
 def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
-    robot = DemoRobot(step_s=0.002, zero_silence_s=0.02).start()
+    robot = StandRig(RigSettings(step_s=0.002, zero_silence_s=0.02)).start()
     server = SocketcandServer(robot.spec).start() if request.param == "socketcand" else None
     bus = open_bus(server.spec if server else robot.spec)
     motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=TIMEOUT, imu=Imu())
@@ -51,7 +51,7 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
 @pytest.fixture(params=["virtual", "socketcand"])
 def bare(request: pytest.FixtureRequest) -> Iterator[Rig]:
     """Devices without dynamics: the test sets what the encoders read."""
-    robot = DemoRobot(physics=False).start()
+    robot = StandRig(RigSettings(physics=False)).start()
     server = SocketcandServer(robot.spec).start() if request.param == "socketcand" else None
     bus = open_bus(server.spec if server else robot.spec)
     motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=TIMEOUT, imu=Imu())

@@ -13,7 +13,6 @@ import can
 import pytest
 
 from minitaur_hil.can.config import default_motor_configs
-from minitaur_hil.can.demo import DemoRobot
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.inproc import open_channels
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
@@ -26,6 +25,7 @@ from minitaur_hil.can.spec import (
     open_bus,
     parse_bus_spec,
 )
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 
 HAS_CAN, WHY_NO_CAN = kernel_has_can()
 
@@ -169,7 +169,7 @@ def test_inproc_bus_semantics() -> None:
 
 
 def test_motor_bus_on_inproc() -> None:
-    with DemoRobot(transport="inproc") as robot:
+    with StandRig(RigSettings(step_s=0.002, transport="inproc")) as robot:
         bus = open_bus(robot.spec)
         try:
             motors = MotorBus(bus, robot.motor_configs, reply_timeout_s=0.05, imu=Imu())

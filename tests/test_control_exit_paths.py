@@ -18,7 +18,7 @@ import pytest
 from minitaur_hil.can.motor_bus import MotorBusError
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.loop import ControlLoop
-from minitaur_hil.control.session import RobotSession, open_robot
+from minitaur_hil.control.opened_robot import OpenedRobot, open_robot
 from minitaur_hil.safety.reasons import ReasonCode
 from tests.emulated_robot import clean, merged_config
 
@@ -36,17 +36,17 @@ def config(**sections: Any) -> RobotConfig:
 
 
 @pytest.fixture(scope="module")
-def robot() -> Iterator[RobotSession]:
+def robot() -> Iterator[OpenedRobot]:
     with open_robot(config()) as session:
         yield session
 
 
 @pytest.fixture
-def fresh(robot: RobotSession) -> RobotSession:
+def fresh(robot: OpenedRobot) -> OpenedRobot:
     return clean(robot)
 
 
-def all_disabled(robot: RobotSession) -> bool:
+def all_disabled(robot: OpenedRobot) -> bool:
     assert robot.emulator is not None
     return not any(m.enabled for m in robot.emulator.motors)
 
@@ -75,7 +75,7 @@ def raise_(exc: BaseException) -> Callable[[], object]:
 
 
 ReturnCase = tuple[
-    str, dict[str, Any], Callable[[RobotSession, ControlLoop], Callable[[np.ndarray], np.ndarray]]
+    str, dict[str, Any], Callable[[OpenedRobot, ControlLoop], Callable[[np.ndarray], np.ndarray]]
 ]
 
 RETURNING: list[ReturnCase] = [
@@ -114,10 +114,10 @@ RETURNING: list[ReturnCase] = [
 
 @pytest.mark.parametrize(("expected", "sections", "make_policy"), RETURNING, ids=[c[0] for c in RETURNING])
 def test_returning_paths_disable_every_motor(
-    fresh: RobotSession,
+    fresh: OpenedRobot,
     expected: str,
     sections: dict[str, Any],
-    make_policy: Callable[[RobotSession, ControlLoop], Callable[[np.ndarray], np.ndarray]],
+    make_policy: Callable[[OpenedRobot, ControlLoop], Callable[[np.ndarray], np.ndarray]],
 ) -> None:
     cfg = config(**sections)
     loop = ControlLoop(cfg, fresh.io, fresh.clock)
@@ -138,7 +138,7 @@ RAISING: list[RaisingCase] = [
 
 @pytest.mark.parametrize(("name", "exc_type", "action"), RAISING, ids=[c[0] for c in RAISING])
 def test_raising_paths_disable_every_motor(
-    fresh: RobotSession, name: str, exc_type: type[BaseException], action: Callable[[], object]
+    fresh: OpenedRobot, name: str, exc_type: type[BaseException], action: Callable[[], object]
 ) -> None:
     loop = ControlLoop(config(), fresh.io, fresh.clock)
     with pytest.raises(exc_type):
@@ -150,7 +150,7 @@ def test_raising_paths_disable_every_motor(
     assert all_disabled(fresh)
 
 
-def test_sigterm_ends_the_episode_through_safestop(fresh: RobotSession) -> None:
+def test_sigterm_ends_the_episode_through_safestop(fresh: OpenedRobot) -> None:
     loop = ControlLoop(config(), fresh.io, fresh.clock)
     with loop.operator.signals():
         result = loop.run_episode(after_calls(3, lambda: os.kill(os.getpid(), signal.SIGTERM)))
@@ -159,7 +159,7 @@ def test_sigterm_ends_the_episode_through_safestop(fresh: RobotSession) -> None:
     assert all_disabled(fresh)
 
 
-def test_ctrl_c_with_handler_ends_the_episode(fresh: RobotSession) -> None:
+def test_ctrl_c_with_handler_ends_the_episode(fresh: OpenedRobot) -> None:
     loop = ControlLoop(config(), fresh.io, fresh.clock)
     with loop.operator.signals():
         result = loop.run_episode(after_calls(3, lambda: os.kill(os.getpid(), signal.SIGINT)))
@@ -167,7 +167,7 @@ def test_ctrl_c_with_handler_ends_the_episode(fresh: RobotSession) -> None:
     assert all_disabled(fresh)
 
 
-def test_enable_failure_leaves_motors_disabled(fresh: RobotSession) -> None:
+def test_enable_failure_leaves_motors_disabled(fresh: OpenedRobot) -> None:
     assert fresh.emulator is not None
     fresh.emulator.set_fault("silent", True, "BR-R")
     loop = ControlLoop(config(), fresh.io, fresh.clock)
@@ -177,7 +177,7 @@ def test_enable_failure_leaves_motors_disabled(fresh: RobotSession) -> None:
     assert all_disabled(fresh)
 
 
-def test_stand_exit_by_operator(fresh: RobotSession) -> None:
+def test_stand_exit_by_operator(fresh: OpenedRobot) -> None:
     loop = ControlLoop(config(), fresh.io, fresh.clock)
     loop.operator.request("key")
     result = loop.stand()

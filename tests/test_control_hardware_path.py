@@ -1,5 +1,5 @@
 """The hardware path of ``open_robot`` (mode = "hardware") without hardware: the bus is a socketcand server on
-loopback bridging to a real-time device-model robot on a stand (StandRig), mocap is a NatNet server streaming a
+loopback bridging to a real-time device-model robot on a stand (the light rig, StandRig), mocap is a NatNet server streaming a
 fixed pose, and the calibration is a file on disk. Checks the wiring (calibration applied, MotorBus on a real
 transport, mocap URL, real-time clock) and that the pre-flight reads everything back."""
 
@@ -12,12 +12,12 @@ import pytest
 
 from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.can.socketcand import SocketcandServer
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 from minitaur_hil.config import load_robot_config
 from minitaur_hil.control.clock import RealTimeClock
 from minitaur_hil.control.loop import ControlLoop
+from minitaur_hil.control.opened_robot import open_robot
 from minitaur_hil.control.preflight import run_preflight
-from minitaur_hil.control.session import open_robot
-from minitaur_hil.control.stand_rig import StandRig
 from minitaur_hil.mocap.natnet_server import NatNetServer
 from minitaur_hil.mocap.sample import RigidBodyPose
 from minitaur_hil.resources import data_dir
@@ -26,7 +26,7 @@ from minitaur_hil.safety.reasons import ReasonCode
 
 @pytest.fixture
 def bench(tmp_path: Path) -> Iterator[Path]:
-    rig = StandRig(0.005, realtime=True)
+    rig = StandRig(RigSettings(pose=2.0)).start()
     server = SocketcandServer(f"virtual:{rig.channel}").start()
     natnet = NatNetServer(
         rate_hz=100.0, pose_provider=lambda: [RigidBodyPose(1, "minitaur", (0.1, 0.0, 0.18), (0, 0, 0, 1))]
@@ -100,8 +100,8 @@ def test_stand_over_the_hardware_path(bench: Path) -> None:
 @pytest.fixture
 def two_bus_bench(tmp_path: Path) -> Iterator[tuple[Path, list[StandRig]]]:
     configs = default_motor_configs()
-    left = StandRig(0.005, realtime=True, motors=configs[:4])
-    right = StandRig(0.005, realtime=True, motors=configs[4:])
+    left = StandRig(RigSettings(motors=configs[:4], pose=2.0)).start()
+    right = StandRig(RigSettings(motors=configs[4:], pose=2.0)).start()
     servers = [SocketcandServer(f"virtual:{rig.channel}").start() for rig in (left, right)]
     calibration = tmp_path / "robot-cal.toml"
     calibration.write_text(data_dir("calibration").joinpath("emulated.toml").read_text(), encoding="utf-8")

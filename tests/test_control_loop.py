@@ -1,5 +1,5 @@
 """The control loop against the drivers' device models on a virtual bus, in single-thread lockstep
-(``control.stand_rig.LockstepStandRig``: a robot on a stand, no pybullet). Deterministic and fast; the pybullet
+(the light rig, ``can.stand_rig.StandRig``: a robot on a stand, no pybullet). Deterministic and fast; the pybullet
 emulator is exercised in test_control_exit_paths.py and test_control_cli.py.
 """
 
@@ -13,13 +13,18 @@ import numpy as np
 import pytest
 
 from minitaur_hil.can.devices import FrameEvent
+from minitaur_hil.can.stand_rig import ImuTruth, RigSettings, StandRig
 from minitaur_hil.config import RobotConfig, RobotConfigError, parse_robot_config
-from minitaur_hil.control.devices import RobotIO
+from minitaur_hil.control.devices import RobotIO, rig_clock, rig_io
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.records import BoundedSink, StepRecord
-from minitaur_hil.control.stand_rig import StandRig
 from minitaur_hil.logs.channels import CHANNELS, timestamp
 from minitaur_hil.safety.reasons import ReasonCode
+
+
+def lockstep_rig(period_s: float, pose: float = 2.0) -> StandRig:
+    """The light rig in single-thread lockstep: ``period_s`` of sim time per full command set."""
+    return StandRig(RigSettings(step_s=period_s, threaded=False, pose=pose))
 
 
 def fast_config(**sections: Any) -> RobotConfig:
@@ -40,10 +45,10 @@ def rig_loop() -> Iterator[Callable[..., tuple[StandRig, ControlLoop]]]:
 
     def make(config: RobotConfig | None = None, **kwargs: Any) -> tuple[StandRig, ControlLoop]:
         cfg = config or fast_config()
-        rig = StandRig(1.0 / cfg.rates.bus_hz)
-        io = rig.robot_io()
+        rig = lockstep_rig(1.0 / cfg.rates.bus_hz)
+        io = rig_io(rig)
         made.append((rig, io))
-        clock = rig.clock()
+        clock = rig_clock(rig)
         return rig, ControlLoop(cfg, io, clock, **kwargs)
 
     yield make
@@ -94,7 +99,7 @@ def test_actions_reach_the_motors(rig_loop: Callable[..., tuple[StandRig, Contro
 
 def test_fall_is_terminal(rig_loop: Callable[..., tuple[StandRig, ControlLoop]]) -> None:
     rig, loop = rig_loop()
-    rig.roll_at = lambda t: 0.0 if t < 0.3 else 0.7
+    rig.set_imu(ImuTruth(roll_at=lambda t: 0.0 if t < 0.3 else 0.7))
     result = loop.run_episode(zero_policy, max_steps=100)
     assert result.reason is ReasonCode.FALL_TILT and result.terminated and not result.truncated
     assert 0 < result.steps < 100 and result.observations.shape[0] == result.steps + 1
@@ -182,7 +187,7 @@ def test_trip_record_carries_the_safety_message(
     records: list[StepRecord] = []
     sink = BoundedSink(records.append)
     rig, loop = rig_loop(sink=sink)
-    rig.roll_at = lambda t: 0.0 if t < 0.3 else 0.7
+    rig.set_imu(ImuTruth(roll_at=lambda t: 0.0 if t < 0.3 else 0.7))
     result = loop.run_episode(zero_policy, max_steps=100)
     sink.close()
     last = records[-1].to_messages()
@@ -212,7 +217,7 @@ def _stiff_set_points(rig: StandRig) -> list[np.ndarray]:
     def watch(event: FrameEvent) -> None:
         commands = [m.command for m in rig.motors]
         if event.full_set and all(c.enabled and c.kp > 0 for c in commands):
-            sent.append(np.array([c.q_des for c in commands]) * rig.direction)
+            sent.append(np.array([c.q_des for c in commands]) * np.array(rig.directions))
 
     rig.host.on_after_frame(watch)
     return sent
@@ -230,11 +235,11 @@ def test_stand_up_set_points_obey_the_rate_limit() -> None:
     than legs.max_rate_rad_s, however short stand_ramp_s is."""
     cfg = fast_config(legs={"max_rate_rad_s": 2.0})
     period = 1.0 / cfg.rates.bus_hz
-    rig = StandRig(period, pose=1.4)
-    io = rig.robot_io()
+    rig = lockstep_rig(period, pose=1.4)
+    io = rig_io(rig)
     try:
         sent = _stiff_set_points(rig)
-        loop = ControlLoop(cfg, io, rig.clock())
+        loop = ControlLoop(cfg, io, rig_clock(rig))
         result = loop.stand(duration_s=0.0)
         assert result.reason is ReasonCode.TIME_LIMIT, result.event
         assert not rig.any_enabled()
@@ -252,11 +257,11 @@ def test_stand_up_refuses_a_leg_resting_outside_the_command_range() -> None:
     """A leg resting below joint_min_rad (within the measurement margin) cannot be reached without a jump at a
     200 Hz bus: the stand-up trips command_rate before any stiff set-point is sent, and the motors end disabled."""
     cfg = fast_config(rates={"bus_multiple": 4})
-    rig = StandRig(1.0 / cfg.rates.bus_hz, pose=0.35)  # 0.15 rad below joint_min_rad 0.5, margin 0.25
-    io = rig.robot_io()
+    rig = lockstep_rig(1.0 / cfg.rates.bus_hz, pose=0.35)  # 0.15 rad below joint_min_rad 0.5, margin 0.25
+    io = rig_io(rig)
     try:
         sent = _stiff_set_points(rig)
-        result = ControlLoop(cfg, io, rig.clock()).run_episode(zero_policy, max_steps=5)
+        result = ControlLoop(cfg, io, rig_clock(rig)).run_episode(zero_policy, max_steps=5)
         assert result.reason is ReasonCode.COMMAND_RATE, result.event
         assert result.event is not None and "outside the command range" in result.event.message
         assert sent == [] and not rig.any_enabled()

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 from minitaur_hil.cli.main import app
 from minitaur_hil.config import RobotConfig, load_robot_config
 from minitaur_hil.control.evaluation import PushSpec, push_response, run_policies
+from minitaur_hil.control.opened_robot import OpenedRobot, open_robot
 from minitaur_hil.control.robustness import push_sweep
-from minitaur_hil.control.session import RobotSession, open_robot
 from minitaur_hil.robot.gaits import Stand
 
 pytest.importorskip("pybullet")
@@ -30,7 +30,7 @@ def short() -> RobotConfig:
 
 
 @pytest.fixture(scope="module")
-def session(short: RobotConfig) -> Iterator[RobotSession]:
+def session(short: RobotConfig) -> Iterator[OpenedRobot]:
     with open_robot(short) as robot:
         yield robot
 
@@ -50,7 +50,7 @@ def test_push_response_reads_recovery_and_drift() -> None:
     assert math.isnan(never)
 
 
-def test_a_push_tilts_the_robot_and_it_recovers(short: RobotConfig, session: RobotSession) -> None:
+def test_a_push_tilts_the_robot_and_it_recovers(short: RobotConfig, session: OpenedRobot) -> None:
     calm, pushed = (
         run_policies(short, [("stand", None, Stand())], 1, auto_reset=True, say=lambda _: None, session=session,
                      push=push)[0]

@@ -15,7 +15,7 @@ import pytest
 
 from minitaur_hil.config import RewardConfig, RobotConfig, load_robot_config, parse_robot_config
 from minitaur_hil.control.evaluation import EvaluationReport, episode_metrics, run_policies
-from minitaur_hil.control.session import RobotSession, open_robot
+from minitaur_hil.control.opened_robot import OpenedRobot, open_robot
 from minitaur_hil.robot.gaits import OpenLoopTrot, Stand
 
 
@@ -25,13 +25,13 @@ def config() -> RobotConfig:
 
 
 @pytest.fixture(scope="module")
-def session(config: RobotConfig) -> Iterator[RobotSession]:
+def session(config: RobotConfig) -> Iterator[OpenedRobot]:
     with open_robot(config) as robot:
         yield robot
 
 
 @pytest.fixture(scope="module")
-def stand_and_trot(config: RobotConfig, session: RobotSession) -> tuple[EvaluationReport, EvaluationReport]:
+def stand_and_trot(config: RobotConfig, session: OpenedRobot) -> tuple[EvaluationReport, EvaluationReport]:
     reports = [
         run_policies(config, [(name, None, policy)], 1, auto_reset=True, say=lambda _: None, session=session)[
             0

@@ -5,6 +5,7 @@
 - ``apply``: onto the drivers' ``MotorConfig`` (``apply_to_motor_configs``) and raw configs for procedures.
 - ``motors``: ``calibrate_motors`` (reference pose, then the direction check); ``imu``: ``calibrate_imu``;
   ``zeroing``: ``safe_zero`` (the firmware zero with its warnings and verification).
-- ``bench_rig``: the device models with leg physics and hidden offsets/directions/IMU bias (tests, the CLI
-  without a robot); ``emulator_stand``: the pybullet emulator on a stand, for the same procedures.
+- ``direction_check``: ``check_directions`` and its observers (the operator, or ``RigObserver`` reading the
+  light rig's true joint angles: ``can.stand_rig``, which hides offsets, directions and IMU bias for the tests
+  and the CLI without a robot).
 """

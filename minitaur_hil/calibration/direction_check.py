@@ -29,6 +29,35 @@ class MotionObserver(Protocol):
         ...
 
 
+class _SeesJoints(Protocol):
+    def joint_angle(self, name: str) -> float: ...
+
+
+class RigObserver:
+    """An observer that reads the true joint angles of a rig (``can.stand_rig.StandRig``): no operator needed."""
+
+    def __init__(self, rig: _SeesJoints, min_fraction: float = 0.3) -> None:
+        self.rig = rig
+        self.min_fraction = min_fraction
+        self._before: dict[str, tuple[float, float]] = {}
+        self.log: list[str] = []
+
+    def before(self, motor: str, expectation: str, step_rad: float) -> None:
+        self._before[motor] = (self.rig.joint_angle(motor), step_rad)
+        self.log.append(expectation)
+
+    def after(self, motor: str) -> int:
+        start, step = self._before.pop(motor)
+        return observed_sign(self.rig.joint_angle(motor) - start, step, self.min_fraction)
+
+
+def observed_sign(moved: float, step_rad: float, min_fraction: float = 0.3) -> int:
+    """+1 when a joint moved with the step, -1 against it, 0 when it moved less than ``min_fraction`` of it."""
+    if abs(moved) < min_fraction * abs(step_rad):
+        return 0
+    return 1 if moved * step_rad > 0 else -1
+
+
 @dataclass(frozen=True)
 class DirectionCheckSettings:
     """The small, slow, low-gain motion of the direction check."""

@@ -9,11 +9,11 @@ from rich.console import Group, RenderableType
 from rich.table import Table
 from rich.text import Text
 
-from minitaur_hil.calibration.bench_rig import ImuTruth, JointTruth
 from minitaur_hil.calibration.imu import RestStatistics
 from minitaur_hil.calibration.model import Calibration
 from minitaur_hil.calibration.motors import MotorReading
 from minitaur_hil.calibration.refusal import Problem
+from minitaur_hil.can.stand_rig import ImuTruth, JointTruth
 
 
 def refusal_table(problems: Sequence[Problem]) -> Table:

@@ -9,12 +9,13 @@ module                 what it is
 ``motor_bus``          ``MotorBus``: ``enable``/``disable``/``zero``/``cycle(commands) -> states``
 ``imu``                ``Imu``: ``latest() -> ImuSample`` (fed by ``MotorBus.cycle`` or ``poll``)
 ``devices``            firmware side: ``EmulatedMotor``, ``EmulatedImu``, ``DeviceHost`` (+ fault knobs)
-``demo``               ``DemoRobot``: the device models with simple dynamics (CLI without a robot)
+``stand_rig``          ``StandRig``: the light rig, device models + joints on a stand (CLI without a robot)
+``probe``              ``scan_ids`` (who answers on which CAN ID), ``hold_pose`` (enable, hold, disable)
 ``socketcand``         ``SocketcandServer``: a bus for other processes, on 127.0.0.1
 ``inproc``             ``InProcessBus``: python-can virtual semantics without per-frame deep copies
 ``dbc``                DBC text for the configuration in use; the shipped ``drivers/*.dbc``
-``backend``            ``MotorBackend``: the boundary a moteus or ODrive backend would implement
+``backend``            ``MotorBackend``: what control and ``probe`` drive (``MotorBus``; a moteus or ODrive
+                       backend would implement it)
 ``budget``             frame bits, bus load, highest cycle rate
-``session``            which bus/devices a CLI command talks to (robot file, bus spec or the demo)
 =====================  ==========================================================================
 """

@@ -1,6 +1,7 @@
 """``minitaur-hil bus monitor | budget | serve``: look at the CAN bus, size it, share it across processes.
 
-With no ``--robot`` and no ``--bus``, ``monitor`` and ``serve`` use the built-in device models. Exit codes:
+With no ``--robot`` and no ``--bus``, ``monitor`` and ``serve`` use the built-in emulated robot as the light
+rig (device models on a virtual bus). Exit codes:
 0 ok, 1 failure (``budget``: the bus would be over 100 % loaded), 2 bad config or bus spec.
 """
 
@@ -12,12 +13,12 @@ import typer
 if TYPE_CHECKING:
     import can
 
-    from minitaur_hil.can.session import CanTarget
+    from minitaur_hil.target import RobotTarget
 
-from minitaur_hil.cli.motors import BusOpt, RobotOpt, _connect, _target
+from minitaur_hil.cli.common import BusOpt, DeviceRobotOpt, ExitCode, connected, fail, resolve, warn
 
 
-def _decoders(target: "CanTarget") -> tuple[dict[int, Any], dict[int, Any]]:
+def _decoders(target: "RobotTarget") -> tuple[dict[int, Any], dict[int, Any]]:
     from minitaur_hil.can.dbc import imu_dbc_text, load_text, mit_dbc_text, mit_special_dbc_text
 
     messages: dict[int, Any] = {}
@@ -49,7 +50,7 @@ def _decode(messages: dict[int, Any], specials: dict[int, Any], msg: "can.Messag
 
 
 def monitor(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     duration_s: Annotated[
         float, typer.Option(min=0.0, help="How long to watch, in seconds (default 10; Ctrl-C stops).")
@@ -63,7 +64,7 @@ def monitor(
     from rich.live import Live
     from rich.table import Table
 
-    target = _target(robot, bus)
+    target = resolve(robot, bus)
     messages, specials = _decoders(target)
     rows: dict[tuple[int, str], list[Any]] = {}
 
@@ -77,8 +78,8 @@ def monitor(
         return t
 
     total = 0
-    with _connect(target) as conn:
-        conn.start_demo_traffic(50.0)
+    with connected(target) as conn:
+        conn.start_background_traffic(50.0)
         t_end = time.monotonic() + duration_s
         try:
             with Live(table(), refresh_per_second=5) as live:
@@ -108,7 +109,7 @@ def monitor(
 
 
 def budget(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     rate_hz: Annotated[
         float, typer.Option(min=1.0, max=10000.0, help="Bus cycle rate, Hz (default 200).")
     ] = 200.0,
@@ -142,7 +143,7 @@ def budget(
 
     from minitaur_hil.can.budget import motor_bus_budget
 
-    target = _target(robot, None) if robot is not None else None
+    target = resolve(robot) if robot is not None else None
     n = motors or (len(target.motors) if target else 8)
     rlen = reply_len or (max(m.reply_len for m in target.motors) if target else 8)
     rate_bits = bitrate or (target.bitrate if target else 1_000_000)
@@ -169,23 +170,16 @@ def budget(
         f"highest cycle rate at {ceiling:.0%} load: {b.max_rate_hz(ceiling):.0f} Hz"
     )
     if b.load > 1.0:
-        typer.secho(
+        fail(
             f"bus overloaded ({b.load:.0%}): lower the rate or split the motors over two buses",
-            fg=typer.colors.RED,
-            err=True,
+            ExitCode.FAILURE,
         )
-        raise typer.Exit(1)
     if b.over(ceiling):
-        typer.secho(
-            f"warning: bus load {b.load:.0%} is above {ceiling:.0%}; leave headroom for latency "
-            "and retransmissions",
-            fg=typer.colors.YELLOW,
-            err=True,
-        )
+        warn(f"bus load {b.load:.0%} is above {ceiling:.0%}; leave headroom for latency and retransmissions")
 
 
 def serve(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     host: Annotated[
         str,
@@ -201,22 +195,19 @@ def serve(
         float, typer.Option(min=0.0, help="Serve this long, seconds (default 0 = until Ctrl-C).")
     ] = 0.0,
 ) -> None:
-    """Serve the bus (default: the device models) over the socketcand protocol for other processes.
+    """Serve the bus (default: the light rig) over the socketcand protocol for other processes.
 
     Clients use the bus spec socketcand:HOST:PORT, e.g. ``minitaur-hil motors status --bus
     socketcand:127.0.0.1:29536``.
     """
     from minitaur_hil.can.spec import SocketcandServer
 
-    target = _target(robot, bus)
-    with _connect(target) as conn:
+    target = resolve(robot, bus)
+    with connected(target) as conn:
         try:
             server = SocketcandServer(conn.bus, host=host, port=port).start()
         except OSError as err:
-            typer.secho(
-                f"error: cannot listen on {host}:{port}: {err.strerror}", fg=typer.colors.RED, err=True
-            )
-            raise typer.Exit(1) from None
+            fail(f"cannot listen on {host}:{port}: {err.strerror}", ExitCode.FAILURE)
         typer.secho(f"serving {target.description} as {server.spec}", fg=typer.colors.GREEN)
         t_end = time.monotonic() + duration_s if duration_s > 0 else float("inf")
         try:

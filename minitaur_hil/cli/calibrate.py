@@ -1,8 +1,9 @@
 """``minitaur-hil calibrate motors | imu | show``: calibration from the CLI, interactively or scripted.
 
-Without ``--robot`` (and without ``--bus``) the commands run against the bench rig: the drivers' device models
-on a virtual bus, with leg physics, so they can be tried anywhere; ``--demo-seed`` hides random offsets and
-biases for the procedure to find, ``--demo-flip`` mounts motors the wrong way round.
+Without ``--robot`` (and without ``--bus``) the commands run against the built-in emulated robot as the light
+rig: the drivers' device models on a virtual bus, with leg physics, so they can be tried anywhere;
+``--demo-seed`` hides random offsets and biases for the procedure to find, ``--demo-flip`` mounts motors the
+wrong way round.
 
 Exit codes: 0 written, 1 refused (noisy, moving, out of range, fault, no reply) or declined, 2 usage or
 config error (bad robot file, output exists, a shipped file named as output), 3 safety stop during the
@@ -17,31 +18,29 @@ from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 
+from minitaur_hil.cli.common import (
+    BusOpt,
+    DeviceRobotOpt,
+    ExitCode,
+    YesOpt,
+    connected,
+    fail,
+    info,
+    reply_timeout_option,
+    resolve,
+)
+
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from rich.console import Console
 
-    from minitaur_hil.calibration.bench_rig import BenchRig
     from minitaur_hil.calibration.model import Calibration
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
-    from minitaur_hil.calibration.target import CalibrationTarget
     from minitaur_hil.can.motor_bus import MotorBus
+    from minitaur_hil.can.stand_rig import StandRig
+    from minitaur_hil.target import RobotTarget
 
-RobotOpt = Annotated[
-    Path | None,
-    typer.Option(
-        "--robot",
-        help="Robot TOML file (its [bus], [[motors]], [imu] and calibration). Default: none, i.e. the bench "
-        "rig (device models on a virtual bus).",
-        exists=True,
-        dir_okay=False,
-    ),
-]
-BusOpt = Annotated[
-    str | None,
-    typer.Option("--bus", help="Bus spec, overrides the robot file: socketcan:can0, socketcand:HOST:PORT."),
-]
 FromOpt = Annotated[
     Path | None,
     typer.Option(
@@ -69,22 +68,11 @@ ForceOpt = Annotated[
         "otherwise updated in place, after a confirmation).",
     ),
 ]
-YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Answer yes to every confirmation (scripted use).")]
-ReplyTimeoutOpt = Annotated[
-    float,
-    typer.Option(
-        "--reply-timeout-ms", min=1.0, max=1000.0, help="Reply deadline per bus cycle, ms (default 50)."
-    ),
-]
+ReplyTimeoutOpt = Annotated[float, reply_timeout_option()]
 DemoSeedOpt = Annotated[
     int | None,
-    typer.Option("--demo-seed", help="Bench rig only: hide random offsets / biases drawn with this seed."),
+    typer.Option("--demo-seed", help="Light rig only: hide random offsets / biases drawn with this seed."),
 ]
-
-
-def _fail(message: str, code: int) -> NoReturn:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
 
 
 def _console() -> "Console":
@@ -103,49 +91,39 @@ def _check_output(output: Path, force: bool, start_from: Path | None, yes: bool,
     from minitaur_hil.calibration.model import is_shipped_file
 
     if is_shipped_file(output):
-        _fail(f"{output} is a shipped read-only calibration file: name a path of your own", 2)
+        fail(f"{output} is a shipped read-only calibration file: name a path of your own", ExitCode.USAGE)
     if not output.exists():
         return start_from
     same = start_from is not None and start_from.resolve() == output.resolve()
     if start_from is not None and not same and not force:
-        _fail(f"{output} exists: pass --force to replace it with a result started from {start_from}", 2)
+        fail(
+            f"{output} exists: pass --force to replace it with a result started from {start_from}",
+            ExitCode.USAGE,
+        )
     if start_from is None or same:
         if not (force or _ask(f"{output} exists: update its {section} section in place?", yes)):
-            _fail("declined; nothing was written", 1)
+            fail("declined; nothing was written", ExitCode.FAILURE)
         return output
     return start_from
 
 
-def _target(robot: Path | None, bus: str | None, start_from: Path | None) -> "CalibrationTarget":
-    from minitaur_hil.calibration.model import CalibrationError
-    from minitaur_hil.calibration.target import resolve_calibration_target
-    from minitaur_hil.can.spec import BusSpecError
-    from minitaur_hil.config import RobotConfigError
-
-    try:
-        return resolve_calibration_target(robot, bus, start_from)
-    except (RobotConfigError, BusSpecError, CalibrationError) as err:
-        _fail(str(err), 2)
+def _target(robot: Path | None, bus: str | None, start_from: Path | None) -> "RobotTarget":
+    """The target with its starting calibration: ``--from``, else the robot file's (if written yet), else the
+    robot's motor configs (on a bus) or the shipped emulated one (the emulated robot)."""
+    return resolve(robot, bus, start_from, uncalibrated_ok=True)
 
 
 def _open(
     stack: ExitStack,
-    target: "CalibrationTarget",
+    target: "RobotTarget",
     reply_timeout_ms: float,
-    prepare: "Callable[[BenchRig], None]",
-) -> "tuple[MotorBus, BenchRig | None]":
-    """Open the calibration bus inside ``stack``; exit 2 with the reason when it cannot be opened."""
-    import can
-
-    from minitaur_hil.calibration.target import open_calibration_bus
-    from minitaur_hil.can.spec import BusSpecError
-
-    try:
-        return stack.enter_context(
-            open_calibration_bus(target, reply_timeout_s=reply_timeout_ms / 1e3, prepare_rig=prepare)
-        )
-    except (BusSpecError, OSError, can.CanError) as err:
-        _fail(f"cannot open the bus: {err}", 2)
+    prepare: "Callable[[StandRig], None]",
+) -> "tuple[MotorBus, StandRig | None]":
+    """Open the bus inside ``stack`` (exit 2 when it cannot be opened) and a ``MotorBus`` on raw motor configs
+    (positions as the motors report them) with the IMU decoder; the light rig when there is no robot."""
+    conn = stack.enter_context(connected(target, prepare_rig=prepare, announce=False))
+    motor_bus = stack.enter_context(conn.motor_bus(reply_timeout_ms / 1e3, raw=True))
+    return motor_bus, conn.rig
 
 
 def _ask(question: str, yes: bool) -> bool:
@@ -162,9 +140,9 @@ def _refused(err: "CalibrationRefusedError") -> NoReturn:
 
     _console().print(refusal_table(err.problems))
     stopped = any(p.reason == "aborted" for p in err.problems)
-    _fail(
+    fail(
         "calibration refused; nothing was written" + ("; motors disabled" if stopped else ""),
-        3 if stopped else 1,
+        ExitCode.STOPPED if stopped else ExitCode.FAILURE,
     )
 
 
@@ -175,7 +153,7 @@ def _save(calibration: "Calibration", output: Path) -> None:
     try:
         written = save_calibration(calibration, output, overwrite=True)
     except (CalibrationError, OSError) as err:
-        _fail(str(err), 2)
+        fail(str(err), ExitCode.USAGE)
     typer.secho(f"wrote {written}", fg=typer.colors.GREEN)
 
 
@@ -202,7 +180,7 @@ class _OperatorObserver:
 
 def motors(
     output: OutputOpt,
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     start_from: FromOpt = None,
     force: ForceOpt = False,
@@ -245,7 +223,7 @@ def motors(
     demo_flip: Annotated[
         list[str] | None,
         typer.Option(
-            "--demo-flip", help="Bench rig only: mount this motor the wrong way round (repeatable)."
+            "--demo-flip", help="Light rig only: mount this motor the wrong way round (repeatable)."
         ),
     ] = None,
 ) -> None:
@@ -256,7 +234,7 @@ def motors(
     tool refuses noisy, moving, out-of-range, faulted or silent motors. 3. After your confirmation the motors
     are enabled at low gain and each moves a few degrees and back while you watch which way it goes.
     """
-    from minitaur_hil.calibration.bench_rig import RigObserver
+    from minitaur_hil.calibration.direction_check import RigObserver
     from minitaur_hil.calibration.motors import (
         DirectionCheckSettings,
         MotionObserver,
@@ -270,16 +248,19 @@ def motors(
     start_from = _check_output(output, force, start_from, yes, "motor")
     target = _target(robot, bus, start_from)
     console = _console()
-    console.print(f"[cyan]{target.description}[/cyan]")
-    if not target.is_rig and yes and direction_check:
-        _fail(
+    info(target.description)
+    if not target.is_emulated and yes and direction_check:
+        fail(
             "--yes on a robot cannot watch the legs: add --no-direction-check (directions stay unverified)", 2
         )
-    if demo_flip and not target.is_rig:
-        _fail("--demo-flip is for the bench rig only", 2)
-    unknown = [n for n in demo_flip or [] if n not in target.base.motor_names()]
+    if demo_flip and not target.is_emulated:
+        fail("--demo-flip is for the light rig only", ExitCode.USAGE)
+    unknown = [n for n in demo_flip or [] if n not in target.calibration.motor_names()]
     if unknown:
-        _fail(f"--demo-flip: unknown motor(s) {unknown}; motors: {target.base.motor_names()}", 2)
+        fail(
+            f"--demo-flip: unknown motor(s) {unknown}; motors: {target.calibration.motor_names()}",
+            ExitCode.USAGE,
+        )
     console.print(
         f"Reference pose: every joint at {pose_rad:.4f} rad ({math.degrees(pose_rad):.0f}°): each leg's two upper "
         "links horizontal, inner one forward, outer one backward, toe plumb below the hip (calibration/FORMAT.md)."
@@ -287,11 +268,11 @@ def motors(
     if not _ask(
         "Are all legs in the reference pose, robot on its stand, hands off? Motors stay disabled.", yes
     ):
-        _fail("declined: put the legs in the reference pose and run again", 1)
+        fail("declined: put the legs in the reference pose and run again", ExitCode.FAILURE)
 
-    def prepare(rig: "BenchRig") -> None:
+    def prepare(rig: "StandRig") -> None:
         rng = random.Random(demo_seed)
-        for motor in target.base.motors:
+        for motor in target.calibration.motors:
             rig.set_joint(motor.name, noise_std=0.0002)  # a real encoder's jitter at rest
             if demo_seed is not None:
                 rig.set_joint(motor.name, encoder_offset=round(rng.uniform(-0.5, 0.5), 4))
@@ -299,7 +280,7 @@ def motors(
                 rig.set_joint(motor.name, direction=-motor.direction)
         rig.pose(pose_rad)
 
-    pose = dict.fromkeys(target.base.motor_names(), pose_rad)
+    pose = dict.fromkeys(target.calibration.motor_names(), pose_rad)
     settings = (
         DirectionCheckSettings(step_rad=math.radians(step_deg), duration_s=motion_s, kp=kp, kd=kd)
         if direction_check
@@ -311,7 +292,7 @@ def motors(
         try:
             result = calibrate_motors(
                 motor_bus,
-                target.base,
+                target.calibration,
                 pose=pose,
                 limits=ReadingLimits(samples=samples),
                 direction_check=settings,
@@ -321,9 +302,11 @@ def motors(
         except CalibrationRefusedError as err:
             _refused(err)
         except MotorBusError as err:
-            _fail(str(err), 1)
+            fail(str(err), ExitCode.FAILURE)
         hidden = {n: rig.joints[n].truth for n in rig.joints} if rig is not None else None
-    console.print(motor_table(target.base, result.calibration, result.readings, result.flipped(), hidden))
+    console.print(
+        motor_table(target.calibration, result.calibration, result.readings, result.flipped(), hidden)
+    )
     for warning in result.warnings:
         console.print(f"[yellow]warning:[/yellow] {warning}")
     _save(result.calibration, output)
@@ -331,7 +314,7 @@ def motors(
 
 def imu(
     output: OutputOpt,
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     start_from: FromOpt = None,
     force: ForceOpt = False,
@@ -344,7 +327,7 @@ def imu(
     demo_seed: DemoSeedOpt = None,
     demo_wobble_deg: Annotated[
         float,
-        typer.Option("--demo-wobble-deg", min=0.0, max=10.0, help="Bench rig only: rock the robot (deg)."),
+        typer.Option("--demo-wobble-deg", min=0.0, max=10.0, help="Light rig only: rock the robot (deg)."),
     ] = 0.0,
 ) -> None:
     """Calibrate the IMU: the robot at rest on a level surface for --duration seconds.
@@ -353,25 +336,25 @@ def imu(
     starting calibration's axis mapping). Refuses when the robot moves, the surface is not level or the IMU
     sends no fresh samples. The motors stay disabled (zero-gain polls carry the bus).
     """
-    from minitaur_hil.calibration.bench_rig import ImuTruth
     from minitaur_hil.calibration.imu import RestLimits, calibrate_imu, pump_through_motor_bus
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
     from minitaur_hil.calibration.report import imu_table
+    from minitaur_hil.can.stand_rig import ImuTruth
 
     start_from = _check_output(output, force, start_from, yes, "IMU")
     target = _target(robot, bus, start_from)
     console = _console()
-    console.print(f"[cyan]{target.description}[/cyan]")
+    info(target.description)
     console.print(
         "The motors get zero-gain polls while the IMU is read: an enabled motor would go limp, so the robot "
         "must rest on its body or a level stand, not stand on its legs."
     )
     if not _ask(f"Robot on a level surface, at rest, nobody touching it, for {duration_s:.1f} s?", yes):
-        _fail("declined", 1)
+        fail("declined", ExitCode.FAILURE)
 
-    def prepare(rig: "BenchRig") -> None:
+    def prepare(rig: "StandRig") -> None:
         rng = random.Random(demo_seed)
-        base = target.base.imu
+        base = target.calibration.imu
         truth = ImuTruth(
             roll_offset=base.roll_offset,
             pitch_offset=base.pitch_offset,
@@ -390,7 +373,9 @@ def imu(
         motor_bus, rig = _open(stack, target, reply_timeout_ms, prepare)
         try:
             result = calibrate_imu(
-                pump_through_motor_bus(motor_bus), target.base, limits=RestLimits(duration_s=duration_s)
+                pump_through_motor_bus(motor_bus),
+                target.calibration,
+                limits=RestLimits(duration_s=duration_s),
             )
         except CalibrationRefusedError as err:
             _refused(err)
@@ -411,14 +396,14 @@ def show(
     try:
         cal = load_calibration(path)
     except CalibrationError as err:
-        _fail(str(err), 2)
+        fail(str(err), ExitCode.USAGE)
     _console().print(calibration_view(cal, str(path)))
 
 
 def register(app: typer.Typer) -> None:
     """Add the ``calibrate`` command group to the root app."""
     sub = typer.Typer(
-        help="Calibrate motor offsets and directions and the IMU (the bench rig when no robot is configured).",
+        help="Calibrate motor offsets and directions and the IMU (the light rig when no robot is configured).",
         no_args_is_help=True,
     )
     sub.command()(motors)

@@ -12,9 +12,9 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 if TYPE_CHECKING:
-    from minitaur_hil.can.session import CanTarget
+    from minitaur_hil.target import RobotTarget
 
-from minitaur_hil.cli.motors import BusOpt, RobotOpt, _target
+from minitaur_hil.cli.common import BusOpt, DeviceRobotOpt, ExitCode, resolve
 
 REQUIRED = ("python-can", "cantools", "numpy", "typer", "rich", "pydantic", "msgpack", "pyzmq", "mcap")
 OPTIONAL = {
@@ -46,18 +46,14 @@ def _can_interfaces() -> list[str]:
     return out
 
 
-def _bus_check(target: "CanTarget") -> tuple[bool, str]:
+def _bus_check(target: "RobotTarget") -> tuple[bool, str]:
     """Open the bus and count the motors that answer one limp command."""
-    from minitaur_hil.can.imu import Imu
-    from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
-    from minitaur_hil.can.session import connect
+    from minitaur_hil.can.motor_bus import MotorCommand
     from minitaur_hil.can.spec import BusSpecError
+    from minitaur_hil.target import connect
 
     try:
-        with (
-            connect(target) as conn,
-            MotorBus(conn.bus, target.motors, reply_timeout_s=0.05, imu=Imu(target.imu)) as mb,
-        ):
+        with connect(target) as conn, conn.motor_bus(reply_timeout_s=0.05) as mb:
             states = mb.cycle([MotorCommand.limp()] * len(target.motors))
             conn.bus.recv(timeout=0.05)
             answered = sum(s.fresh for s in states)
@@ -67,7 +63,7 @@ def _bus_check(target: "CanTarget") -> tuple[bool, str]:
 
 
 def doctor(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     probe: Annotated[
         bool,
@@ -109,12 +105,13 @@ def doctor(
             or "none (for vcan: modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0)",
         )
     )
-    target = _target(robot, bus)
+    target = resolve(robot, bus)
+    where = f"bus: {target.spec or 'the light rig'}"
     if probe:
         ok, detail = _bus_check(target)
-        rows.append((f"bus: {target.spec or 'device models'}", ok, detail))
+        rows.append((where, ok, detail))
     else:
-        rows.append((f"bus: {target.spec or 'device models'}", None, "not probed (--no-probe)"))
+        rows.append((where, None, "not probed (--no-probe)"))
     table = Table(title="minitaur-hil doctor")
     table.add_column("check")
     table.add_column("result")
@@ -124,7 +121,7 @@ def doctor(
         table.add_row(name, mark, detail)
     Console().print(table)
     if any(ok is False for _, ok, _ in rows):
-        raise typer.Exit(1)
+        raise typer.Exit(ExitCode.FAILURE)
 
 
 def register(app: typer.Typer) -> None:

@@ -1,6 +1,6 @@
 """``minitaur-hil imu status``: the CAN IMU's roll, pitch, rates, sample time and staleness.
 
-With no ``--robot`` and no ``--bus`` it reads the built-in IMU model. Exit codes: 0 ok, 1 no fresh
+With no ``--robot`` and no ``--bus`` it reads the built-in emulated robot's IMU on the light rig. Exit codes: 0 ok, 1 no fresh
 sample, 2 bad config or bus spec.
 """
 
@@ -15,7 +15,7 @@ if TYPE_CHECKING:
 
     from minitaur_hil.can.imu import ImuCounters, ImuSample
 
-from minitaur_hil.cli.motors import BusOpt, RobotOpt, _connect, _target
+from minitaur_hil.cli.common import BusOpt, DeviceRobotOpt, ExitCode, connected, fail, resolve
 
 
 def sample_table(sample: "ImuSample", counters: "ImuCounters") -> "Table":
@@ -47,7 +47,7 @@ def sample_table(sample: "ImuSample", counters: "ImuCounters") -> "Table":
 
 
 def status(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     duration_s: Annotated[
         float,
@@ -63,33 +63,33 @@ def status(
 
     from minitaur_hil.can.imu import Imu
 
-    target = _target(robot, bus)
-    with _connect(target) as conn:
+    target = resolve(robot, bus)
+    with connected(target) as conn:
         imu = Imu(target.imu, bus=conn.bus)
+        shown = imu.latest()
         if once:
             t_end = time.monotonic() + 1.0
-            while not imu.latest().fresh and time.monotonic() < t_end:
+            while not shown.fresh and time.monotonic() < t_end:
                 imu.poll(0.02)
-            Console().print(sample_table(imu.latest(), imu.counters))
+                shown = imu.latest()
+            Console().print(sample_table(shown, imu.counters))
         else:
             t_end = time.monotonic() + duration_s
             try:
-                with Live(sample_table(imu.latest(), imu.counters), refresh_per_second=10) as live:
+                with Live(sample_table(shown, imu.counters), refresh_per_second=10) as live:
                     while time.monotonic() < t_end:
                         imu.poll(0.05)
-                        live.update(sample_table(imu.latest(), imu.counters))
+                        shown = imu.latest()
+                        live.update(sample_table(shown, imu.counters))
             except KeyboardInterrupt:
                 pass
-        fresh = imu.latest().fresh
-    if not fresh:
-        typer.secho("no fresh IMU sample", fg=typer.colors.RED, err=True)
-        raise typer.Exit(1)
+    # Judge the sample that was shown: printing a table on a busy machine can take longer than its freshness.
+    if not shown.fresh:
+        fail("no fresh IMU sample", ExitCode.FAILURE)
 
 
 def register(app: typer.Typer) -> None:
     """Add the ``imu`` command group to the root app."""
-    sub = typer.Typer(
-        help="The CAN IMU (the device model when no robot is configured).", no_args_is_help=True
-    )
+    sub = typer.Typer(help="The CAN IMU (the light rig's when no robot is configured).", no_args_is_help=True)
     sub.command()(status)
     app.add_typer(sub, name="imu")

@@ -1,99 +1,32 @@
 """``minitaur-hil motors scan | status | enable | disable | zero``: the MIT-mode motors on the CAN bus.
 
-With no ``--robot`` and no ``--bus`` the commands talk to the built-in device models, so they can be tried
-on any machine. Exit codes: 0 ok, 1 a motor did not answer or confirm, 2 bad config or bus spec, 3 a motor
-reported a fault while enabled.
+With no ``--robot`` and no ``--bus`` the commands talk to the built-in emulated robot as the light rig (device
+models on a virtual bus), so they can be tried on any machine. Exit codes: 0 ok, 1 a motor did not answer or
+confirm, 2 bad config or bus spec, 3 a motor reported a fault while enabled.
 """
 
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from minitaur_hil.cli.common import (
+    BusOpt,
+    DeviceRobotOpt,
+    ExitCode,
+    YesOpt,
+    connected,
+    fail,
+    reply_timeout_option,
+    resolve,
+)
+
 if TYPE_CHECKING:
     from rich.table import Table
 
-    from minitaur_hil.can.motor_bus import MotorBus, MotorBusStats, MotorState
-    from minitaur_hil.can.session import CanTarget, Connection
+    from minitaur_hil.can.motor_bus import MotorBusStats, MotorState
 
-RobotOpt = Annotated[
-    Path | None,
-    typer.Option(
-        "--robot",
-        help="Robot TOML file (its [bus] and [[motors]]). Default: none, i.e. the "
-        "built-in device models on a virtual bus.",
-        exists=True,
-        dir_okay=False,
-    ),
-]
-BusOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--bus",
-        envvar="MINITAUR_HIL_BUS",
-        help="Bus spec, overrides the robot file: "
-        "virtual:NAME, socketcan:can0, socketcand:127.0.0.1:PORT. Default: from --robot, else the "
-        "device models.",
-    ),
-]
-ReplyTimeoutOpt = Annotated[
-    float,
-    typer.Option(
-        "--reply-timeout-ms",
-        min=0.1,
-        max=1000.0,
-        help="Deadline for all replies of one bus cycle, in milliseconds (default 20).",
-    ),
-]
-YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Do not ask for confirmation.")]
-
-
-def _target(robot: Path | None, bus: str | None) -> "CanTarget":
-    """Resolve the target (with the robot file's calibration applied) or exit 2 with the reason."""
-    import dataclasses
-
-    from minitaur_hil.calibration.apply import apply_to_motor_configs
-    from minitaur_hil.calibration.model import CalibrationError, load_calibration
-    from minitaur_hil.can.session import resolve_target
-    from minitaur_hil.can.spec import BusSpecError
-    from minitaur_hil.config import RobotConfigError, load_robot_config
-
-    try:
-        target = resolve_target(robot, bus)
-        if robot is not None:
-            calibration = load_robot_config(robot).calibration
-            if calibration is not None:
-                motors = apply_to_motor_configs(load_calibration(calibration), target.motors)
-                target = dataclasses.replace(target, motors=motors)
-    except (RobotConfigError, BusSpecError, CalibrationError) as err:
-        typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2) from None
-    return target
-
-
-@contextmanager
-def _connect(target: "CanTarget") -> Iterator["Connection"]:
-    """Open the target's bus (starting the device models for the demo); a bus that cannot open is exit 2."""
-    from minitaur_hil.can.session import connect
-    from minitaur_hil.can.spec import BusSpecError
-
-    typer.secho(target.description, fg=typer.colors.CYAN, err=True)
-    try:
-        cm = connect(target)
-        conn = cm.__enter__()
-    except (BusSpecError, OSError) as err:
-        typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2) from None
-    try:
-        yield conn
-    except BaseException as exc:
-        if not cm.__exit__(type(exc), exc, exc.__traceback__):
-            raise
-    else:
-        cm.__exit__(None, None, None)
+ReplyTimeoutOpt = Annotated[float, reply_timeout_option()]
 
 
 def state_table(
@@ -127,18 +60,8 @@ def state_table(
     return table
 
 
-def _motor_bus(conn: "Connection", reply_timeout_ms: float) -> "MotorBus":
-    from minitaur_hil.can.imu import Imu
-    from minitaur_hil.can.motor_bus import MotorBus
-
-    # The IMU shares the bus: give the bus's one reader its decoder, so IMU frames are not counted as bad.
-    return MotorBus(
-        conn.bus, conn.target.motors, reply_timeout_s=reply_timeout_ms / 1e3, imu=Imu(conn.target.imu)
-    )
-
-
 def scan(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     first: Annotated[int, typer.Option(min=0, max=127, help="First CAN ID to probe (default 1).")] = 1,
     last: Annotated[int, typer.Option(min=0, max=127, help="Last CAN ID to probe (default 32).")] = 32,
@@ -149,42 +72,22 @@ def scan(
 
     An enabled motor that receives the probe goes limp. Exit 1 if a configured motor did not answer.
     """
-    import can
     from rich.console import Console
     from rich.table import Table
 
-    from minitaur_hil.can.config import MitRanges
-    from minitaur_hil.can.mit import MitCodec
+    from minitaur_hil.can.probe import scan_ids
 
-    target = _target(robot, bus)
+    target = resolve(robot, bus)
     if not yes:
         typer.confirm(
             f"Send limp commands to CAN IDs {first}..{last}? Enabled motors will go limp.", abort=True
         )
     configured = {m.can_id: m for m in target.motors}
-    found: dict[int, tuple[int, int, float]] = {}
-    with _connect(target) as conn:
-        for can_id in range(first, last + 1):
-            ranges = configured[can_id].ranges if can_id in configured else MitRanges()
-            codec = MitCodec(ranges)
-            conn.bus.send(
-                can.Message(
-                    arbitration_id=can_id, data=codec.pack_command(0, 0, 0, 0, 0), is_extended_id=False
-                )
-            )
-            deadline = time.monotonic() + reply_timeout_ms / 1e3
-            while (remaining := deadline - time.monotonic()) > 0:
-                msg = conn.bus.recv(timeout=remaining)
-                if msg is None:
-                    break
-                data = bytes(msg.data)
-                if len(data) in (6, 7, 8) and data[0] == can_id and not msg.is_error_frame:
-                    found[can_id] = (
-                        msg.arbitration_id,
-                        len(data),
-                        codec.position(codec.unpack_reply(data).p_raw),
-                    )
-                    break
+    ranges = {can_id: m.ranges for can_id, m in configured.items()}
+    with connected(target) as conn:
+        found = scan_ids(
+            conn.bus, range(first, last + 1), ranges=ranges, reply_timeout_s=reply_timeout_ms / 1e3
+        )
     table = Table(title=f"motor scan {first}..{last}")
     for col in ("CAN ID", "name", "reply ID", "DLC", "position (rad, motor side)", "status"):
         table.add_column(col)
@@ -192,13 +95,13 @@ def scan(
     for can_id in sorted(set(found) | {i for i in configured if first <= i <= last}):
         name = configured[can_id].name if can_id in configured else "-"
         if can_id in found:
-            rid, dlc, pos = found[can_id]
+            reply = found[can_id]
             table.add_row(
                 f"{can_id:#04x}",
                 name,
-                f"{rid:#05x}",
-                str(dlc),
-                f"{pos:+.4f}",
+                f"{reply.reply_id:#05x}",
+                str(reply.dlc),
+                f"{reply.position:+.4f}",
                 "[green]configured[/green]" if can_id in configured else "[yellow]not configured[/yellow]",
             )
         else:
@@ -206,12 +109,11 @@ def scan(
             table.add_row(f"{can_id:#04x}", name, "-", "-", "-", "[red]no reply[/red]")
     Console().print(table)
     if missing:
-        typer.secho(f"no reply from configured motor(s) {missing}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(1)
+        fail(f"no reply from configured motor(s) {missing}", ExitCode.FAILURE)
 
 
 def status(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     duration_s: Annotated[
         float,
@@ -231,8 +133,8 @@ def status(
 
     from minitaur_hil.can.motor_bus import MotorCommand
 
-    target = _target(robot, bus)
-    with _connect(target) as conn, _motor_bus(conn, reply_timeout_ms) as mb:
+    target = resolve(robot, bus)
+    with connected(target) as conn, conn.motor_bus(reply_timeout_ms / 1e3) as mb:
         limp = [MotorCommand.limp()] * len(target.motors)
         states = mb.cycle(limp)
         if once:
@@ -249,12 +151,11 @@ def status(
                 pass
     never = [s.name for s in states if s.age_s == float("inf")]
     if never:
-        typer.secho(f"no reply from {never}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(1)
+        fail(f"no reply from {never}", ExitCode.FAILURE)
 
 
 def enable(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     hold_s: Annotated[
         float,
@@ -285,48 +186,38 @@ def enable(
     from rich.console import Console
     from rich.live import Live
 
-    from minitaur_hil.can.motor_bus import MotorBusError, MotorCommand
+    from minitaur_hil.can.motor_bus import MotorBusError
+    from minitaur_hil.can.probe import hold_pose
 
-    target = _target(robot, bus)
+    target = resolve(robot, bus)
     if not yes:
         typer.confirm(
             f"Enable {len(target.motors)} motors and hold the current pose (kp={kp}, kd={kd}) "
             f"for {hold_s} s?",
             abort=True,
         )
-    tripped: list[str] = []
-    with _connect(target) as conn, _motor_bus(conn, reply_timeout_ms) as mb:
+    with connected(target) as conn, conn.motor_bus(reply_timeout_ms / 1e3) as mb:
         try:
-            mb.enable()
+            with Live(state_table(mb.states(), mb.stats, "enabled"), refresh_per_second=10) as live:
+                result = hold_pose(
+                    mb,
+                    kp=kp,
+                    kd=kd,
+                    duration_s=hold_s,
+                    rate_hz=rate_hz,
+                    on_cycle=lambda states: live.update(state_table(states, mb.stats, "enabled")),
+                )
         except MotorBusError as err:
-            typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(1) from None
-        try:
-            pose = [s.q for s in mb.states()]
-            commands = [MotorCommand.hold(q, kp, kd) for q in pose]
-            states = mb.cycle(commands)
-            t_end = time.monotonic() + hold_s
-            with Live(state_table(states, mb.stats, "enabled"), refresh_per_second=10) as live:
-                while time.monotonic() < t_end and not tripped:
-                    time.sleep(1.0 / rate_hz)
-                    states = mb.cycle(commands)
-                    tripped = [f"{s.name}: {s.fault_name}" for s in states if s.fault]
-                    live.update(state_table(states, mb.stats, "enabled"))
-        except KeyboardInterrupt:
-            pass
-        finally:
-            unconfirmed = mb.disable(kd=max(kd, 0.2), damp_s=0.2)
+            fail(str(err), ExitCode.FAILURE)
         Console().print(state_table(mb.states(), mb.stats, "disabled"))
-    if tripped:
-        typer.secho(f"fault while enabled: {tripped}; motors disabled", fg=typer.colors.RED, err=True)
-        raise typer.Exit(3)
-    if unconfirmed:
-        typer.secho(f"{unconfirmed} did not confirm the exit from motor mode", fg=typer.colors.RED, err=True)
-        raise typer.Exit(1)
+    if result.faults:
+        fail(f"fault while enabled: {result.faults}; motors disabled", ExitCode.STOPPED)
+    if result.unconfirmed:
+        fail(f"{result.unconfirmed} did not confirm the exit from motor mode", ExitCode.FAILURE)
 
 
 def disable(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     kd: Annotated[
         float, typer.Option(min=0.0, max=5.0, help="Damping first, N·m·s/rad (default 0.5).")
@@ -338,17 +229,16 @@ def disable(
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
 ) -> None:
     """Damping (kp = 0), a physical-zero command, then exit motor mode. Exit 1 if a motor does not confirm."""
-    target = _target(robot, bus)
-    with _connect(target) as conn, _motor_bus(conn, reply_timeout_ms) as mb:
+    target = resolve(robot, bus)
+    with connected(target) as conn, conn.motor_bus(reply_timeout_ms / 1e3) as mb:
         unconfirmed = mb.disable(kd=kd, damp_s=damp_s)
     if unconfirmed:
-        typer.secho(f"{unconfirmed} did not confirm the exit from motor mode", fg=typer.colors.RED, err=True)
-        raise typer.Exit(1)
+        fail(f"{unconfirmed} did not confirm the exit from motor mode", ExitCode.FAILURE)
     typer.secho(f"{len(target.motors)} motors disabled", fg=typer.colors.GREEN)
 
 
 def zero(
-    robot: RobotOpt = None,
+    robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     motor: Annotated[
         list[str] | None,
@@ -381,16 +271,11 @@ def zero(
     from minitaur_hil.calibration.refusal import CalibrationRefusedError
     from minitaur_hil.calibration.zeroing import ZERO_WARNINGS, ZeroSettings, safe_zero
 
-    target = _target(robot, bus)
+    target = resolve(robot, bus)
     names = motor or [m.name for m in target.motors]
     unknown = [n for n in names if n not in {m.name for m in target.motors}]
     if unknown:
-        typer.secho(
-            f"error: unknown motor(s) {unknown}; configured: {[m.name for m in target.motors]}",
-            fg=typer.colors.RED,
-            err=True,
-        )
-        raise typer.Exit(2)
+        fail(f"unknown motor(s) {unknown}; configured: {[m.name for m in target.motors]}", ExitCode.USAGE)
 
     def confirm(message: str) -> bool:
         if yes:
@@ -398,7 +283,7 @@ def zero(
             return True
         return typer.confirm(f"{message}\nThe robot must be in its calibration pose.", default=False)
 
-    with _connect(target) as conn, _motor_bus(conn, reply_timeout_ms) as mb:
+    with connected(target) as conn, conn.motor_bus(reply_timeout_ms / 1e3) as mb:
         try:
             reports = safe_zero(
                 mb,
@@ -407,8 +292,7 @@ def zero(
                 settings=ZeroSettings(timeout_s=timeout_s, tolerance_rad=tolerance_rad),
             )
         except CalibrationRefusedError as err:
-            typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(1) from None
+            fail(str(err), ExitCode.FAILURE)
     table = Table(title="zeroed")
     table.add_column("motor")
     table.add_column("raw before (rad)", justify="right")
@@ -422,7 +306,7 @@ def zero(
 def register(app: typer.Typer) -> None:
     """Add the ``motors`` command group to the root app."""
     sub = typer.Typer(
-        help="MIT-mode motors on the CAN bus (the device models when no robot is configured).",
+        help="MIT-mode motors on the CAN bus (the light rig when no robot is configured).",
         no_args_is_help=True,
     )
     for fn in (scan, status, enable, disable, zero):

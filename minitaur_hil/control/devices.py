@@ -1,5 +1,6 @@
-"""Adapters from the drivers (``MotorBus``, ``Imu``) and a ``MocapSource`` to the control side's array protocols
-(``robot.io``), and :class:`RobotIO`, the bundle the control loop runs on.
+"""Adapters from the drivers (a ``MotorBackend`` such as ``MotorBus``, ``Imu``) and a ``MocapSource`` to the
+control side's array protocols (``robot.io``), :class:`RobotIO`, the bundle the control loop runs on, and
+:func:`rig_io` / :func:`rig_clock`, the loop's I/O on the light rig (``can.stand_rig``).
 
 The adapters are the only place that knows the drivers' types: a driver API change is absorbed here. They add no
 threads and no blocking beyond the drivers' own ``cycle`` deadline.
@@ -12,14 +13,20 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from minitaur_hil.calibration.model import ImuCalibration
+from minitaur_hil.can.backend import MotorBackend
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand, MotorState
+from minitaur_hil.control.clock import LoopClock, RealTimeClock, SimClock
 from minitaur_hil.mocap.source import MocapSource
 from minitaur_hil.robot.io import ImuIO, ImuReading, MocapIO, MotorIO, MotorReadings, PoseReading
+
+if TYPE_CHECKING:
+    from minitaur_hil.can.stand_rig import StandRig
 
 LOG = logging.getLogger(__name__)
 
@@ -31,6 +38,8 @@ __all__ = [
     "MultiBusAdapter",
     "RobotIO",
     "readings_from_states",
+    "rig_clock",
+    "rig_io",
 ]
 
 
@@ -48,11 +57,11 @@ def readings_from_states(states: list[MotorState]) -> MotorReadings:
 
 
 class MotorBusAdapter:
-    """``MotorIO`` over the drivers' ``MotorBus`` (8 motors in leg-model order)."""
+    """``MotorIO`` over a motor backend (the drivers' ``MotorBus``; 8 motors in leg-model order)."""
 
-    def __init__(self, bus: MotorBus) -> None:
+    def __init__(self, bus: MotorBackend) -> None:
         self.bus = bus
-        self.count = len(bus.configs)
+        self.count = len(bus.names)
 
     def enable(self) -> None:
         self.bus.enable()
@@ -221,3 +230,35 @@ class RobotIO:
                 errors.append(exc)
         if errors:
             raise errors[0]
+
+
+def rig_io(rig: StandRig, reply_timeout_s: float = 0.005) -> RobotIO:
+    """The loop's I/O on the light rig: a ``MotorBus`` (with the IMU) on its bus, no mocap.
+
+    In lockstep (``step_s`` set, ``threaded=False``) the bus pumps the rig right after sending and IMU ages are
+    measured in sim time, as in lockstep emulation. ``close()`` closes the bus; the rig stays open.
+    """
+    from minitaur_hil.can.spec import open_bus
+
+    bus = open_bus(rig.spec)
+    imu = Imu(rig.settings.imu)
+    lockstep = rig.settings.step_s is not None
+    motor_bus = MotorBus(
+        bus,
+        rig.motor_configs,
+        reply_timeout_s=reply_timeout_s,
+        imu=imu,
+        after_send=rig.pump if not rig.settings.threaded else None,
+    )
+    closers: list[Callable[[], object]] = [bus.shutdown, motor_bus.close]
+    return RobotIO(
+        MotorBusAdapter(motor_bus),
+        ImuAdapter(imu, sim_time=rig.now if lockstep else None),
+        None,
+        closers=closers,
+    )
+
+
+def rig_clock(rig: StandRig) -> LoopClock:
+    """The loop clock for the light rig: its sim time in lockstep, else real time."""
+    return SimClock(rig.now) if rig.settings.step_s is not None else RealTimeClock()

@@ -17,7 +17,7 @@ import numpy as np
 from minitaur_hil.can.motor_bus import MotorCommand, MotorState
 from minitaur_hil.config import BusConfig
 from minitaur_hil.control.devices import readings_from_states
-from minitaur_hil.control.session import RobotSession
+from minitaur_hil.control.opened_robot import OpenedRobot
 from minitaur_hil.robot.io import MotorReadings
 
 __all__ = ["CheckRow", "PreflightReport", "bus_load", "run_preflight", "worst_case_frame_bits"]
@@ -53,7 +53,7 @@ def worst_case_frame_bits(data_bytes: int) -> int:
     return 47 + 8 * data_bytes + (33 + 8 * data_bytes) // 4
 
 
-def bus_load(session: RobotSession, imu_rate_hz: float | None = None, bus: BusConfig | None = None) -> float:
+def bus_load(session: OpenedRobot, imu_rate_hz: float | None = None, bus: BusConfig | None = None) -> float:
     """Fraction of one bus (default: the IMU's) the loop uses: a command and a reply per motor on it per bus
     cycle, plus the IMU's frames when it carries the IMU."""
     cfg = session.config
@@ -73,7 +73,7 @@ def bus_load(session: RobotSession, imu_rate_hz: float | None = None, bus: BusCo
     return (per_cycle * cfg.rates.bus_hz + imu_bits) / bus.bitrate
 
 
-def _poll(session: RobotSession, cycles: int) -> tuple[list[str], np.ndarray, MotorReadings]:
+def _poll(session: OpenedRobot, cycles: int) -> tuple[list[str], np.ndarray, MotorReadings]:
     """Limp cycles on every bus; (names, replied in every cycle, last readings), in the buses' order."""
     names: list[str] = []
     replied_parts: list[np.ndarray] = []
@@ -92,7 +92,7 @@ def _poll(session: RobotSession, cycles: int) -> tuple[list[str], np.ndarray, Mo
     return names, np.concatenate(replied_parts), readings_from_states(states)
 
 
-def run_preflight(session: RobotSession, cycles: int = 3) -> PreflightReport:
+def run_preflight(session: OpenedRobot, cycles: int = 3) -> PreflightReport:
     """Poll the robot with limp commands for ``cycles`` bus cycles and check what came back. Enables nothing.
 
     (In lockstep emulation each cycle is a physics period of a limp robot, which sinks: keep ``cycles`` small.)"""
@@ -176,7 +176,7 @@ def _temperature_row(names: list[str], temps: np.ndarray, limit: float | None) -
     return CheckRow("motor temperature", not hot, detail)
 
 
-def _watchdog_row(session: RobotSession) -> CheckRow:
+def _watchdog_row(session: OpenedRobot) -> CheckRow:
     """The STM32 firmware goes limp after 25 ms without a command (docs/reference/mit_motor_can.md §9): on hardware the bus must
     repeat set-points at least twice per watchdog period, so one late cycle does not drop the robot."""
     cfg = session.config
@@ -192,7 +192,7 @@ def _watchdog_row(session: RobotSession) -> CheckRow:
     return CheckRow("command rate vs motor watchdog", margin_ok or session.is_emulated, detail)
 
 
-def _mocap_rows(session: RobotSession) -> list[CheckRow]:
+def _mocap_rows(session: OpenedRobot) -> list[CheckRow]:
     cfg = session.config
     if session.io.mocap is None:
         if cfg.mocap.required:

@@ -67,7 +67,7 @@ def push_sweep(
 
     :raises ValueError: for a robot that is not emulated, or a sweep that makes no sense.
     """
-    from minitaur_hil.control.session import open_robot
+    from minitaur_hil.control.opened_robot import open_robot
 
     if not config.is_emulated:
         raise ValueError("--push-sweep needs the emulator: nobody pushes a real robot by software")

@@ -16,8 +16,8 @@ import numpy as np
 
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.loop import ControlLoop, Policy
+from minitaur_hil.control.opened_robot import OpenedRobot
 from minitaur_hil.control.records import BoundedSink, EpisodeResult, StepRecord
-from minitaur_hil.control.session import RobotSession
 from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.clock import monotonic_to_common
@@ -47,7 +47,7 @@ class Collector:
 
     def __init__(
         self,
-        session: RobotSession,
+        session: OpenedRobot,
         robot: RobotConfig,
         collector_id: str,
         recorder: Any | None = None,
@@ -144,7 +144,7 @@ class Collector:
             self._sink = None
 
 
-def _tap_frames(session: RobotSession, recorder: Any) -> None:
+def _tap_frames(session: OpenedRobot, recorder: Any) -> None:
     """Log every frame the motor bus sends and reads to ``/can``, from the bus's own reader (no second
     connection, no thread); ``log_can`` only appends to the recorder's queue."""
 

@@ -1,13 +1,15 @@
-"""Open the robot a :class:`~minitaur_hil.config.RobotConfig` describes: the in-process emulator or the hardware.
+"""The opened robot: what a robot target (``minitaur_hil.target``) is once it runs, the in-process pybullet
+emulator or the hardware, with the loop's I/O and clock.
 
 Usage::
 
-    with open_robot(load_robot_config(path_or_none)) as robot:
+    with open_robot(resolve_target(path_or_none)) as robot:  # or open_robot(load_robot_config(path_or_none))
         loop = ControlLoop(robot.config, robot.io, robot.clock, sink=...)
         result = loop.run_episode(policy)
         robot.reset_robot()          # emulator: puts the robot back; hardware: not available (operator's job)
 
-Emulator (``mode = "emulator"``): an :class:`~minitaur_hil.emulator.Emulator` on a private virtual bus with
+The target's calibration is the one in force (``minitaur_hil.target``: the robot file's, else the shipped emulated
+one). Emulator (``mode = "emulator"``): an :class:`~minitaur_hil.emulator.Emulator` on a private virtual bus with
 the robot's calibrated motor configs and a NatNet server on loopback. Lockstep runs in one thread (the bus
 pumps the emulator right after sending, ``MotorBus(after_send=emulator.poll)``; physics advances one bus period
 per full set of commands) with a :class:`SimClock` stamped by the IMU's sample time (sim time). Real time runs
@@ -28,8 +30,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, Self
 
-from minitaur_hil.calibration.apply import apply_to_motor_configs
-from minitaur_hil.calibration.model import Calibration, default_calibration, load_calibration
+from minitaur_hil.calibration.model import Calibration
 from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.motor_bus import MotorBus
 from minitaur_hil.can.spec import open_bus
@@ -44,19 +45,20 @@ from minitaur_hil.control.devices import (
     RobotIO,
 )
 from minitaur_hil.robot.io import MocapIO
+from minitaur_hil.target import RobotTarget, target_for
 
 if TYPE_CHECKING:
     from minitaur_hil.emulator.emulator import Emulator
     from minitaur_hil.mocap.source import MocapSource
 
-__all__ = ["RobotSession", "open_robot"]
+__all__ = ["OpenedRobot", "describe", "open_robot"]
 
 #: How long opening waits for the first mocap pose before reporting it missing (pre-flight shows it).
 MOCAP_WAIT_S = 2.0
 
 
 @dataclass
-class RobotSession:
+class OpenedRobot:
     """An opened robot: what the loop needs plus the underlying drivers (for pre-flight and the live view)."""
 
     config: RobotConfig
@@ -106,17 +108,17 @@ class RobotSession:
         self.close()
 
 
-def _calibration(config: RobotConfig) -> tuple[Calibration, str]:
-    if config.calibration is None:
-        return default_calibration(), "shipped calibration/emulated.toml"
-    return load_calibration(config.calibration), str(config.calibration)
+def open_robot(
+    robot: RobotTarget | RobotConfig, *, emulator_options: dict[str, Any] | None = None
+) -> OpenedRobot:
+    """Open the emulator or the hardware of a target (or of a robot config's target, ``target_for``).
+    ``emulator_options`` override EmulatorConfig fields (e.g. ``terrain``, ``randomization``) in emulator mode.
 
-
-def open_robot(config: RobotConfig, *, emulator_options: dict[str, Any] | None = None) -> RobotSession:
-    """Open the emulator or the hardware of ``config``. ``emulator_options`` override EmulatorConfig fields
-    (e.g. ``terrain``, ``randomization``) in emulator mode."""
-    calibration, source = _calibration(config)
-    motors = apply_to_motor_configs(calibration, config.motors)
+    :raises minitaur_hil.calibration.model.CalibrationError: a robot config whose calibration cannot be used.
+    """
+    target = robot if isinstance(robot, RobotTarget) else target_for(robot)
+    config, calibration, source = target.config, target.calibration, target.calibration_source
+    motors = target.motors
     closers: list[Any] = []
     try:
         if config.is_emulated:
@@ -135,7 +137,7 @@ def _open_emulated(
     motors: list[Any],
     options: dict[str, Any],
     closers: list[Any],
-) -> RobotSession:
+) -> OpenedRobot:
     from minitaur_hil.emulator.config import EmulatorConfig
     from minitaur_hil.emulator.emulator import Emulator
     from minitaur_hil.mocap.urls import open_source
@@ -192,7 +194,7 @@ def _open_emulated(
         ImuAdapter(imu, calibration.imu, sim_time=(lambda: emulator.sim_time) if lockstep else None),
         pose,
     )
-    return RobotSession(config, io, clock, motor_bus, imu, calibration, source, mocap, emulator, closers)
+    return OpenedRobot(config, io, clock, motor_bus, imu, calibration, source, mocap, emulator, closers)
 
 
 def _prime(motor_bus: MotorBus, mocap: MocapSource, lockstep: bool) -> None:
@@ -210,7 +212,7 @@ def _prime(motor_bus: MotorBus, mocap: MocapSource, lockstep: bool) -> None:
 
 def _open_hardware(
     config: RobotConfig, calibration: Calibration, source: str, motors: list[Any], closers: list[Any]
-) -> RobotSession:
+) -> OpenedRobot:
     from minitaur_hil.mocap.urls import open_source
 
     imu = Imu(config.imu)
@@ -245,7 +247,7 @@ def _open_hardware(
         ImuAdapter(imu, calibration.imu),
         MocapAdapter(mocap, config.mocap.body) if mocap is not None else None,
     )
-    return RobotSession(
+    return OpenedRobot(
         config,
         io,
         RealTimeClock(),
@@ -260,18 +262,16 @@ def _open_hardware(
     )
 
 
-def describe(session: RobotSession) -> dict[str, str]:
+def describe(robot: OpenedRobot) -> dict[str, str]:
     """One-line facts for the CLI header."""
-    cfg = session.config
+    cfg = robot.config
     return {
         "robot": cfg.name,
-        "mode": f"{cfg.mode} ({cfg.emulator.clock})" if session.is_emulated else cfg.mode,
-        "bus": session.emulator.can_spec
-        if session.emulator is not None
+        "mode": f"{cfg.mode} ({cfg.emulator.clock})" if robot.is_emulated else cfg.mode,
+        "bus": robot.emulator.can_spec
+        if robot.emulator is not None
         else ", ".join(f"{b.name}={b.spec}" for b in cfg.buses),
-        "mocap": (session.emulator.natnet_url or "-")
-        if session.emulator is not None
-        else (cfg.mocap.url or "-"),
-        "calibration": Path(session.calibration_source).name,
+        "mocap": (robot.emulator.natnet_url or "-") if robot.emulator is not None else (cfg.mocap.url or "-"),
+        "calibration": Path(robot.calibration_source).name,
         "rates": f"policy {cfg.rates.policy_hz:g} Hz, bus {cfg.rates.bus_hz:g} Hz",
     }

@@ -1,0 +1,152 @@
+"""What every command shares: the exit codes, ``fail()``, the common options, and opening the robot target.
+
+Exit codes (README, "What is inside"): 0 ok, 1 failure, 2 usage or configuration error, 3 stopped by a safety
+trip or the operator. Errors go to stderr, always through :func:`fail`.
+
+Without ``--robot`` every command runs the same built-in emulated robot, in the form the command needs
+(``minitaur_hil.target.Emulation``): :data:`RobotOpt` says so for the commands that need physics,
+:data:`DeviceRobotOpt` for those that only talk to the bus.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, NoReturn
+
+import typer
+
+from minitaur_hil.target import Emulation
+
+if TYPE_CHECKING:
+    from minitaur_hil.can.stand_rig import StandRig
+    from minitaur_hil.config import RobotConfig
+    from minitaur_hil.target import BusConnection, RobotTarget
+
+
+class ExitCode(enum.IntEnum):
+    """The process exit status of every command."""
+
+    OK = 0
+    #: Something did not work: a motor did not answer, a pre-flight check failed, a file could not be read.
+    FAILURE = 1
+    #: Bad usage or configuration: an option, a robot or calibration file, a bus spec.
+    USAGE = 2
+    #: Stopped by a safety trip or the operator (or a SafeStop that could not confirm every motor disabled).
+    STOPPED = 3
+
+
+def fail(message: str, code: ExitCode | int = ExitCode.FAILURE) -> NoReturn:
+    """Print ``error: message`` on stderr and exit with ``code`` (the message is plain text, not markup)."""
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(int(code))
+
+
+def warn(message: str) -> None:
+    """Print ``warning: message`` on stderr."""
+    typer.secho(f"warning: {message}", fg=typer.colors.YELLOW, err=True)
+
+
+def info(message: str) -> None:
+    """A line about what the command is doing (where it connects), on stderr, so stdout keeps the results."""
+    typer.secho(message, fg=typer.colors.CYAN, err=True)
+
+
+# -- options --------------------------------------------------------------------------------------------
+
+RobotOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--robot",
+        help="Robot TOML file (see examples/). Default: none, i.e. the built-in emulated robot as "
+        f"{Emulation.PHYSICS}.",
+        exists=True,
+        dir_okay=False,
+    ),
+]
+DeviceRobotOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--robot",
+        help="Robot TOML file (its [bus], [[motors]], [imu] and calibration). Default: none, i.e. the built-in "
+        f"emulated robot as {Emulation.DEVICES}.",
+        exists=True,
+        dir_okay=False,
+    ),
+]
+BusOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--bus",
+        envvar="MINITAUR_HIL_BUS",
+        help="Bus spec, overrides the robot file: virtual:NAME, socketcan:can0, socketcand:HOST:PORT. "
+        "Default: from --robot, else the light rig.",
+    ),
+]
+YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Answer yes to every confirmation (scripted use).")]
+
+
+def reply_timeout_option() -> typer.models.OptionInfo:
+    """``--reply-timeout-ms``: the deadline for all replies of one bus cycle (each command sets its default)."""
+    info: typer.models.OptionInfo = typer.Option(
+        "--reply-timeout-ms",
+        min=0.1,
+        max=1000.0,
+        help="Deadline for all replies of one bus cycle, in milliseconds.",
+    )
+    return info
+
+
+# -- the robot target -----------------------------------------------------------------------------------
+
+
+def load_robot(robot: Path | None) -> RobotConfig:
+    """The robot file's config (None: the built-in emulated robot); exit 2 with the reason for a bad file."""
+    from minitaur_hil.config import RobotConfigError, load_robot_config
+
+    try:
+        return load_robot_config(robot)
+    except RobotConfigError as err:
+        fail(str(err), ExitCode.USAGE)
+
+
+def resolve(
+    robot: Path | None,
+    bus: str | None = None,
+    calibration: Path | None = None,
+    *,
+    uncalibrated_ok: bool = False,
+) -> RobotTarget:
+    """``minitaur_hil.target.resolve_target``, or exit 2 with the reason (robot file, bus spec, calibration)."""
+    from minitaur_hil.calibration.model import CalibrationError
+    from minitaur_hil.can.spec import BusSpecError
+    from minitaur_hil.config import RobotConfigError
+    from minitaur_hil.target import resolve_target
+
+    try:
+        return resolve_target(robot, bus, calibration, uncalibrated_ok=uncalibrated_ok)
+    except (RobotConfigError, BusSpecError, CalibrationError) as err:
+        fail(str(err), ExitCode.USAGE)
+
+
+@contextmanager
+def connected(
+    target: RobotTarget, *, prepare_rig: Callable[[StandRig], None] | None = None, announce: bool = True
+) -> Iterator[BusConnection]:
+    """``minitaur_hil.target.connect``, first saying where (on stderr, unless ``announce`` is False: the
+    command said it already); a bus that cannot open is exit 2."""
+    import can
+
+    from minitaur_hil.can.spec import BusSpecError
+    from minitaur_hil.target import connect
+
+    if announce:
+        info(target.description)
+    with ExitStack() as stack:
+        try:
+            conn = stack.enter_context(connect(target, prepare_rig=prepare_rig))
+        except (BusSpecError, OSError, can.CanError) as err:
+            fail(f"cannot open the bus: {err}", ExitCode.USAGE)
+        yield conn
