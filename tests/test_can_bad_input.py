@@ -15,17 +15,10 @@ from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import SocketcandServer, open_bus
 from minitaur_hil.can.stand_rig import RigSettings, StandRig
+from tests.helpers import wait_until
 
 TIMEOUT = 0.03
 LIMP = [MotorCommand.limp()] * 8
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_virtual_channels() -> Iterator[None]:
-    yield
-    from can.interfaces import virtual
-
-    assert not virtual.channels, f"virtual buses left open: {list(virtual.channels)}"
 
 
 @pytest.fixture
@@ -186,8 +179,11 @@ def test_socketcand_server_survives_malformed_clients() -> None:
             + b"<"
             + b"x" * 5000
         )
-        time.sleep(0.2)
-        assert server.counters.malformed >= 4 and server.counters.unknown_commands == 1
+        wait_until(
+            lambda: server.counters.malformed >= 4 and server.counters.unknown_commands >= 1,
+            what="the server to parse all of it",
+        )
+        assert server.counters.unknown_commands == 1
         raw.close()
         bus = open_bus(server.spec)
         try:

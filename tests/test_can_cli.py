@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 from typer.testing import CliRunner
 
@@ -11,14 +9,6 @@ from minitaur_hil.can.spec import kernel_has_can
 from minitaur_hil.cli.main import app
 
 runner = CliRunner()
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_virtual_channels() -> Iterator[None]:
-    yield
-    from can.interfaces import virtual
-
-    assert not virtual.channels, f"virtual buses left open: {list(virtual.channels)}"
 
 
 def run(*args: str, input: str | None = None) -> tuple[int, str]:

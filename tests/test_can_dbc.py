@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Iterator
 
 import can
 import pytest
@@ -29,14 +28,6 @@ LSB = {
     "velocity": 100 / 4095,
     "torque": 36 / 4095,
 }
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_virtual_channels() -> Iterator[None]:
-    yield
-    from can.interfaces import virtual
-
-    assert not virtual.channels, f"virtual buses left open: {list(virtual.channels)}"
 
 
 def test_shipped_files_are_the_generated_ones() -> None:

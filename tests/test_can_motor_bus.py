@@ -14,6 +14,7 @@ from minitaur_hil.can.mit import MitCodec
 from minitaur_hil.can.motor_bus import MotorBus, MotorBusError, MotorCommand
 from minitaur_hil.can.spec import SocketcandServer, open_bus
 from minitaur_hil.can.stand_rig import RigSettings, StandRig
+from tests.helpers import wait_until
 
 TIMEOUT = 0.05  # generous: two loaded CPU cores shared by the whole team
 
@@ -22,14 +23,6 @@ TIMEOUT = 0.05  # generous: two loaded CPU cores shared by the whole team
 class Rig:
     robot: StandRig
     motors: MotorBus
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_virtual_channels() -> Iterator[None]:
-    yield
-    from can.interfaces import virtual
-
-    assert not virtual.channels, f"virtual buses left open: {list(virtual.channels)}"
 
 
 @pytest.fixture(params=["virtual", "socketcand"])
@@ -97,9 +90,12 @@ def test_enable_sends_limp_first_so_a_stale_command_cannot_kick(rig: Rig) -> Non
             is_extended_id=False,
         )
     )
-    deadline = time.monotonic() + 2.0
-    while rig.robot.motors[0].command.kp == 0.0 and time.monotonic() < deadline:
-        time.sleep(0.001)
+    wait_until(
+        lambda: rig.robot.motors[0].command.kp != 0.0,
+        2.0,
+        what="the motor to take the command",
+        interval_s=0.001,
+    )
     assert rig.robot.motors[0].command.kp == pytest.approx(200.0, abs=0.2)
     rig.motors.enable()
     first = rig.robot.motors[0].command
@@ -128,6 +124,8 @@ def test_missing_and_late_replies_are_stale_not_errors(rig: Rig) -> None:
     states = rig.motors.cycle(hold(0.0))
     assert not states[3].fresh
     rig.robot.motors[3].faults.extra_latency_s = 0.0
+    # Time, not a condition: a reply counts as late only when it lands between cycles (one landing during a
+    # cycle is taken for that cycle's reply), and nothing here can see it land without racing the bus.
     time.sleep(4 * TIMEOUT)
     states = rig.motors.cycle(hold(0.0))
     assert rig.motors.stats.late == 1

@@ -7,14 +7,12 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Iterator
 
 import can
 import pytest
 
 from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.can.imu import Imu
-from minitaur_hil.can.inproc import open_channels
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.socketcand import format_frame, parse_send
 from minitaur_hil.can.spec import (
@@ -26,17 +24,9 @@ from minitaur_hil.can.spec import (
     parse_bus_spec,
 )
 from minitaur_hil.can.stand_rig import RigSettings, StandRig
+from tests.helpers import wait_until
 
 HAS_CAN, WHY_NO_CAN = kernel_has_can()
-
-
-@pytest.fixture(autouse=True)
-def _no_leaked_buses() -> Iterator[None]:
-    yield
-    from can.interfaces import virtual
-
-    assert not virtual.channels, f"virtual buses left open: {list(virtual.channels)}"
-    assert not open_channels(), f"inproc buses left open: {open_channels()}"
 
 
 def test_parse_forms() -> None:
@@ -200,13 +190,13 @@ def test_cross_process_socketcand() -> None:
         try:
             motors = MotorBus(bus, default_motor_configs(), reply_timeout_s=0.2, imu=Imu())
             motors.enable()
-            # the served demo runs its physics on the wall clock: hold for a second of it to settle
-            t_end = time.monotonic() + 1.0
-            while time.monotonic() < t_end:
+
+            # the served rig runs its physics on the wall clock: hold until the joints have settled there
+            def settled() -> bool:
                 states = motors.cycle([MotorCommand.hold(0.1, 5.0, 0.2)] * 8)
-                time.sleep(0.002)
-            assert all(s.fresh for s in states)
-            assert [round(s.q, 1) for s in states] == [0.1] * 8
+                return all(s.fresh for s in states) and [round(s.q, 1) for s in states] == [0.1] * 8
+
+            wait_until(settled, 10.0, what="the served motors to settle at 0.1 rad", interval_s=0.002)
             assert motors.imu is not None and motors.imu.latest().fresh
             assert motors.disable() == []
         finally:

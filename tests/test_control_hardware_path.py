@@ -18,53 +18,8 @@ from minitaur_hil.control.clock import RealTimeClock
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.opened_robot import open_robot
 from minitaur_hil.control.preflight import run_preflight
-from minitaur_hil.mocap.natnet_server import NatNetServer
-from minitaur_hil.mocap.sample import RigidBodyPose
 from minitaur_hil.resources import data_dir
 from minitaur_hil.safety.reasons import ReasonCode
-
-
-@pytest.fixture
-def bench(tmp_path: Path) -> Iterator[Path]:
-    rig = StandRig(RigSettings(pose=2.0)).start()
-    server = SocketcandServer(f"virtual:{rig.channel}").start()
-    natnet = NatNetServer(
-        rate_hz=100.0, pose_provider=lambda: [RigidBodyPose(1, "minitaur", (0.1, 0.0, 0.18), (0, 0, 0, 1))]
-    )
-    natnet.start()
-    calibration = tmp_path / "robot-cal.toml"
-    calibration.write_text(data_dir("calibration").joinpath("emulated.toml").read_text(), encoding="utf-8")
-    robot = tmp_path / "robot.toml"
-    robot.write_text(
-        f"""
-name = "loopback-bench"
-mode = "hardware"
-calibration = "robot-cal.toml"
-[bus]
-spec = "{server.spec}"
-reply_timeout_s = 0.05
-[mocap]
-url = "{natnet.url}"
-[rates]
-bus_multiple = 4
-[gains]
-stand_ramp_s = 0.1
-[safestop]
-damping_s = 0.1
-[safety]  # a loaded CI machine is slower than a robot's computer: wide margins, the wiring is under test
-can_timeout_cycles = 20
-imu_timeout_s = 0.5
-mocap_max_age_s = 0.5
-overrun_streak = 1000
-""",
-        encoding="utf-8",
-    )
-    try:
-        yield robot
-    finally:
-        natnet.close()
-        server.close()
-        rig.close()
 
 
 def test_hardware_session_and_preflight(bench: Path) -> None:

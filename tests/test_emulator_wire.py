@@ -348,12 +348,14 @@ def test_fault_reply_latency_makes_replies_late() -> None:
             assert not states[1].fresh and states[0].fresh
             assert r.motors.stats.missing_by_motor["FL-R"] == before + 1
             emu.flush()
-            emu.clear_faults()  # the reply already held back still leaves 60 ms after its command
+            # Time, not a condition: the host thread sends the held-back reply 60 ms after its command, and it
+            # counts as late only when it lands between cycles (the MotorBus cannot tell it from a fresh one
+            # during a cycle), which nothing here can see without racing the bus.
+            time.sleep(0.1)
+            emu.clear_faults()
             late = r.motors.stats.late
-            wait_until(
-                lambda: (r.motors.cycle(HOLD), r.motors.stats.late > late)[1], what="the held-back reply"
-            )
-            assert r.motors.stats.late == late + 1  # it did arrive, after its deadline, and once
+            r.motors.cycle(HOLD)
+            assert r.motors.stats.late == late + 1  # it did arrive, after its deadline
         finally:
             r.close()
 

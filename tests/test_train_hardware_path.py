@@ -1,5 +1,5 @@
 """`train --robot FILE` on the hardware path, without hardware: socketcand to a real-time device-model robot on
-a stand, NatNet mocap on loopback, a calibration file on disk (the control tests' bench). The same trainer as in
+a stand, NatNet mocap on loopback, a calibration file on disk (conftest's ``bench``). The same trainer as in
 emulation, with the real-time clock, the operator's prompt and the MCAP writer process."""
 
 from __future__ import annotations
@@ -13,9 +13,6 @@ from minitaur_hil.logs.reader import read_episode
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.trainer import TrainerError, train_in_process
-from tests.test_control_hardware_path import bench
-
-__all__ = ["bench"]  # the fixture, re-used
 
 
 @pytest.mark.slow
