@@ -1,9 +1,10 @@
 """rl's private copy of :mod:`minitaur_hil.durable` (temporary file, fsync, ``os.replace``, fsync of the folder).
 
 A copy, not an import, because ``rl/`` stands alone (it imports nothing else of ours, so it can be lifted out
-as CleanRL's single files can), and rl writes durable files of its own: checkpoints (also from
-``gym_trainer``), exported policies and the replay's episode files. Keep the two the same: the same temporary
-name ``.tmp-<target name>.<random>.tmp`` (the replay sweeps ``.tmp-*`` at start-up) and the folder fsync.
+as CleanRL's single files can), and rl writes durable files itself: checkpoints (``save_checkpoint``, which
+``rl.gym_trainer`` calls inside rl, so handing bytes to a caller outside would not cover it) and exported
+policies. Keep the two the same: temporary name ``.tmp-<target name>.<random>.tmp``, ordinary permissions, the
+folder fsync (tests/test_durable.py runs both through the same tests).
 """
 
 from __future__ import annotations
