@@ -13,9 +13,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
+from minitaur_hil.cli.common import ExitCode, fail
+
 DEFAULT_SOCKETCAND_PORT = 29536
 DEFAULT_CONTROL_PORT = 29537
 DEFAULT_NATNET_PORT = 1510
@@ -125,14 +124,12 @@ def emulate(
 
         from minitaur_hil.rl.config import describe_errors
 
-        typer.echo(f"error: {describe_errors(exc) if isinstance(exc, ValidationError) else exc}", err=True)
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"{describe_errors(exc) if isinstance(exc, ValidationError) else exc}", ExitCode.USAGE)
     try:
         emulator.start()
     except OSError as exc:
         emulator.close()
-        typer.echo(f"error: cannot serve the emulator: {exc}", err=True)
-        raise typer.Exit(EXIT_FAILURE) from None
+        fail(f"cannot serve the emulator: {exc}", ExitCode.FAILURE)
     try:
         previous = signal.signal(signal.SIGTERM, _stop_on_sigterm)  # `kill` stops it as cleanly as Ctrl-C
     except ValueError:  # not the main thread: leave signals alone
@@ -228,13 +225,11 @@ def _client(control: str) -> Any:
     try:
         port = int(port_text)
     except ValueError:
-        typer.echo(f"error: --control must be HOST:PORT, got {control!r}", err=True)
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"--control must be HOST:PORT, got {control!r}", ExitCode.USAGE)
     try:
         return ControlClient(host or "127.0.0.1", port)
     except ControlError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(EXIT_FAILURE) from None
+        fail(f"{exc}", ExitCode.FAILURE)
 
 
 def _call(control: str, op: str, **args: Any) -> Any:
@@ -244,8 +239,7 @@ def _call(control: str, op: str, **args: Any) -> Any:
         try:
             return client.request(op=op, **args)
         except ControlError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(EXIT_USAGE if "Error:" in str(exc) else EXIT_FAILURE) from None
+            fail(str(exc), ExitCode.USAGE if "Error:" in str(exc) else ExitCode.FAILURE)
 
 
 _DEFAULT_CONTROL = f"127.0.0.1:{DEFAULT_CONTROL_PORT}"

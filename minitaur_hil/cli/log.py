@@ -1,7 +1,6 @@
 """`minitaur-hil log`: look at, salvage and export episode logs (MCAP)."""
 
 import json
-import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any
@@ -10,16 +9,13 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from minitaur_hil.cli.common import ExitCode, fail
+
 log_app = typer.Typer(
     help="Episode logs (MCAP): info, recover, export, the Foxglove layout.", no_args_is_help=True
 )
 console = Console()
 err = Console(stderr=True)
-
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
-LIVE_WINDOW_S = 3.0  # a .part modified this recently may belong to a running recorder
 
 
 def _when(t_ns: int | None) -> str:
@@ -32,13 +28,11 @@ def _files(path: Path, include_partial: bool) -> list[Path]:
     from minitaur_hil.logs.reader import log_files
 
     if not path.exists():
-        err.print(f"[red]{path} does not exist[/red]")
-        raise typer.Exit(EXIT_USAGE)
+        fail(f"{path} does not exist", ExitCode.USAGE)
     try:
         return log_files(path, include_partial=include_partial)
     except FileNotFoundError as exc:
-        err.print(f"[red]{exc}[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(str(exc), ExitCode.USAGE)
 
 
 def _status(log: Any) -> str:
@@ -47,15 +41,6 @@ def _status(log: Any) -> str:
     if log.complete:
         return "cut short (summary lost, data intact)"
     return f"cut short ({log.error})"
-
-
-def _is_finished(path: Path) -> bool:
-    from minitaur_hil.logs.recover import ScanResult, scan_records
-
-    scan = ScanResult()
-    for _ in scan_records(path, scan):
-        pass
-    return scan.finished
 
 
 def _file_facts(path: Path) -> dict[str, Any]:
@@ -170,7 +155,7 @@ def info(
         console.print(f"{len(files)} file(s), {episodes} episode(s), {drops} recorder drop(s)")
     if not files:
         err.print("[yellow]no log files found[/yellow]")
-    raise typer.Exit(EXIT_FAILURE if any(not f["log"].finished for f in facts) else EXIT_OK)
+    raise typer.Exit(ExitCode.FAILURE if any(not f["log"].finished for f in facts) else ExitCode.OK)
 
 
 @log_app.command("recover")
@@ -182,7 +167,7 @@ def recover(
             "--output", "-o", help="Output file (one input file only). Default: X.mcap.part -> X.mcap."
         ),
     ] = None,
-    keep_damaged: Annotated[
+    keep: Annotated[
         bool,
         typer.Option(
             "--keep-damaged/--move-damaged",
@@ -194,8 +179,9 @@ def recover(
         bool,
         typer.Option(
             "--force",
-            help=f"Also recover .part files modified in the last {LIVE_WINDOW_S:.0f} s (normally skipped: a "
-            "running recorder flushes its .part every 0.5 s, and moving it would lose its end).",
+            # 3 s: logs.recover.LIVE_WINDOW_S (not imported here: mcap stays out of the CLI's start-up)
+            help="Also recover .part files modified in the last 3 s (normally skipped: a running recorder "
+            "flushes its .part every 0.5 s, and moving it would lose its end).",
         ),
     ] = False,
 ) -> None:
@@ -205,33 +191,26 @@ def recover(
     a kill -9 is lost). Given a folder, recovers every .mcap.part in it. Exit 0 when every input yielded a
     file, 1 when one yielded nothing (not even an MCAP header), 2 for a bad path.
     """
-    from minitaur_hil.logs.recover import DAMAGED_DIR, recover_file
+    from minitaur_hil.logs.recover import keep_damaged, plan_recovery, recover_file
 
-    if not path.exists():
-        err.print(f"[red]{path} does not exist[/red]")
-        raise typer.Exit(EXIT_USAGE)
-    if path.is_dir():
-        if output is not None:
-            err.print("[red]--output needs a single input file[/red]")
-            raise typer.Exit(EXIT_USAGE)
-        sources = _files(path, include_partial=True)
-        sources = [p for p in sources if p.name.endswith(".part")]
-        if not force:
-            live = [p for p in sources if time.time() - p.stat().st_mtime < LIVE_WINDOW_S]
-            for p in live:
-                err.print(
-                    f"[yellow]skipping {p.name}: written to just now, a recorder may be running "
-                    "(--force to recover it anyway)[/yellow]"
-                )
-            sources = [p for p in sources if p not in live]
-    else:
-        sources = [path]
-        if not path.name.endswith(".part") and output is None and _is_finished(path):
-            console.print(f"{path} is a finished, indexed log: nothing to recover")
-            raise typer.Exit(EXIT_OK)
+    if path.is_dir() and output is not None:
+        fail("--output needs a single input file", ExitCode.USAGE)
+    try:
+        plan = plan_recovery(path, include_live=force, output_given=output is not None)
+    except FileNotFoundError as exc:
+        fail(str(exc), ExitCode.USAGE)
+    for p in plan.live:
+        err.print(
+            f"[yellow]skipping {p.name}: written to just now, a recorder may be running "
+            "(--force to recover it anyway)[/yellow]"
+        )
+    if plan.finished:
+        console.print(f"{path} is a finished, indexed log: nothing to recover")
+        raise typer.Exit(ExitCode.OK)
+    sources = plan.sources
     if not sources:
         console.print("nothing to recover: no .mcap.part files")
-        raise typer.Exit(EXIT_OK)
+        raise typer.Exit(ExitCode.OK)
     table = Table(title="recovery")
     for column in ("source", "output", "messages", "attachments", "tail"):
         table.add_column(column)
@@ -240,14 +219,11 @@ def recover(
         try:
             report = recover_file(source, output)
         except FileExistsError as exc:
-            err.print(f"[red]{exc}[/red]")
-            raise typer.Exit(EXIT_USAGE) from None
+            fail(str(exc), ExitCode.USAGE)
         if report.output is None:
             failed = True
-        elif source.name.endswith(".part") and not keep_damaged and path.is_dir():
-            damaged = source.parent / DAMAGED_DIR
-            damaged.mkdir(exist_ok=True)
-            source.rename(damaged / source.name)
+        elif source.name.endswith(".part") and not keep and path.is_dir():
+            keep_damaged(source)
         table.add_row(
             source.name,
             report.output.name if report.output else "[red]nothing recovered[/red]",
@@ -256,7 +232,7 @@ def recover(
             "complete" if report.complete else f"lost: {report.error}",
         )
     console.print(table)
-    raise typer.Exit(EXIT_FAILURE if failed else EXIT_OK)
+    raise typer.Exit(ExitCode.FAILURE if failed else ExitCode.OK)
 
 
 @log_app.command("export")
@@ -288,8 +264,7 @@ def export(
 
     files = _files(path, include_partial=False)
     if not files:
-        err.print(f"[red]no finished .mcap files in {path} (run `log recover` on .part files)[/red]")
-        raise typer.Exit(EXIT_FAILURE)
+        fail(f"no finished .mcap files in {path} (run `log recover` on .part files)", ExitCode.FAILURE)
     table = Table(title=f"export to {out}")
     for column in ("file", "csv files", "CAN frames", "status"):
         table.add_column(column)
@@ -314,8 +289,7 @@ def export(
                     export_candump(log, target / "can.log", interface=interface, direction=direction)
                 )
             except ValueError as exc:
-                err.print(f"[red]{exc}[/red]")
-                raise typer.Exit(EXIT_USAGE) from None
+                fail(str(exc), ExitCode.USAGE)
         status = "complete"
         if not log.complete:
             damaged.append(source)
@@ -334,9 +308,9 @@ def export(
         table.add_row(source.name, str(len(written)), frames, status)
     console.print(table)
     if unreadable:
-        raise typer.Exit(EXIT_USAGE)
+        raise typer.Exit(ExitCode.USAGE)
     if damaged:
-        raise typer.Exit(EXIT_FAILURE)
+        raise typer.Exit(ExitCode.FAILURE)
 
 
 @log_app.command("layout")

@@ -14,11 +14,11 @@ from minitaur_hil import __version__
 from minitaur_hil.cli import (
     bus,
     calibrate,
+    curve_keys,
     doctor,
     emulate,
     evaluate,
     imu,
-    keys,
     log,
     mocap,
     motors,
@@ -54,7 +54,21 @@ def _root(
     """Teach a quadruped to walk with deep RL, on the robot or in the built-in emulator."""
 
 
-for _module in (doctor, motors, imu, bus, mocap, emulate, robot, evaluate, train, plot, log, calibrate, keys):
+for _module in (
+    doctor,
+    motors,
+    imu,
+    bus,
+    mocap,
+    emulate,
+    robot,
+    evaluate,
+    train,
+    plot,
+    log,
+    calibrate,
+    curve_keys,
+):
     _module.register(app)
 
 

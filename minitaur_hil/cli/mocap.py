@@ -15,14 +15,11 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from minitaur_hil.cli.common import ExitCode, fail
 from minitaur_hil.mocap.monitor import SourceMonitor
 from minitaur_hil.mocap.scripted import CirclingBody
 from minitaur_hil.mocap.source import MocapSource
 from minitaur_hil.mocap.urls import SourceURLError, open_source
-
-EXIT_OK = 0
-EXIT_FAILURE = 1
-EXIT_USAGE = 2
 
 mocap_app = typer.Typer(
     name="mocap",
@@ -53,11 +50,9 @@ def _open(url: str) -> MocapSource:
         source = open_source(url)
         source.start()
     except SourceURLError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"{exc}", ExitCode.USAGE)
     except OSError as exc:
-        typer.echo(f"error: cannot open {url}: {exc}", err=True)
-        raise typer.Exit(EXIT_FAILURE) from None
+        fail(f"cannot open {url}: {exc}", ExitCode.FAILURE)
     return source
 
 
@@ -125,7 +120,7 @@ def status(
         pass
     if not console.is_terminal:
         console.print(_status_table(source, mocap, monitor, time.monotonic() - start))
-    raise typer.Exit(EXIT_OK if monitor.samples else EXIT_FAILURE)
+    raise typer.Exit(ExitCode.OK if monitor.samples else ExitCode.FAILURE)
 
 
 @mocap_app.command()
@@ -159,7 +154,7 @@ def echo(
                     typer.echo(
                         f"timeout: {printed} of {count or 'unlimited'} samples; drops {mocap.drops}", err=True
                     )
-                    raise typer.Exit(EXIT_FAILURE)
+                    raise typer.Exit(ExitCode.FAILURE)
                 mocap.wait_for_sample(0.1)
                 for sample in mocap.drain():
                     if format is EchoFormat.jsonl:
@@ -178,7 +173,7 @@ def echo(
                 sys.stdout.flush()
     except KeyboardInterrupt:
         pass
-    raise typer.Exit(EXIT_OK)
+    raise typer.Exit(ExitCode.OK)
 
 
 class ServeProtocol(StrEnum):
@@ -231,8 +226,7 @@ def serve(
     from minitaur_hil.mocap.natnet_server import NatNetFaults, NatNetServer
 
     if profile not in ("4.1", "3.1"):
-        typer.echo(f"error: --profile must be 4.1 or 3.1, got {profile!r}", err=True)
-        raise typer.Exit(EXIT_USAGE)
+        fail(f"--profile must be 4.1 or 3.1, got {profile!r}", ExitCode.USAGE)
     server = NatNetServer(
         host,
         port,
@@ -246,8 +240,7 @@ def serve(
     try:
         server.start()
     except OSError as exc:
-        typer.echo(f"error: cannot bind {host}:{port}/{data_port}: {exc}", err=True)
-        raise typer.Exit(EXIT_FAILURE) from None
+        fail(f"cannot bind {host}:{port}/{data_port}: {exc}", ExitCode.FAILURE)
     typer.echo(server.url)
     sys.stdout.flush()
     _wait(duration)
@@ -260,8 +253,7 @@ def _serve_vicon(body: CirclingBody, target: str, rate: float, duration: float) 
 
     target_host, _, target_port = target.rpartition(":")
     if not target_host or not target_port.isdigit():
-        typer.echo(f"error: --vicon-target must be HOST:PORT, got {target!r}", err=True)
-        raise typer.Exit(EXIT_USAGE)
+        fail(f"--vicon-target must be HOST:PORT, got {target!r}", ExitCode.USAGE)
     sender = ViconSender((target_host, int(target_port)))
     typer.echo(f"vicon://{target_host}:{target_port}")
     sys.stdout.flush()

@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.console import Console
 
+from minitaur_hil.cli.common import ExitCode, fail
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-EXIT_USAGE = 2
 
 
 def plot(
@@ -48,15 +48,12 @@ def plot(
     from minitaur_hil.plots.runs import RunDataError, load_run
 
     console = Console(highlight=False)
-    err = Console(highlight=False, stderr=True)
     runs = runs or []
     if not runs and episode is None:
-        err.print("[red]give one or more run folders, or --episode FILE.mcap[/red]")
-        raise typer.Exit(EXIT_USAGE)
+        fail("give one or more run folders, or --episode FILE.mcap", ExitCode.USAGE)
     kinds = [k.strip().lower() for k in formats.split(",") if k.strip()]
     if not kinds or any(k not in ("png", "svg", "pdf") for k in kinds):
-        err.print(f"[red]--formats: {formats!r}; use png, svg or pdf, comma-separated[/red]")
-        raise typer.Exit(EXIT_USAGE)
+        fail(f"--formats: {formats!r}; use png, svg or pdf, comma-separated", ExitCode.USAGE)
     target = out or (runs[0] / "plots" if runs else Path(episode).parent)  # type: ignore[arg-type]
     figures: dict[str, Figure] = {}
     try:
@@ -72,8 +69,7 @@ def plot(
             name = f"gait_{episode.stem}"
             figures[name] = gait_figure(read_leg_trace(episode), start_s=start, seconds=seconds)
     except RunDataError as exc:
-        err.print(f"[red]{exc}[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"{exc}", ExitCode.USAGE)
     try:
         target.mkdir(parents=True, exist_ok=True)
         for name, figure in figures.items():
@@ -82,8 +78,7 @@ def plot(
                 figure.savefig(path, dpi=110)
                 console.print(f"wrote {path}")
     except OSError as exc:
-        err.print(f"[red]cannot write the figures to {target}: {exc}[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"cannot write the figures to {target}: {exc}", ExitCode.USAGE)
 
 
 def register(app: typer.Typer) -> None:

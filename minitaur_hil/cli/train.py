@@ -1,4 +1,7 @@
-"""`minitaur-hil train | learn | collect`: the training system, in one process or as separate jobs."""
+"""`minitaur-hil train | learn | collect`: the training system, in one process or as separate jobs.
+
+Exit codes: 0 done, 1 failure, 2 configuration error, 3 stopped by a safety trip or the operator.
+"""
 
 import signal
 import threading
@@ -8,13 +11,10 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
+from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot
+
 console = Console()
 
-RobotOpt = Annotated[
-    Path | None,
-    typer.Option("--robot", help="Robot TOML file. Without it: the built-in emulator (lockstep, in-process).",
-                 exists=True, dir_okay=False),
-]  # fmt: skip
 RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Run directory [default: runs/TIMESTAMP].")]
 ConfigOpt = Annotated[
     Path | None,
@@ -61,14 +61,13 @@ def _default_run_dir(run_dir: Path | None) -> Path:
 
 
 def _load(robot: Path | None, config: Path | None, **overrides: Any) -> tuple[Any, Any]:
-    from minitaur_hil.config import RobotConfigError, load_robot_config
     from minitaur_hil.system.config import TrainConfigError, load_train_config
 
+    robot_config = load_robot(robot)
     try:
-        return load_robot_config(robot), load_train_config(config, **overrides)
-    except (RobotConfigError, TrainConfigError) as exc:
-        console.print(f"[red]configuration error:[/red] {exc}")
-        raise typer.Exit(2) from exc
+        return robot_config, load_train_config(config, **overrides)
+    except TrainConfigError as exc:
+        fail(f"configuration: {exc}", ExitCode.USAGE)
 
 
 def _auto_reset(requested: bool | None, robot: Any) -> bool:
@@ -76,7 +75,7 @@ def _auto_reset(requested: bool | None, robot: Any) -> bool:
         return bool(robot.is_emulated)
     if requested and not robot.is_emulated:
         console.print("[red]--auto-reset is for the emulator only: on the robot a person resets it[/red]")
-        raise typer.Exit(2)
+        raise typer.Exit(ExitCode.USAGE)
     return requested
 
 
@@ -86,8 +85,7 @@ def _client_keys(key: Path | None, server_key: Path | None) -> Any:
     if key is None:
         return None
     if server_key is None:
-        console.print("[red]--key needs --server-key (the learner's public key)[/red]")
-        raise typer.Exit(2)
+        fail("--key needs --server-key (the learner's public key)", ExitCode.USAGE)
     public, secret = load_keypair(key)
     return CurveKeys(public=public, secret=secret, server_public=load_public_key(server_key))
 
@@ -154,11 +152,10 @@ def train(
             schedule="sync" if sync else "overlap",
         )
     except TrainerError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(exc.exit_code) from exc
+        fail(str(exc), exc.exit_code)
     console.print(summary.text())
     if summary.stopped_by_operator:
-        raise typer.Exit(3)
+        raise typer.Exit(ExitCode.STOPPED)
 
 
 def _check_run_logs(run: Path) -> None:
@@ -204,13 +201,11 @@ def _train_gymnasium(
     from minitaur_hil.system.config import TrainConfigError, load_train_config
 
     if not env.startswith("gymnasium:"):
-        console.print(f"[red]--env must look like gymnasium:ID, got {env!r}[/red]")
-        raise typer.Exit(2)
+        fail(f"--env must look like gymnasium:ID, got {env!r}", ExitCode.USAGE)
     try:
         cfg = load_train_config(config, total_steps=steps or 20_000, seed=seed)
     except TrainConfigError as exc:
-        console.print(f"[red]configuration error:[/red] {exc}")
-        raise typer.Exit(2) from exc
+        fail(f"configuration: {exc}", ExitCode.USAGE)
     from rich.progress import Progress
 
     with Progress(console=console) as bar:
@@ -265,11 +260,9 @@ def learn(
             keys=keys, resume=resume, stop=stop,
         )  # fmt: skip
     except (CurveKeyError, FileExistsError, FileNotFoundError, ValueError) as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
+        fail(str(exc), ExitCode.USAGE)
     except TrainerError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(exc.exit_code) from exc
+        fail(str(exc), exc.exit_code)
 
 
 def collect(
@@ -308,15 +301,10 @@ def collect(
             keys=keys, max_episodes=episodes, seed=seed or 0, auto_reset=_auto_reset(auto_reset, robot_cfg),
             stop=_stop_on_signals(), console=console,
         )  # fmt: skip
-    except LinkRefusedError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
-    except (CurveKeyError, EndpointError) as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
+    except (LinkRefusedError, CurveKeyError, EndpointError) as exc:
+        fail(str(exc), ExitCode.USAGE)
     except TrainerError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(exc.exit_code) from exc
+        fail(str(exc), exc.exit_code)
 
 
 def mocap_stream(
@@ -346,8 +334,7 @@ def mocap_stream(
         sent = stream_mocap(source, body, endpoint, keys=_client_keys(key, server_key), stop=_stop_on_signals(),
                             max_poses=count)  # fmt: skip
     except (SourceURLError, CurveKeyError, EndpointError) as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
+        fail(str(exc), ExitCode.USAGE)
     console.print(f"sent {sent} poses to {endpoint}")
 
 

@@ -27,6 +27,9 @@ log = logging.getLogger(__name__)
 
 DAMAGED_DIR = "damaged"
 RECOVERING_SUFFIX = ".recovering"
+#: A ``.part`` modified this recently (s) may belong to a running recorder, which flushes it every 0.5 s:
+#: moving it away would lose its end, so ``plan_recovery`` leaves it unless asked.
+LIVE_WINDOW_S = 3.0
 
 
 @dataclass
@@ -214,11 +217,63 @@ def recover_leftovers(episodes_dir: Path | str) -> list[RecoveryReport]:
             log.error("could not recover %s: %s", part, exc)
             reports.append(RecoveryReport(source=part, output=None, error=str(exc)))
             continue
-        damaged = directory / DAMAGED_DIR
-        damaged.mkdir(exist_ok=True)
-        part.rename(_free_path(damaged / part.name))
+        keep_damaged(part)
         reports.append(report)
     return reports
+
+
+def keep_damaged(source: Path) -> Path:
+    """Move a recovered original into ``damaged/`` beside it (never over another kept original); its new path."""
+    damaged = source.parent / DAMAGED_DIR
+    damaged.mkdir(exist_ok=True)
+    target = _free_path(damaged / source.name)
+    source.rename(target)
+    return target
+
+
+def is_finished(path: Path) -> bool:
+    """The file is a finished MCAP log (summary and footer intact): there is nothing to recover in it."""
+    scan = ScanResult()
+    for _ in scan_records(path, scan):
+        pass
+    return scan.finished
+
+
+@dataclass(frozen=True)
+class RecoveryPlan:
+    """What ``log recover PATH`` salvages (:func:`plan_recovery`)."""
+
+    #: The files to recover, in name order.
+    sources: list[Path]
+    #: ``.part`` files left alone: written to within :data:`LIVE_WINDOW_S`, a recorder may still be running.
+    live: list[Path]
+    #: PATH is one finished, indexed log: nothing to recover.
+    finished: bool = False
+
+
+def plan_recovery(
+    path: Path, *, include_live: bool = False, output_given: bool = False, now: float | None = None
+) -> RecoveryPlan:
+    """The files to recover for PATH: every ``.mcap.part`` of a run directory or its ``episodes/`` folder
+    (those written to within :data:`LIVE_WINDOW_S` of ``now`` only with ``include_live``), or the one file
+    given, unless it is a finished log and no other output was asked for (``output_given``).
+
+    :raises FileNotFoundError: PATH does not exist, or is a folder that holds no logs.
+    """
+    from minitaur_hil.logs.reader import log_files
+
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    if not path.is_dir():
+        if not path.name.endswith(PART_SUFFIX) and not output_given and is_finished(path):
+            return RecoveryPlan([], [], finished=True)
+        return RecoveryPlan([path], [])
+    parts = [p for p in log_files(path, include_partial=True) if p.name.endswith(PART_SUFFIX)]
+    if include_live:
+        return RecoveryPlan(parts, [])
+    t = time.time() if now is None else now
+    live = [p for p in parts if t - p.stat().st_mtime < LIVE_WINDOW_S]
+    return RecoveryPlan([p for p in parts if p not in live], live)
 
 
 def _free_path(path: Path) -> Path:

@@ -1,10 +1,13 @@
-"""`minitaur-hil keys`: CURVE key pairs for the distributed set-up."""
+"""`minitaur-hil keys`: CURVE key pairs (ZeroMQ's CurveZMQ encryption and authentication) for the links between
+the learner, collector and mocap hosts. Exit codes: 0 ok, 1 a key could not be written, 2 a bad key file."""
 
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
+
+from minitaur_hil.cli.common import ExitCode, fail
 
 keys_app = typer.Typer(help="CURVE keys for links between hosts (required on any non-loopback endpoint).")
 console = Console()
@@ -24,8 +27,7 @@ def generate(
     try:
         public, secret = generate_keypair(directory, name)
     except CurveKeyError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(1) from exc
+        fail(str(exc), ExitCode.FAILURE)
     console.print(f"public key: {public}\nsecret key: {secret} (mode 0600; never copy it off this host)")
 
 
@@ -43,8 +45,7 @@ def allow(
         load_public_key(public_key)
         target = allow_client(allow_dir, public_key)  # refuses a secret key
     except CurveKeyError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from exc
+        fail(str(exc), ExitCode.USAGE)
     console.print(f"allowed: {target}")
 
 
