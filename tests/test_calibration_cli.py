@@ -270,17 +270,21 @@ def _flat(text: str) -> str:
 
 
 def test_help_states_units_and_defaults() -> None:
-    result = runner.invoke(app, ["calibrate", "motors", "--help"])
+    wide = {"COLUMNS": "200"}  # one line per option: the unit and the default stand next to each other
+    result = runner.invoke(app, ["calibrate", "motors", "--help"], env=wide)
     assert result.exit_code == 0
     text = _flat(result.output)
     for words in (
-        "N·m/rad (default 2)",
-        "degrees of joint angle (default 6)",
-        "rad (default π/2",
+        "N·m/rad. [default: 2.0]",
+        "degrees of joint angle. [default: 6.0]",
+        "rad (π/2 ≈ 1.5708",
         "--output",
     ):
         assert words in text, words
     assert "--yes" in text and "direction-check" in text
-    result = runner.invoke(app, ["calibrate", "imu", "--help"])
+    # the numbered steps are a list, one step per line (issue 16.8: they ran together on one line)
+    steps = [line.strip() for line in result.output.splitlines() if line.strip()[:2] in ("1 ", "2 ", "3 ")]
+    assert [s[:1] for s in steps] == ["1", "2", "3"], steps
+    result = runner.invoke(app, ["calibrate", "imu", "--help"], env=wide)
     text = _flat(result.output)
-    assert "s (default 5)" in text and "--duration" in text
+    assert "at rest, s. [default: 5.0]" in text and "--duration" in text

@@ -53,11 +53,9 @@ def monitor(
     robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
     duration_s: Annotated[
-        float, typer.Option(min=0.0, help="How long to watch, in seconds (default 10; Ctrl-C stops).")
+        float, typer.Option(min=0.0, help="How long to watch, in seconds (Ctrl-C stops).")
     ] = 10.0,
-    count: Annotated[
-        int, typer.Option(min=0, help="Stop after this many frames (default 0 = no limit).")
-    ] = 0,
+    count: Annotated[int, typer.Option(min=0, help="Stop after this many frames (0 = no limit).")] = 0,
 ) -> None:
     """Live table of every CAN ID seen: message name, count, rate (Hz), last data, decoded signals."""
     from rich.console import Console
@@ -110,9 +108,7 @@ def monitor(
 
 def budget(
     robot: DeviceRobotOpt = None,
-    rate_hz: Annotated[
-        float, typer.Option(min=1.0, max=10000.0, help="Bus cycle rate, Hz (default 200).")
-    ] = 200.0,
+    rate_hz: Annotated[float, typer.Option(min=1.0, max=10000.0, help="Bus cycle rate, Hz.")] = 200.0,
     bitrate: Annotated[
         int | None,
         typer.Option(
@@ -128,10 +124,10 @@ def budget(
     ] = None,
     imu_rate_hz: Annotated[
         float,
-        typer.Option(min=0.0, max=2000.0, help="IMU output rate, Hz; 0 = no IMU on this bus (default 100)."),
+        typer.Option(min=0.0, max=2000.0, help="IMU output rate, Hz; 0 = no IMU on this bus."),
     ] = 100.0,
     ceiling: Annotated[
-        float, typer.Option(min=0.05, max=1.0, help="Warn above this bus load, as a fraction (default 0.7).")
+        float, typer.Option(min=0.05, max=1.0, help="Warn above this bus load, as a fraction.")
     ] = 0.7,
 ) -> None:
     """Frames per cycle, bus load and the highest cycle rate for a rate and bit rate (worst-case stuffing).
@@ -184,15 +180,13 @@ def serve(
     host: Annotated[
         str,
         typer.Option(
-            help="Address to bind (default 127.0.0.1). The protocol has no "
+            help="Address to bind. The protocol has no "
             "authentication: bind another address only on a trusted network."
         ),
     ] = "127.0.0.1",
-    port: Annotated[
-        int, typer.Option(min=0, max=65535, help="TCP port (default 29536; 0 = any free port).")
-    ] = 29536,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="TCP port (0 = any free port).")] = 29536,
     duration_s: Annotated[
-        float, typer.Option(min=0.0, help="Serve this long, seconds (default 0 = until Ctrl-C).")
+        float, typer.Option(min=0.0, help="Serve this long, seconds (0 = until Ctrl-C).")
     ] = 0.0,
 ) -> None:
     """Serve the bus (default: the light rig) over the socketcand protocol for other processes.

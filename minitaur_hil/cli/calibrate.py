@@ -190,32 +190,28 @@ def motors(
         typer.Option(
             "--direction-check/--no-direction-check",
             help="After the offsets, enable the motors and move each one a little to check its direction "
-            "(default on; needs a person watching on a real robot).",
+            "(needs a person watching on a real robot).",
         ),
     ] = True,
     step_deg: Annotated[
         float,
-        typer.Option(min=1.0, max=17.0, help="Direction-check motion, degrees of joint angle (default 6)."),
+        typer.Option(min=1.0, max=17.0, help="Direction-check motion, degrees of joint angle."),
     ] = 6.0,
-    kp: Annotated[
-        float, typer.Option(min=0.1, max=10.0, help="Direction-check stiffness, N·m/rad (default 2).")
-    ] = 2.0,
-    kd: Annotated[
-        float, typer.Option(min=0.0, max=1.0, help="Direction-check damping, N·m·s/rad (default 0.05).")
-    ] = 0.05,
+    kp: Annotated[float, typer.Option(min=0.1, max=10.0, help="Direction-check stiffness, N·m/rad.")] = 2.0,
+    kd: Annotated[float, typer.Option(min=0.0, max=1.0, help="Direction-check damping, N·m·s/rad.")] = 0.05,
     motion_s: Annotated[
-        float, typer.Option(min=0.2, max=10.0, help="Duration of each motion (out, and back), s (default 1).")
+        float, typer.Option(min=0.2, max=10.0, help="Duration of each motion (out, and back), s.")
     ] = 1.0,
     samples: Annotated[
         int,
-        typer.Option(min=5, max=1000, help="Position polls per motor at the reference pose (default 50)."),
+        typer.Option(min=5, max=1000, help="Position polls per motor at the reference pose."),
     ] = 50,
     pose_rad: Annotated[
         float,
         typer.Option(
             min=0.0,
             max=math.pi,
-            help="Joint angle of the reference pose, rad (default π/2, see calibration/FORMAT.md).",
+            help="Joint angle of the reference pose, rad (π/2 ≈ 1.5708: see calibration/FORMAT.md).",
         ),
     ] = math.pi / 2,
     reply_timeout_ms: ReplyTimeoutOpt = 50.0,
@@ -230,9 +226,14 @@ def motors(
     """Calibrate the motors: offsets from the reference pose, then a direction check.
 
     1. The motors stay disabled while you put every leg in the reference pose (calibration/FORMAT.md: both
-    upper links horizontal, toe below the hip). 2. Each motor is read with zero-gain polls (no torque); the
-    tool refuses noisy, moving, out-of-range, faulted or silent motors. 3. After your confirmation the motors
-    are enabled at low gain and each moves a few degrees and back while you watch which way it goes.
+       upper links horizontal, toe below the hip).
+    2. Each motor is read with zero-gain polls (no torque); the tool refuses noisy, moving, out-of-range,
+       faulted or silent motors.
+    3. After your confirmation the motors are enabled at low gain and each moves a few degrees and back while
+       you watch which way it goes.
+
+    Exit 0 written, 1 refused or declined, 2 usage or config error, 3 a fault or a silent motor stopped the
+    direction check (the motors were disabled).
     """
     from minitaur_hil.calibration.direction_check import RigObserver
     from minitaur_hil.calibration.motors import (
@@ -321,7 +322,7 @@ def imu(
     yes: YesOpt = False,
     duration_s: Annotated[
         float,
-        typer.Option("--duration", min=0.5, max=120.0, help="How long to measure at rest, s (default 5)."),
+        typer.Option("--duration", min=0.5, max=120.0, help="How long to measure at rest, s."),
     ] = 5.0,
     reply_timeout_ms: ReplyTimeoutOpt = 50.0,
     demo_seed: DemoSeedOpt = None,

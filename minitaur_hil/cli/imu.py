@@ -51,7 +51,7 @@ def status(
     bus: BusOpt = None,
     duration_s: Annotated[
         float,
-        typer.Option(min=0.0, help="How long to show the live view, in seconds (default 10; Ctrl-C stops)."),
+        typer.Option(min=0.0, help="How long to show the live view, in seconds (Ctrl-C stops)."),
     ] = 10.0,
     once: Annotated[
         bool, typer.Option("--once", help="Wait for one sample (up to 1 s), print it, exit.")

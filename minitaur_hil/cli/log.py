@@ -123,7 +123,7 @@ def info(
         bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")
     ] = False,
 ) -> None:
-    """Episodes, channels, message counts, durations, recorder drops and safety events of a log or a run.
+    """Show the episodes, channels, message counts, durations, recorder drops and safety events of a log or run.
 
     A run directory lists every file (unrecovered .part files included, marked "cut short"); exit 1 when
     any file is cut short, so scripts notice a crash that still needs `log recover`.
@@ -252,8 +252,10 @@ def export(
         typer.Option("--direction/--no-direction", help="Append R/T (received/sent) to each candump line."),
     ] = True,
 ) -> None:
-    """Export logs as CSV per channel (log_time_ns + flattened fields, Foxglove path names) and the raw CAN
-    frames as a candump log that python-can's can.LogReader and can-utils (canplayer, log2asc) read.
+    """Export logs as CSV files, one per channel, and the raw CAN frames as a candump log.
+
+    The CSV columns are log_time_ns and the flattened fields (Foxglove path names); python-can's
+    can.LogReader and can-utils (canplayer, log2asc) read the candump log.
 
     A damaged file is exported as far as it can be read, and said so. Exit 0 when every file was exported
     whole, 1 when one was damaged (part of it exported), 2 when one could not be read at all (nothing of it
@@ -315,9 +317,11 @@ def export(
 
 @log_app.command("layout")
 def layout() -> None:
-    """Print the Foxglove layout for the episode logs as JSON (save it: `minitaur-hil log layout > minitaur.json`,
-    then in Foxglove Layouts → Import from file): the 3D base pose and path, motor angles and torques, IMU roll
-    and pitch, mocap position, reward, safety events and episode markers."""
+    """Print the Foxglove layout for the episode logs, as JSON.
+
+    Save it (`minitaur-hil log layout > minitaur.json`), then in Foxglove: Layouts → Import from file. It shows
+    the 3D base pose and path, motor angles and torques, IMU roll and pitch, mocap position, reward, safety
+    events and episode markers."""
     import json
     import sys
 

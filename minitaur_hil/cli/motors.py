@@ -63,8 +63,8 @@ def state_table(
 def scan(
     robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
-    first: Annotated[int, typer.Option(min=0, max=127, help="First CAN ID to probe (default 1).")] = 1,
-    last: Annotated[int, typer.Option(min=0, max=127, help="Last CAN ID to probe (default 32).")] = 32,
+    first: Annotated[int, typer.Option(min=0, max=127, help="First CAN ID to probe.")] = 1,
+    last: Annotated[int, typer.Option(min=0, max=127, help="Last CAN ID to probe.")] = 32,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
     yes: YesOpt = False,
 ) -> None:
@@ -117,9 +117,9 @@ def status(
     bus: BusOpt = None,
     duration_s: Annotated[
         float,
-        typer.Option(min=0.0, help="How long to show the live table, in seconds (default 10; Ctrl-C stops)."),
+        typer.Option(min=0.0, help="How long to show the live table, in seconds (Ctrl-C stops)."),
     ] = 10.0,
-    rate_hz: Annotated[float, typer.Option(min=0.5, max=500.0, help="Poll rate in Hz (default 20).")] = 20.0,
+    rate_hz: Annotated[float, typer.Option(min=0.5, max=500.0, help="Poll rate, Hz.")] = 20.0,
     once: Annotated[bool, typer.Option("--once", help="Print one table and exit.")] = False,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
 ) -> None:
@@ -159,20 +159,16 @@ def enable(
     bus: BusOpt = None,
     hold_s: Annotated[
         float,
-        typer.Option(min=0.0, help="Hold the pose this long, in seconds, then disable again (default 3)."),
+        typer.Option(min=0.0, help="Hold the pose this long, in seconds, then disable again."),
     ] = 3.0,
-    kp: Annotated[
-        float, typer.Option(min=0.0, max=50.0, help="Holding stiffness, N·m/rad (default 2).")
-    ] = 2.0,
-    kd: Annotated[
-        float, typer.Option(min=0.0, max=5.0, help="Holding damping, N·m·s/rad (default 0.1).")
-    ] = 0.1,
+    kp: Annotated[float, typer.Option(min=0.0, max=50.0, help="Holding stiffness, N·m/rad.")] = 2.0,
+    kd: Annotated[float, typer.Option(min=0.0, max=5.0, help="Holding damping, N·m·s/rad.")] = 0.1,
     rate_hz: Annotated[
         float,
         typer.Option(
             min=50.0,
             max=1000.0,
-            help="Bus rate while holding, Hz (default 200; the motors' watchdog needs > 40 Hz).",
+            help="Bus rate while holding, Hz (the motors' watchdog needs > 40 Hz).",
         ),
     ] = 200.0,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
@@ -219,12 +215,10 @@ def enable(
 def disable(
     robot: DeviceRobotOpt = None,
     bus: BusOpt = None,
-    kd: Annotated[
-        float, typer.Option(min=0.0, max=5.0, help="Damping first, N·m·s/rad (default 0.5).")
-    ] = 0.5,
+    kd: Annotated[float, typer.Option(min=0.0, max=5.0, help="Damping first, N·m·s/rad.")] = 0.5,
     damp_s: Annotated[
         float,
-        typer.Option(min=0.0, max=10.0, help="How long to damp before the exit, in seconds (default 0.5)."),
+        typer.Option(min=0.0, max=10.0, help="How long to damp before the exit, in seconds."),
     ] = 0.5,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
 ) -> None:
@@ -249,12 +243,12 @@ def zero(
         typer.Option(
             min=0.1,
             max=30.0,
-            help="How long to wait for each motor to come back after its flash write, seconds (default 3).",
+            help="How long to wait for each motor to come back after its flash write, seconds.",
         ),
     ] = 3.0,
     tolerance_rad: Annotated[
         float,
-        typer.Option(min=0.0, max=0.5, help="Largest |position| accepted after zeroing, rad (default 0.02)."),
+        typer.Option(min=0.0, max=0.5, help="Largest |position| accepted after zeroing, rad."),
     ] = 0.02,
     reply_timeout_ms: ReplyTimeoutOpt = 20.0,
     yes: YesOpt = False,

@@ -39,10 +39,12 @@ def plot(
     ] = None,
     formats: Annotated[str, typer.Option("--formats", help="Comma-separated file types.")] = "png,svg",
 ) -> None:
-    """Draw a run's learning curves (return and forward speed against steps and episodes, with the deterministic
-    speed of `evaluate --checkpoints --json > RUN/evaluation.json` where present), SAC's temperature, entropy
-    against its target, Q values and losses, falls and end reasons, and a one-page summary.png; with --episode,
-    the gait of that episode (swing, extension and footfalls of the four legs). Writes PNG and SVG files."""
+    """Draw the figures of training runs (learning curves, SAC internals, falls, a summary), or one episode's gait.
+
+    Per run: return and forward speed against steps and episodes (with the deterministic speed of `evaluate
+    --checkpoints --json > RUN/evaluation.json` where present), SAC's temperature, entropy against its target,
+    Q values and losses, falls and end reasons, and a one-page summary.png; with --episode, the gait of that
+    episode (swing, extension and footfalls of the four legs). Writes PNG and SVG files."""
     from minitaur_hil.plots.curves import episodes_figure, learning_figure, summary_figure, training_figure
     from minitaur_hil.plots.gait import gait_figure, read_leg_trace
     from minitaur_hil.plots.runs import RunDataError, load_run

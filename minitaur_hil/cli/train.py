@@ -125,10 +125,12 @@ def train(
         ),
     ] = False,
 ) -> None:
-    """Train the robot with SAC (the paper's Algorithm 1): collect an episode, park the robot safely, run
-    as many gradient steps as steps were collected, repeat; by default the learner trains on one episode while
-    the next is collected (--sync: one after the other). Without --robot it trains the built-in emulator
-    (pybullet, lockstep) through the same CAN and NatNet path as the real robot.
+    """Train the robot (or the built-in emulator) to walk with SAC, the paper's Algorithm 1.
+
+    Collect an episode, park the robot safely, run as many gradient steps as steps were collected, repeat; by
+    default the learner trains on one episode while the next is collected (--sync: one after the other).
+    Without --robot it trains the built-in emulator (pybullet, lockstep) through the same CAN and NatNet path
+    as the real robot.
 
     Exit codes: 0 done, 1 failure, 2 configuration error, 3 stopped by a safety trip or the operator.
     """
@@ -237,6 +239,7 @@ def learn(
     allow_dir: AllowOpt = None,
 ) -> None:
     """Run the learner job: bind the episode, weights and pose links, train on what collectors send.
+
     Binding to anything but loopback requires --key and --allow-dir (CURVE). Stop with Ctrl-C; restart with
     --resume: no acknowledged episode is ever lost, collectors re-send what was not acknowledged."""
     from minitaur_hil.config import config_hash
@@ -282,8 +285,10 @@ def collect(
     server_key: ServerKeyOpt = None,
     auto_reset: AutoResetOpt = None,
 ) -> None:
-    """Run the data-collection job on the robot's computer: episodes with the latest weights, spooled to
-    disk and sent to the learner; never waits on the link. Without --robot: the built-in emulator."""
+    """Run the data-collection job on the robot's computer, for a learner on another host.
+
+    Episodes run with the latest weights, are spooled to disk and sent to the learner; the robot never waits
+    on the link. Without --robot: the built-in emulator."""
     from minitaur_hil.system.collector_job import default_collector_id, run_collector
     from minitaur_hil.system.keys import CurveKeyError, EndpointError
     from minitaur_hil.system.trainer import TrainerError
@@ -322,8 +327,10 @@ def mocap_stream(
         int | None, typer.Option("--count", help="Stop after N poses [default: run on].")
     ] = None,
 ) -> None:
-    """Run the mocap job: read the mocap system, put every pose of BODY on the common clock and push it to
-    the learner (port + 2), which uses them for episodes recorded without mocap of their own."""
+    """Run the mocap job: stream the robot's pose from the mocap system to the learner.
+
+    Every pose of BODY is put on the common clock and pushed to the learner (port + 2), which uses them for
+    episodes recorded without mocap of their own."""
     from minitaur_hil.mocap.urls import SourceURLError
     from minitaur_hil.system.keys import CurveKeyError, EndpointError
     from minitaur_hil.system.mocap_job import stream_mocap
