@@ -31,7 +31,7 @@ def fast_robot(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_help_states_units_and_defaults() -> None:
     stand = runner.invoke(app, ["stand", "--help"])
     walk = runner.invoke(app, ["walk", "--help"])
-    assert stand.exit_code == 0 and "Seconds" in stand.output and "built-in emulator" in stand.output
+    assert stand.exit_code == 0 and "Seconds" in stand.output and "pybullet emulator" in stand.output
     assert walk.exit_code == 0 and "--auto-reset" in walk.output and "--policy" in walk.output
 
 
@@ -45,7 +45,8 @@ def test_walk_auto_reset(fast_robot: Path, policy_file: Path) -> None:
     args = ["walk", "--robot", str(fast_robot), "--policy", str(policy_file), "--episodes", "2"]
     result = runner.invoke(app, [*args, "--max-steps", "5", "--auto-reset"])
     assert result.exit_code in (0, 3), result.output
-    assert "Episode 50 ended" in result.output and "Episode 51 ended" in result.output  # past smoothing
+    # Counted from 0 like every prompt (the loop itself runs them past the smoothing schedule).
+    assert "Episode 0 ended" in result.output and "Episode 1 ended" in result.output
     assert "2 episode(s)" in result.output
 
 
@@ -53,8 +54,8 @@ def test_walk_prompt_enter_then_stop(fast_robot: Path, policy_file: Path) -> Non
     args = ["walk", "--robot", str(fast_robot), "--policy", str(policy_file), "--episodes", "3"]
     result = runner.invoke(app, [*args, "--max-steps", "3"], input="\ns\n")
     assert result.exit_code in (0, 3), result.output
-    assert "press Enter for episode 51" in result.output and "press Enter for episode 52" in result.output
-    assert "Episode 52 ended" not in result.output  # 's' stopped before the third
+    assert "press Enter for episode 1" in result.output and "press Enter for episode 2" in result.output
+    assert "Episode 2 ended" not in result.output  # 's' stopped before the third
 
 
 def test_auto_reset_refused_on_hardware(policy_file: Path) -> None:
