@@ -11,7 +11,14 @@ from minitaur_hil.system.progress import TrainProgress, episode_info
 
 
 def test_bar_shows_alpha_and_entropy_only_once_learning_made_them() -> None:
-    before = {"episode": 0, "return": -1.5, "speed_m_s": 0.01, "alpha": 1.0, "entropy": math.nan, "updates": 0}
+    before = {
+        "episode": 0,
+        "return": -1.5,
+        "speed_m_s": 0.01,
+        "alpha": 1.0,
+        "entropy": math.nan,
+        "updates": 0,
+    }
     text = episode_info(before, 12.0)
     assert text.startswith("ep 0 | R -1.500 | v +0.010 m/s")
     assert "nan" not in text and "alpha" not in text and "H " not in text

@@ -18,15 +18,8 @@ from rich import box
 from rich.console import Console
 from rich.table import Table
 
-from minitaur_hil.cli.robot import (
-    EXIT_FAILURE,
-    EXIT_SAFETY,
-    EXIT_USAGE,
-    RobotOption,
-    _ask,
-    _load,
-    _preflight_table,
-)
+from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot
+from minitaur_hil.cli.robot import _ask, _preflight_table
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
@@ -168,7 +161,7 @@ def evaluate(
             "default) and the latest, in step order: the learning curve.",
         ),
     ] = False,
-    robot: RobotOption = None,
+    robot: RobotOpt = None,
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per policy.")] = 5,
     max_steps: Annotated[
         int | None,
@@ -232,31 +225,31 @@ def evaluate(
         ),
     ] = None,
 ) -> None:
-    """Run a policy deterministically (numpy forward pass, past the action-smoothing schedule) for N episodes
-    and report, per policy: forward speed over the upright steps (|roll|, |pitch| < 0.3 rad) in m/s, distance
-    in m, falls and end reasons, the return and its terms, mean |roll| and |pitch| in rad, and the gait: stride
-    frequency in Hz, duty factor per leg, phase offsets, its name (trot, pace, bound, pronk, walk), swing
-    amplitude in rad and the cost of transport. Without --robot it runs the built-in emulator (lockstep, where
-    repeated episodes of one policy are identical)."""
+    """Evaluate policies: run each deterministically for N episodes and report its speed, falls, return and gait.
+
+    The policy runs as a numpy forward pass, past the action-smoothing schedule. Per policy: forward speed over
+    the upright steps (|roll|, |pitch| < 0.3 rad) in m/s, distance in m, falls and end reasons, the return and
+    its terms, mean |roll| and |pitch| in rad, and the gait: stride frequency in Hz, duty factor per leg, phase
+    offsets, its name (trot, pace, bound, pronk, walk), swing amplitude in rad and the cost of transport.
+    Without --robot it runs the built-in emulator (lockstep, where repeated episodes of one policy are
+    identical)."""
     from minitaur_hil.control.evaluation import PushSpec, evaluate_policies, run_policy_files
     from minitaur_hil.logs.codec import finite_only
 
     console = Console(highlight=False, stderr=as_json)
     err = Console(highlight=False, stderr=True)
     if (policy is None) == (run_dir is None):
-        err.print("[red]give exactly one of --policy FILE or --run-dir RUN[/red]")
-        raise typer.Exit(EXIT_USAGE)
+        fail("give exactly one of --policy FILE or --run-dir RUN", ExitCode.USAGE)
     if checkpoints and run_dir is None:
-        err.print("[red]--checkpoints goes with --run-dir[/red]")
-        raise typer.Exit(EXIT_USAGE)
-    config = _load(robot, None) if robot is not None or run_dir is None else _run_robot(run_dir, err)
+        fail("--checkpoints goes with --run-dir", ExitCode.USAGE)
+    config = load_robot(robot) if robot is not None or run_dir is None else _run_robot(run_dir)
     if auto_reset is None:
         auto_reset = config.is_emulated
     if auto_reset and not config.is_emulated:
-        err.print(
-            "[red]--auto-reset exists for the emulator only; on hardware the operator resets the robot.[/red]"
-        )
-        raise typer.Exit(EXIT_USAGE)
+        from minitaur_hil.control.operator_flow import AUTO_RESET_REFUSED
+
+        err.print(f"[red]{AUTO_RESET_REFUSED}[/red]")
+        raise typer.Exit(ExitCode.USAGE)
     if max_steps is not None:
         config = config.model_copy(
             update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
@@ -264,18 +257,18 @@ def evaluate(
     if push is not None and not push_sweep:
         length_s = config.episode.max_steps / config.rates.policy_hz
         if push_at + 0.5 >= length_s:
-            err.print(
-                f"[red]--push-at {push_at} s: the push must end inside the episode ({length_s:.1f} s; "
-                "--max-steps makes it longer)[/red]"
+            fail(
+                f"--push-at {push_at} s: the push must end inside the episode ({length_s:.1f} s; "
+                "--max-steps makes it longer)",
+                ExitCode.USAGE,
             )
-            raise typer.Exit(EXIT_USAGE)
     emulated_only = [name for name, on in (("--push", push is not None), ("--push-sweep", push_sweep),
                      ("--terrain", terrain is not None), ("--randomize", randomize)) if on]  # fmt: skip
     if emulated_only and not config.is_emulated:
-        err.print(
-            f"[red]{', '.join(emulated_only)}: emulator only (without --robot, or mode = 'emulator')[/red]"
+        fail(
+            f"{', '.join(emulated_only)}: emulator only (without --robot, or mode = 'emulator')",
+            ExitCode.USAGE,
         )
-        raise typer.Exit(EXIT_USAGE)
     options = None
     if config.is_emulated:
         options = _emulator_options(terrain, randomize)
@@ -298,7 +291,7 @@ def evaluate(
                 doc = [{"policy": name, "trials": [t.to_dict() for t in trials]} for name, trials in sweeps]
                 sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
             if any(t.interrupted for _, trials in sweeps for t in trials):
-                raise typer.Exit(EXIT_SAFETY)
+                raise typer.Exit(ExitCode.STOPPED)
             return
         with _stdout_to_stderr() if as_json else contextlib.nullcontext():
             reports = evaluate_policies(
@@ -309,7 +302,7 @@ def evaluate(
                 make_ask=lambda operator: _ask(console, operator),
                 push=None if push is None else PushSpec(push, push_at),
                 emulator_options=options,
-                say=lambda text: None if auto_reset else console.print(text),
+                say=lambda text: None if auto_reset else console.print(text, markup=False),
                 show_preflight=None
                 if auto_reset
                 else (lambda report: console.print(_preflight_table(report))),
@@ -319,11 +312,9 @@ def evaluate(
                 ),
             )
     except ValueError as exc:
-        err.print(f"[red]{exc}[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(str(exc), ExitCode.USAGE)
     except (OSError, RuntimeError) as exc:
-        err.print(f"[red]cannot open the robot: {exc}[/red]")
-        raise typer.Exit(EXIT_FAILURE) from None
+        fail(f"cannot open the robot: {exc}", ExitCode.FAILURE)
     console.print(report_table(reports))
     console.print(terms_table(reports))
     console.print(gait_table(reports))
@@ -331,12 +322,12 @@ def evaluate(
         doc = finite_only([r.to_dict() for r in reports])
         sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
     if any(r.preflight_failed for r in reports):
-        raise typer.Exit(EXIT_FAILURE)
+        raise typer.Exit(ExitCode.FAILURE)
     if any(r.unsafe_stop or r.stopped_by_operator for r in reports):
-        raise typer.Exit(EXIT_SAFETY)
+        raise typer.Exit(ExitCode.STOPPED)
 
 
-def _run_robot(run_dir: Path, err: Console) -> "RobotConfig":
+def _run_robot(run_dir: Path) -> "RobotConfig":
     """The robot config a run was trained with (RUN/config.toml), so its policies run with their own leg
     mapping, rates and reward; the built-in emulator for a folder without one."""
     import tomllib
@@ -349,11 +340,9 @@ def _run_robot(run_dir: Path, err: Console) -> "RobotConfig":
     try:
         return parse_robot_config(tomllib.loads(path.read_text(encoding="utf-8"))["robot"])
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, KeyError, TypeError) as exc:
-        err.print(f"[red]{path}: not a run's config.toml ({exc}); give --robot[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"{path}: not a run's config.toml ({exc}); give --robot", ExitCode.USAGE)
     except RobotConfigError as exc:
-        err.print(f"[red]{path}: {exc}[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"{path}: {exc}", ExitCode.USAGE)
 
 
 def _emulator_options(terrain: str | None, randomize: bool) -> dict[str, Any]:
@@ -365,8 +354,7 @@ def _emulator_options(terrain: str | None, randomize: bool) -> dict[str, Any]:
         try:
             TerrainSpec.parse(terrain)
         except ValueError as exc:
-            Console(stderr=True).print(f"[red]--terrain: {exc}[/red]")
-            raise typer.Exit(EXIT_USAGE) from None
+            fail(f"--terrain: {exc}", ExitCode.USAGE)
         options["terrain"] = terrain
     if randomize:
         from minitaur_hil.emulator.randomization import RandomizationRanges

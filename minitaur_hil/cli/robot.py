@@ -17,21 +17,15 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot
+
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.loop import ControlLoop
+    from minitaur_hil.control.opened_robot import OpenedRobot
     from minitaur_hil.control.preflight import PreflightReport
-    from minitaur_hil.control.session import RobotSession
     from minitaur_hil.safety.operator import OperatorStop
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_SAFETY = 0, 1, 2, 3
-
-RobotOption = Annotated[
-    Path | None,
-    typer.Option(
-        "--robot", help="Robot TOML file (see examples/). Default: the built-in emulator, in-process."
-    ),
-]
 PriorityOption = Annotated[
     int,
     typer.Option(
@@ -56,39 +50,32 @@ def _console() -> Console:
 
 
 def _load(robot: Path | None, clock: str | None) -> "RobotConfig":
-    from minitaur_hil.config import RobotConfigError, load_robot_config
-
-    console = _console()
-    try:
-        config = load_robot_config(robot)
-        if clock is not None:
-            if not config.is_emulated:
-                raise RobotConfigError(str(robot), ["--clock: only for the emulator (mode = 'emulator')"])
-            if clock not in ("lockstep", "realtime"):
-                raise RobotConfigError("--clock", [f"--clock: {clock!r} is not 'lockstep' or 'realtime'"])
-            emulator = config.emulator.model_copy(update={"clock": clock})
-            config = config.model_copy(update={"emulator": emulator})
-    except RobotConfigError as err:
-        console.print(f"[red]{err}[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+    """The robot file's config with ``--clock`` applied; exit 2 with the reason for a bad file or option."""
+    config = load_robot(robot)
+    if clock is not None:
+        if not config.is_emulated:
+            fail(f"--clock: only for the emulator (mode = 'emulator'), not {robot}", ExitCode.USAGE)
+        if clock not in ("lockstep", "realtime"):
+            fail(f"--clock: {clock!r} is not 'lockstep' or 'realtime'", ExitCode.USAGE)
+        emulator = config.emulator.model_copy(update={"clock": clock})
+        config = config.model_copy(update={"emulator": emulator})
     return config
 
 
-def _open(config: "RobotConfig") -> "RobotSession":
-    from minitaur_hil.control.session import describe, open_robot
+def _open(config: "RobotConfig") -> "OpenedRobot":
+    """Open the robot target of ``config`` (the pybullet emulator without a robot file); exit 1 if it will not."""
+    from minitaur_hil.control.opened_robot import describe, open_robot
 
-    console = _console()
     try:
         session = open_robot(config)
     except Exception as err:  # noqa: BLE001 - a bus that will not open, a bad calibration file
-        console.print(f"[red]cannot open the robot: {err}[/red]")
-        raise typer.Exit(EXIT_FAILURE) from None
+        fail(f"cannot open the robot: {err}", ExitCode.FAILURE)
     facts = describe(session)
-    console.print("  ".join(f"[bold]{k}[/bold] {v}" for k, v in facts.items()))
+    _console().print("  ".join(f"[bold]{k}[/bold] {v}" for k, v in facts.items()))
     return session
 
 
-def _priority(priority: int, session: "RobotSession") -> None:
+def _priority(priority: int, session: "OpenedRobot") -> None:
     """Raise the control thread's priority (after the emulator's threads started, so they keep theirs). Not in
     lockstep: a loop that never sleeps must not run under SCHED_FIFO."""
     from minitaur_hil.control.clock import request_realtime_priority
@@ -105,12 +92,9 @@ def _priority(priority: int, session: "RobotSession") -> None:
 
 
 def _preflight_table(report: "PreflightReport") -> Table:
-    table = Table(title="pre-flight check", title_justify="left")
-    table.add_column("check")
-    table.add_column("result")
-    table.add_column("detail")
-    for row in report.rows:
-        table.add_row(row.name, "[green]ok[/green]" if row.ok else "[red]FAIL[/red]", row.detail)
+    from minitaur_hil.control.operator_flow import preflight_table
+
+    table: Table = preflight_table(report)
     return table
 
 
@@ -202,10 +186,10 @@ def _ask(console: Console, operator: "OperatorStop") -> Any:
 
     def ask(text: str) -> str:
         if not sys.stdin.isatty():
-            return console.input(text)
+            return console.input(text, markup=False)
         import select
 
-        console.print(text, end="")
+        console.print(text, end="", markup=False)
         while not operator.requested:
             ready, _, _ = select.select([sys.stdin], [], [], 0.2)
             if ready:
@@ -226,15 +210,17 @@ def _live(loop: "ControlLoop") -> contextlib.AbstractContextManager[Any]:
 
 
 def stand(
-    robot: RobotOption = None,
+    robot: RobotOpt = None,
     duration: Annotated[
         float | None, typer.Option("--duration", help="Seconds to hold the pose. Default: until q or Ctrl-C.")
     ] = None,
     clock: ClockOption = None,
     rt_priority: PriorityOption = 0,
 ) -> None:
-    """Hold the nominal pose (swing 0, extension 2.0 rad) with the paper's gains, with a live view of the motors,
-    the IMU, mocap and the safety supervisor. Ends with damping, then disable."""
+    """Stand: hold the nominal pose with the paper's gains, with a live view of the robot.
+
+    The nominal pose is swing 0, extension 2.0 rad; the view shows the motors, the IMU, mocap and the safety
+    supervisor. Ends with damping, then disable."""
     from minitaur_hil.control.loop import ControlLoop
     from minitaur_hil.control.preflight import run_preflight
     from minitaur_hil.safety.reasons import ReasonCode
@@ -247,7 +233,7 @@ def stand(
         report = run_preflight(session)
         console.print(_preflight_table(report))
         if not report.ok:
-            raise typer.Exit(EXIT_FAILURE)
+            raise typer.Exit(ExitCode.FAILURE)
         loop = ControlLoop(config, session.io, session.clock)
         _priority(rt_priority, session)
         if session.is_emulated:
@@ -258,17 +244,16 @@ def stand(
     console.print()
     console.print(f"stand ended: {reason.value}" + (f" — {result.event.message}" if result.event else ""))
     if result.safe_stop is None or not result.safe_stop.confirmed:
-        console.print("[red]SafeStop did not confirm every motor disabled: cut motor power.[/red]")
-        raise typer.Exit(EXIT_SAFETY)
+        fail("SafeStop did not confirm every motor disabled: cut motor power.", ExitCode.STOPPED)
     if reason not in (ReasonCode.TIME_LIMIT, ReasonCode.OPERATOR_STOP):
-        raise typer.Exit(EXIT_SAFETY)
+        raise typer.Exit(ExitCode.STOPPED)
 
 
 def walk(
     policy: Annotated[
         Path, typer.Option("--policy", help="Exported policy file (minitaur-hil-policy .npz).")
     ],
-    robot: RobotOption = None,
+    robot: RobotOpt = None,
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Number of episodes. Default: 1.")] = 1,
     max_steps: Annotated[
         int | None,
@@ -289,11 +274,13 @@ def walk(
     clock: ClockOption = None,
     rt_priority: PriorityOption = 0,
 ) -> None:
-    """Run a trained policy for N episodes (deterministic, numpy forward pass) with the same live view. Between
-    episodes: Enter continues, s stops, r re-runs the pre-flight check."""
+    """Walk: run a trained policy for N episodes, with the live view of `stand`.
+
+    The policy runs deterministically (numpy forward pass). Between episodes: Enter continues, s stops, r
+    re-runs the pre-flight check."""
     from minitaur_hil.config import RobotConfig
-    from minitaur_hil.control.bench import run_bench
     from minitaur_hil.control.loop import ControlLoop
+    from minitaur_hil.control.operator_flow import AUTO_RESET_REFUSED, run_episodes
     from minitaur_hil.rl.numpy_policy import NumpyPolicy
     from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
     from minitaur_hil.safety.reasons import ReasonCode
@@ -301,20 +288,17 @@ def walk(
     config: RobotConfig = _load(robot, clock)
     console = _console()
     if auto_reset and not config.is_emulated:
-        console.print(
-            "[red]--auto-reset exists for the emulator only; on hardware the operator resets the robot.[/red]"
-        )
-        raise typer.Exit(EXIT_USAGE)
+        console.print(f"[red]{AUTO_RESET_REFUSED}[/red]")
+        raise typer.Exit(ExitCode.USAGE)
     try:
         net = NumpyPolicy.load(policy)
     except (OSError, ValueError, KeyError) as err:
-        console.print(f"[red]cannot load policy {policy}: {err}[/red]")
-        raise typer.Exit(EXIT_USAGE) from None
+        fail(f"cannot load policy {policy}: {err}", ExitCode.USAGE)
     if net.obs_dim != INPUT_DIM or int(net.action_spec["dim"]) != ACT_DIM:
-        console.print(
-            f"[red]policy {policy} maps {net.obs_dim} → {net.action_spec['dim']}, need {INPUT_DIM} → 8[/red]"
+        fail(
+            f"policy {policy} maps {net.obs_dim} → {net.action_spec['dim']}, need {INPUT_DIM} → 8",
+            ExitCode.USAGE,
         )
-        raise typer.Exit(EXIT_USAGE)
     if max_steps is not None:
         config = config.model_copy(
             update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
@@ -324,26 +308,26 @@ def walk(
         loop = ControlLoop(config, session.io, session.clock)
         _priority(rt_priority, session)
         with loop.operator.signals():
-            run = run_bench(
+            run = run_episodes(
                 session,
                 loop,
                 lambda x: net(x).astype("float64"),
                 episodes,
                 auto_reset=auto_reset,
                 first_index=first,
-                say=console.print,
+                say=lambda text: console.print(text, markup=False),
                 ask=_ask(console, loop.operator),
                 show_preflight=lambda report: console.print(_preflight_table(report)),
                 episode_context=lambda index: _live(loop),
             )
     if run.preflight_failed:
-        raise typer.Exit(EXIT_FAILURE)
+        raise typer.Exit(ExitCode.FAILURE)
     if run.unsafe_stop:
-        raise typer.Exit(EXIT_SAFETY)
+        raise typer.Exit(ExitCode.STOPPED)
     trips = [r for r in run.results if r.reason not in (ReasonCode.TIME_LIMIT, ReasonCode.OPERATOR_STOP)]
     console.print(f"{len(run.results)} episode(s); {len(trips)} ended by a safety trip")
     if trips:
-        raise typer.Exit(EXIT_SAFETY)
+        raise typer.Exit(ExitCode.STOPPED)
 
 
 def register(app: typer.Typer) -> None:

@@ -32,9 +32,9 @@ from minitaur_hil.robot.mdp import episode_reward_terms
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
+    from minitaur_hil.control.opened_robot import OpenedRobot
     from minitaur_hil.control.preflight import PreflightReport
     from minitaur_hil.control.records import EpisodeResult, StepRecord
-    from minitaur_hil.control.opened_robot import OpenedRobot
     from minitaur_hil.safety.operator import OperatorStop
 
 __all__ = [
@@ -301,8 +301,8 @@ def run_policies(
     from contextlib import nullcontext
 
     from minitaur_hil.control.loop import ControlLoop
-    from minitaur_hil.control.operator_flow import run_episodes
     from minitaur_hil.control.opened_robot import open_robot
+    from minitaur_hil.control.operator_flow import run_episodes
 
     reports: list[EvaluationReport] = []
     opened = (

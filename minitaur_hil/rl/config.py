@@ -25,7 +25,8 @@ def describe_errors(exc: ValidationError) -> str:
         return str(error["msg"]).removeprefix("Value error, ")
 
     return "; ".join(
-        f"{'.'.join(str(p) for p in e['loc'])}: {message(e)}" if e["loc"] else message(e) for e in exc.errors()
+        f"{'.'.join(str(p) for p in e['loc'])}: {message(e)}" if e["loc"] else message(e)
+        for e in exc.errors()
     )
 
 

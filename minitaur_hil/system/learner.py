@@ -33,7 +33,6 @@ from minitaur_hil.system.wire import PROTOCOL_VERSION, WireError
 log = logging.getLogger(__name__)
 
 
-
 @dataclass
 class Transitions:
     """An episode turned into replay transitions, with the count of steps that had no fresh pose."""
