@@ -233,8 +233,9 @@ def evaluate(
     offsets, its name (trot, pace, bound, pronk, walk), swing amplitude in rad and the cost of transport.
     Without --robot it runs the built-in emulator (lockstep, where repeated episodes of one policy are
     identical)."""
-    from minitaur_hil.control.evaluation import PushSpec, evaluate_policies, run_policy_files
+    from minitaur_hil.control.evaluation import PushSpec, evaluate_policies
     from minitaur_hil.logs.codec import finite_only
+    from minitaur_hil.system.rundir import run_policy_files
 
     console = Console(highlight=False, stderr=as_json)
     err = Console(highlight=False, stderr=True)

@@ -80,3 +80,31 @@ class RunDir:
 
     def spool(self, collector_id: str) -> Path:
         return self.root / "spool" / collector_id
+
+
+def run_policy_files(run_dir: Path, every_snapshot: bool) -> list[tuple[str, int | None, Path]]:
+    """The policies of a training run: its latest, or every kept snapshot (in step order) then the latest.
+
+    :raises ValueError: when the run holds no exported policy.
+    """
+    run = RunDir(run_dir)
+    found: list[tuple[str, int | None, Path]] = []
+    if every_snapshot:
+        found = [(str(path), steps, path) for steps, path in run.policy_snapshots()]
+    if run.policy_latest.exists():
+        found.append((str(run.policy_latest), _latest_steps(run_dir), run.policy_latest))
+    if not found:
+        raise ValueError(f"{run_dir} holds no exported policy (policy/latest.npz): has it trained yet?")
+    return found
+
+
+def _latest_steps(run_dir: Path) -> int | None:
+    """The collected steps of the run's last metrics row (what policy/latest.npz was trained on)."""
+    from minitaur_hil.system.metrics import read_csv
+
+    path = run_dir / "metrics.csv"
+    try:
+        rows = read_csv(path) if path.exists() else []
+        return int(rows[-1]["total_steps"]) if rows else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
