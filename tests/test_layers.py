@@ -49,8 +49,7 @@ def test_imports_go_down_the_layers_only() -> None:
         for target in IMPORT.findall(path.read_text(encoding="utf-8")):
             if target == unit:
                 continue
-            if unit == "rl" or level.get(target, -1) >= level[unit] and not (
-                {unit, target} <= LAYERS[level[unit]]
-            ):
+            same_layer = {unit, target} <= LAYERS[level[unit]]
+            if unit == "rl" or (level.get(target, -1) >= level[unit] and not same_layer):
                 wrong.append(f"{path.relative_to(PACKAGE.parent)} imports minitaur_hil.{target}")
     assert not wrong, "\n".join(wrong)
