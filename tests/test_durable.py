@@ -1,4 +1,4 @@
-"""The one atomic-write helper (minitaur_hil.durable) and rl's private copy of it behave the same."""
+"""The one atomic-write helper, through both names it is imported by (minitaur_hil.durable and rl._durable)."""
 
 from __future__ import annotations
 

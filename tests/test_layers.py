@@ -10,8 +10,9 @@ PACKAGE = Path(__file__).resolve().parent.parent / "minitaur_hil"
 
 # Lowest first, as in the README table. Modules on one line form one layer.
 LAYERS: list[set[str]] = [
-    {"resources", "durable", "msgpack_arrays"},
+    {"resources"},
     {"rl"},
+    {"durable", "msgpack_arrays"},
     {"can"},
     {"mocap"},
     {"calibration"},
