@@ -10,7 +10,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "minitaur_hil"
 
 # Lowest first, as in the README table. Modules on one line form one layer.
 LAYERS: list[set[str]] = [
-    {"resources"},
+    {"resources", "exit_codes"},
     {"rl"},
     {"durable", "msgpack_arrays"},
     {"can"},

@@ -10,7 +10,6 @@ Without ``--robot`` every command runs the same built-in emulated robot, in the 
 
 from __future__ import annotations
 
-import enum
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 
+from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.target import Emulation
 
 if TYPE_CHECKING:
@@ -25,17 +25,20 @@ if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.target import BusConnection, RobotTarget
 
-
-class ExitCode(enum.IntEnum):
-    """The process exit status of every command."""
-
-    OK = 0
-    #: Something did not work: a motor did not answer, a pre-flight check failed, a file could not be read.
-    FAILURE = 1
-    #: Bad usage or configuration: an option, a robot or calibration file, a bus spec.
-    USAGE = 2
-    #: Stopped by a safety trip or the operator (or a SafeStop that could not confirm every motor disabled).
-    STOPPED = 3
+__all__ = [
+    "BusOpt",
+    "DeviceRobotOpt",
+    "ExitCode",
+    "RobotOpt",
+    "YesOpt",
+    "connected",
+    "fail",
+    "info",
+    "load_robot",
+    "reply_timeout_option",
+    "resolve",
+    "warn",
+]
 
 
 def fail(message: str, code: ExitCode | int = ExitCode.FAILURE) -> NoReturn:

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from minitaur_hil.control.preflight import PreflightReport, run_preflight
 from minitaur_hil.control.records import EpisodeResult
+from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.safety.reasons import ReasonCode
 
@@ -63,7 +64,7 @@ def check_auto_reset(auto_reset: bool, is_emulated: bool) -> None:
     :raises RunStopError: (exit code 2) for ``auto_reset`` on a robot that is not emulated.
     """
     if auto_reset and not is_emulated:
-        raise RunStopError(AUTO_RESET_REFUSED, 2)
+        raise RunStopError(AUTO_RESET_REFUSED, ExitCode.USAGE)
 
 
 class ResetChoice(Enum):
@@ -159,7 +160,7 @@ class OperatorFlow:
         report = self.preflight()
         if not report.ok:
             failed = "; ".join(f"{row.name}: {row.detail}" for row in report.failures)
-            raise RunStopError(f"pre-flight failed: {failed}", 1)
+            raise RunStopError(f"pre-flight failed: {failed}", ExitCode.FAILURE)
 
     def reset_before_episode(self) -> None:
         if self.session.is_emulated:
@@ -175,7 +176,7 @@ class OperatorFlow:
         :raises RunStopError: (exit code 3) when SafeStop did not confirm every motor disabled.
         """
         if result.safe_stop is None or not result.safe_stop.confirmed:
-            raise RunStopError(UNSAFE_STOP, 3)
+            raise RunStopError(UNSAFE_STOP, ExitCode.STOPPED)
         if _ctrl_c(self.operator):
             self.say(reset_prompt(result, None, index))
             return False

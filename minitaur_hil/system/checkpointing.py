@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from minitaur_hil.durable import copy_atomic
+from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.system.episode_loop import TrainerError
 from minitaur_hil.system.rundir import RunDir
 
@@ -50,7 +51,7 @@ class RunCheckpointError(TrainerError, ValueError):
     what to do. Also a ``ValueError``, as callers of :func:`load_run_checkpoint` have always caught."""
 
     def __init__(self, message: str) -> None:
-        super().__init__(message, exit_code=2)
+        super().__init__(message, exit_code=ExitCode.USAGE)
 
 
 def _brief(exc: BaseException) -> str:

@@ -20,6 +20,7 @@ import tomli_w
 
 from minitaur_hil.config import RobotConfig, config_hash
 from minitaur_hil.durable import write_atomic
+from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.episode_loop import (
     NextPolicy,
@@ -131,7 +132,7 @@ def run_collector(
         check_collector_id(collector_id)
         check_auto_reset(auto_reset, robot.is_emulated)
     except CollectorIdError as exc:
-        raise TrainerError(f"--id: {exc}", 2) from exc
+        raise TrainerError(f"--id: {exc}", ExitCode.USAGE) from exc
     except RunStopError as exc:
         raise TrainerError(str(exc), exc.exit_code) from exc
     run = RunDir(run_root)

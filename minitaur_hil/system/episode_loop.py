@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from minitaur_hil.config import RobotConfig
+from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.safety.operator import OperatorStop
 
 if TYPE_CHECKING:
@@ -50,7 +51,7 @@ class TrainerError(RuntimeError):
     """A run of `train` or `collect` cannot go on; ``exit_code`` as the CLI documents (1 failure, 2
     configuration, 3 safety or operator)."""
 
-    def __init__(self, message: str, exit_code: int = 1) -> None:
+    def __init__(self, message: str, exit_code: int = ExitCode.FAILURE) -> None:
         super().__init__(message)
         self.exit_code = exit_code
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from minitaur_hil.config import RobotConfig, config_hash
+from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.config import TrainConfig, run_config_hash
 from minitaur_hil.system.episode_loop import (
@@ -87,7 +88,7 @@ def _stored_run_hash(path: Path) -> object:
         f"{path} {problem}: it records which configuration this run belongs to, so the run cannot be resumed "
         "without it. Nothing was changed. Restore it from a backup (every episode log in episodes/ carries a copy "
         "as its config.toml attachment), or choose another --run-dir",
-        exit_code=2,
+        exit_code=ExitCode.USAGE,
     )
 
 
@@ -108,16 +109,16 @@ def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume
             raise TrainerError(
                 f"{run.config} belongs to a run with config hash {found}, this one has {run_hash}: "
                 "use the same robot and training config to resume, or another --run-dir",
-                exit_code=2,
+                exit_code=ExitCode.USAGE,
             )
         if not resume:
             raise TrainerError(
-                f"{run.root} already holds a run: pass --resume or choose another --run-dir", 2
+                f"{run.root} already holds a run: pass --resume or choose another --run-dir", ExitCode.USAGE
             )
         run.config.write_text(tomli_w.dumps(doc))  # e.g. a longer total_steps
     else:
         if resume:
-            raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", 2)
+            raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", ExitCode.USAGE)
         run.config.write_text(tomli_w.dumps(doc))
     return run_hash
 
@@ -192,7 +193,7 @@ def train_in_process(
         raise TrainerError(str(exc), exc.exit_code) from exc
     run = RunDir(run_root)
     if resume and not run.config.exists():
-        raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", 2)
+        raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", ExitCode.USAGE)
     run.create()
     run_hash = write_run_config(run, robot, train, resume)
     link_hash = config_hash(robot)
