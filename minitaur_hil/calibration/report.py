@@ -35,7 +35,7 @@ def motor_table(
 ) -> Table:
     """The new motor entries beside the readings they came from and the values they replace.
 
-    :param hidden: the bench rig's hidden truth, shown for comparison (demo runs only).
+    :param hidden: the light rig's hidden truth, shown for comparison (emulated runs only).
     """
     table = Table(title="motor calibration", box=box.SIMPLE_HEAD)
     columns = ["motor", "ID", "raw", "σ mrad", "offset", "was", "direction"]

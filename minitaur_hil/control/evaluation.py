@@ -287,7 +287,7 @@ def run_policies(
     push: PushSpec | None = None,
     emulator_options: dict[str, Any] | None = None,
 ) -> list[EvaluationReport]:
-    """Evaluate each ``(name, env_steps, policy)`` for ``episodes`` episodes on one opened robot (the bench
+    """Evaluate each ``(name, env_steps, policy)`` for ``episodes`` episodes on one opened robot (the operator
     workflow: pre-flight, the reset prompt unless ``auto_reset``), past the action-smoothing schedule.
     ``make_ask`` builds the prompt reader from the loop's operator stop (default: ``input``). ``mass_kg`` (for
     the cost of transport) defaults to the emulated robot's own mass; on hardware it is unknown unless given.

@@ -95,7 +95,7 @@ def push_sweep(
                     session=robot, push=push,
                 )  # fmt: skip
                 if not report.episodes:
-                    break  # the bench flow stopped (operator, pre-flight): no verdict
+                    break  # the operator flow stopped (operator, pre-flight): no verdict
                 episode = report.episodes[0]
                 fell = episode.fell
                 outcome.forces.append(

@@ -1,7 +1,7 @@
 """The learner in a process of its own, so that `train` collects the next episode while SAC trains on the last.
 
 pybullet holds the GIL while it steps, so a learner thread would mostly wait for it; a child process gets a core
-of its own. The trainer (the parent) keeps the robot, the recorder and the bench flow; the child keeps the
+of its own. The trainer (the parent) keeps the robot, the recorder and the operator flow; the child keeps the
 :class:`~minitaur_hil.system.learner.Learner` (durable replay, updates, metrics, checkpoints, policy files).
 They speak msgpack with raw arrays (``system.wire``) over a pipe, never pickle.
 
