@@ -25,11 +25,10 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.queue_front import QueueFront
-from minitaur_hil.logs.recorder import RecorderStats
 from minitaur_hil.msgpack_arrays import packb
 
 log = logging.getLogger(__name__)
@@ -152,38 +151,11 @@ class ProcessEpisodeRecorder(QueueFront):
             self._proc.wait()
         self._reader.join(timeout)
 
-    def __enter__(self) -> Self:
-        return self
+    def _written_count(self) -> int:
+        return self._child_written
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def drops(self) -> int:
-        return sum(self._drops.values()) + sum(self._child_drops.values())
-
-    @property
-    def drops_by_channel(self) -> dict[str, int]:
-        merged = dict(self._child_drops)
-        for key, count in self._drops.items():
-            merged[key] = merged.get(key, 0) + count
-        return merged
-
-    @property
-    def completed_files(self) -> list[Path]:
-        return list(self._completed)
-
-    @property
-    def stats(self) -> RecorderStats:
-        return RecorderStats(
-            accepted=self._accepted,
-            written=self._child_written,
-            drops=self.drops,
-            drops_by_channel=self.drops_by_channel,
-            queue_high_water=self._high_water,
-            files_completed=self.completed_files,
-            error=self._error,
-        )
+    def _writer_drops(self) -> dict[str, int]:
+        return dict(self._child_drops)
 
     @property
     def writer_pid(self) -> int:

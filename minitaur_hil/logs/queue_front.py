@@ -10,9 +10,11 @@ import threading
 import time
 from collections import deque
 from collections.abc import Mapping
-from typing import Any
+from pathlib import Path
+from typing import Any, Self
 
 from minitaur_hil.logs import channels
+from minitaur_hil.logs.recorder_api import RecorderStats
 
 #: Drop reason of a message logged after ``close()``.
 DROP_CLOSED = "<closed>"
@@ -27,6 +29,55 @@ class QueueFront:
     _accepted: int
     _drops: dict[str, int]
     _drop_lock: threading.Lock
+    _completed: list[Path]
+    _high_water: int
+    _error: str | None
+
+    def close(self, timeout: float | None = 30.0) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _written_count(self) -> int:
+        """Messages on disk so far (the writer's count)."""
+        raise NotImplementedError
+
+    def _writer_drops(self) -> dict[str, int]:
+        """Drops the writer counted beyond this side's (none for a writer thread that shares ``_drops``)."""
+        return {}
+
+    @property
+    def drops(self) -> int:
+        """Messages lost so far (full queue, closed recorder, write errors)."""
+        return sum(self.drops_by_channel.values())
+
+    @property
+    def drops_by_channel(self) -> dict[str, int]:
+        merged = self._writer_drops()
+        for key, count in self._drops.items():
+            merged[key] = merged.get(key, 0) + count
+        return merged
+
+    @property
+    def completed_files(self) -> list[Path]:
+        """Finished files, in the order they were renamed."""
+        return list(self._completed)
+
+    @property
+    def stats(self) -> RecorderStats:
+        return RecorderStats(
+            accepted=self._accepted,
+            written=self._written_count(),
+            drops=self.drops,
+            drops_by_channel=self.drops_by_channel,
+            queue_high_water=self._high_water,
+            files_completed=self.completed_files,
+            error=self._error,
+        )
 
     def log(self, channel: str, t_ns: int, message: dict[str, Any]) -> bool:
         """Queue ``message`` on ``channel`` at ``t_ns`` (ns, common clock). Returns False when dropped.

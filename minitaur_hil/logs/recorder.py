@@ -24,7 +24,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.codec import can_frame_message, encode_message
@@ -154,37 +154,8 @@ class EpisodeRecorder(QueueFront):
         if self._thread.is_alive():
             log.error("episode recorder did not finish within %s s; its .part file is recoverable", timeout)
 
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def drops(self) -> int:
-        """Messages lost so far (full queue, closed recorder, write errors)."""
-        return sum(self._drops.values())
-
-    @property
-    def drops_by_channel(self) -> dict[str, int]:
-        return dict(self._drops)
-
-    @property
-    def completed_files(self) -> list[Path]:
-        """Finished files, in the order they were renamed."""
-        return list(self._completed)
-
-    @property
-    def stats(self) -> RecorderStats:
-        return RecorderStats(
-            accepted=self._accepted,
-            written=self._written,
-            drops=self.drops,
-            drops_by_channel=self.drops_by_channel,
-            queue_high_water=self._high_water,
-            files_completed=self.completed_files,
-            error=self._error,
-        )
+    def _written_count(self) -> int:
+        return self._written
 
     def _control(self, item: _Item) -> None:
         if self._closed:
