@@ -12,8 +12,7 @@ import pytest
 from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.config import RobotConfig, parse_robot_config
 from minitaur_hil.control.loop import ControlLoop
-from minitaur_hil.control.opened_robot import OpenedRobot as RobotSession
-from minitaur_hil.control.opened_robot import open_robot
+from minitaur_hil.control.opened_robot import OpenedRobot, open_robot
 from minitaur_hil.control.operator_flow import (
     ResetChoice,
     RunStopError,
@@ -39,13 +38,13 @@ def config(**sections: Any) -> RobotConfig:
 
 
 @pytest.fixture(scope="module")
-def robot() -> Iterator[RobotSession]:
+def robot() -> Iterator[OpenedRobot]:
     with open_robot(config()) as session:
         yield session
 
 
 @pytest.fixture
-def fresh(robot: RobotSession) -> RobotSession:
+def fresh(robot: OpenedRobot) -> OpenedRobot:
     return clean(robot)
 
 
@@ -65,7 +64,7 @@ def test_frame_budget() -> None:
     assert worst_case_frame_bits(8) == 135 and worst_case_frame_bits(6) == 115
 
 
-def test_preflight_passes_on_a_healthy_emulator(fresh: RobotSession) -> None:
+def test_preflight_passes_on_a_healthy_emulator(fresh: OpenedRobot) -> None:
     report = run_preflight(fresh)
     assert report.ok, report.failures
     names = [row.name for row in report.rows]
@@ -74,7 +73,7 @@ def test_preflight_passes_on_a_healthy_emulator(fresh: RobotSession) -> None:
     assert 0.05 < bus_load(fresh) < 0.3  # 16 frames × ~130 bit × 50 Hz + IMU on 1 Mbit/s
 
 
-def test_preflight_names_a_silent_motor(fresh: RobotSession) -> None:
+def test_preflight_names_a_silent_motor(fresh: OpenedRobot) -> None:
     assert fresh.emulator is not None
     fresh.emulator.set_fault("silent", True, "FR-L")
     report = run_preflight(fresh)
@@ -83,7 +82,7 @@ def test_preflight_names_a_silent_motor(fresh: RobotSession) -> None:
     assert not row.ok and "FR-L" in row.detail
 
 
-def test_preflight_bus_load_limit(fresh: RobotSession) -> None:
+def test_preflight_bus_load_limit(fresh: OpenedRobot) -> None:
     tight = dataclasses.replace(fresh, config=config(bus={"max_load": 0.05}))
     row = next(r for r in run_preflight(tight).rows if r.name == "bus load")
     assert not row.ok
@@ -103,7 +102,7 @@ def test_preflight_fails_a_motor_that_reports_no_temperature() -> None:
         assert row.ok, row.detail
 
 
-def test_preflight_names_a_hot_motor(fresh: RobotSession) -> None:
+def test_preflight_names_a_hot_motor(fresh: OpenedRobot) -> None:
     cool = next(r for r in run_preflight(fresh).rows if r.name == "motor temperature")
     assert cool.ok and "limit 80.0" in cool.detail
     strict = dataclasses.replace(fresh, config=config(safety={"motor_temperature_max_c": 20.0}))
@@ -111,7 +110,7 @@ def test_preflight_names_a_hot_motor(fresh: RobotSession) -> None:
     assert not row.ok and "too hot" in row.detail and "FL-L" in row.detail
 
 
-def test_prompt_enter_rerun_preflight_then_stop(fresh: RobotSession) -> None:
+def test_prompt_enter_rerun_preflight_then_stop(fresh: OpenedRobot) -> None:
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
     asked: list[str] = []
     answers = iter(["", "r", "s"])
@@ -127,14 +126,14 @@ def test_prompt_enter_rerun_preflight_then_stop(fresh: RobotSession) -> None:
     assert all(not m.enabled for m in fresh.emulator.motors)  # type: ignore[union-attr]
 
 
-def test_prompt_says_what_ended_the_episode(fresh: RobotSession) -> None:
+def test_prompt_says_what_ended_the_episode(fresh: OpenedRobot) -> None:
     loop = ControlLoop(config(safety={"fall_pitch_rad": 1e-4}), fresh.io, fresh.clock)
     result = loop.run_episode(zeros)
     text = reset_prompt(result, 1)
     assert "fall_tilt" in text and "terminal: a fall" in text and "Enter" in text
 
 
-def test_auto_reset_runs_all_episodes(fresh: RobotSession) -> None:
+def test_auto_reset_runs_all_episodes(fresh: OpenedRobot) -> None:
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
     run = run_episodes(
         fresh, loop, zeros, 3, auto_reset=True, first_index=7, ask=lambda t: "s", say=lambda t: None
@@ -142,14 +141,14 @@ def test_auto_reset_runs_all_episodes(fresh: RobotSession) -> None:
     assert [r.index for r in run.results] == [7, 8, 9]
 
 
-def test_auto_reset_refused_on_hardware(fresh: RobotSession) -> None:
+def test_auto_reset_refused_on_hardware(fresh: OpenedRobot) -> None:
     hardware = dataclasses.replace(fresh, emulator=None)
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
     with pytest.raises(RunStopError, match="emulator only"):
         run_episodes(hardware, loop, zeros, 1, auto_reset=True)
 
 
-def test_watchdog_margin_on_hardware(fresh: RobotSession) -> None:
+def test_watchdog_margin_on_hardware(fresh: OpenedRobot) -> None:
     # Treated as hardware (no emulator): a 50 Hz bus leaves no margin to the motors' 25 ms watchdog.
     slow = dataclasses.replace(fresh, emulator=None)
     row = next(r for r in run_preflight(slow).rows if r.name == "command rate vs motor watchdog")
@@ -159,7 +158,7 @@ def test_watchdog_margin_on_hardware(fresh: RobotSession) -> None:
     assert row.ok
 
 
-def test_key_stop_ends_one_episode_ctrl_c_at_the_prompt_ends_the_run(fresh: RobotSession) -> None:
+def test_key_stop_ends_one_episode_ctrl_c_at_the_prompt_ends_the_run(fresh: OpenedRobot) -> None:
     loop = ControlLoop(fresh.config, fresh.io, fresh.clock)
     calls = [0]
 
@@ -181,7 +180,7 @@ def test_key_stop_ends_one_episode_ctrl_c_at_the_prompt_ends_the_run(fresh: Robo
     assert len(run.results) == 1 and run.stopped_by_operator
 
 
-def test_emulator_records_validate_against_the_log_schemas(fresh: RobotSession) -> None:
+def test_emulator_records_validate_against_the_log_schemas(fresh: OpenedRobot) -> None:
     import jsonschema
 
     from minitaur_hil.control.records import BoundedSink, StepRecord

@@ -30,7 +30,7 @@ from minitaur_hil.safety.reasons import ReasonCode
 
 if TYPE_CHECKING:
     from minitaur_hil.control.loop import ControlLoop, Policy
-    from minitaur_hil.control.opened_robot import OpenedRobot as RobotSession
+    from minitaur_hil.control.opened_robot import OpenedRobot
 
 __all__ = [
     "AUTO_RESET_REFUSED",
@@ -134,7 +134,7 @@ class OperatorFlow:
     :raises RunStopError: (exit code 2) for ``auto_reset`` on hardware.
     """
 
-    session: RobotSession
+    session: OpenedRobot
     operator: OperatorStop
     auto_reset: bool
     ask: Callable[[str], str] = input
@@ -216,7 +216,7 @@ class EpisodeRun:
 
 
 def run_episodes(
-    session: RobotSession,
+    session: OpenedRobot,
     loop: ControlLoop,
     policy: Policy,
     episodes: int,
