@@ -120,12 +120,15 @@ def summarise(runs: Path, seeds: list[int], target: float, milestones: tuple[int
         rows = metrics(runs, seed)
         points = snapshot_speeds(reports)
         first = next((steps for steps, speed in points if speed >= target), None)
+        first_half = next((steps for steps, speed in points if speed >= 0.5), None)
         episodes_at = {int(r["total_steps"]): n for n, r in enumerate(rows, start=1)}  # one row per episode
         falls = sum(int(r["terminated"]) for r in rows)
         per_seed[seed] = {
             "points": points,
             "first_steps": first,
             "first_episodes": episodes_at.get(first) if first is not None else None,
+            "first_half": first_half,
+            "best": max(points, key=lambda p: p[1]) if points else None,
             "episodes": len(rows),
             "steps": int(rows[-1]["total_steps"]) if rows else 0,
             "falls_per_100": 100.0 * falls / max(len(rows), 1),
@@ -143,16 +146,21 @@ def summarise(runs: Path, seeds: list[int], target: float, milestones: tuple[int
     lines += [
         "",
         (
-            f"| seed | steps collected | episodes | first ≥ {target} m/s (steps / episodes) | "
-            "falls per 100 episodes | wall time (min) |"
+            f"| seed | steps collected | episodes | first ≥ {target} m/s (steps / episodes) | first ≥ 0.5 m/s "
+            "(steps) | best snapshot (m/s at steps) | falls per 100 episodes | wall time (min) |"
         ),
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for s in seeds:
         d = per_seed[s]
-        first = "not yet" if d["first_steps"] is None else f"{d['first_steps']:,} / {d['first_episodes']}"
+        first_text = (
+            "not yet" if d["first_steps"] is None else f"{d['first_steps']:,} / {d['first_episodes']}"
+        )
+        half_text = "not yet" if d["first_half"] is None else f"{d['first_half']:,}"
+        best = "-" if d["best"] is None else f"{d['best'][1]:.3f} at {d['best'][0]:,}"
         lines.append(
-            f"| {s} | {d['steps']:,} | {d['episodes']} | {first} | {d['falls_per_100']:.1f} | {d['wall_min']:.0f} |"
+            f"| {s} | {d['steps']:,} | {d['episodes']} | {first_text} | {half_text} | {best} | {d['falls_per_100']:.1f} | "
+            f"{d['wall_min']:.0f} |"
         )
     return "\n".join(lines)
 
