@@ -36,6 +36,7 @@ __all__ = [
     "info",
     "load_robot",
     "reply_timeout_option",
+    "require_auto_reset_allowed",
     "resolve",
     "warn",
 ]
@@ -45,6 +46,17 @@ def fail(message: str, code: ExitCode | int = ExitCode.FAILURE) -> NoReturn:
     """Print ``error: message`` on stderr and exit with ``code`` (the message is plain text, not markup)."""
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(int(code))
+
+
+def require_auto_reset_allowed(auto_reset: bool, is_emulated: bool) -> None:
+    """Exit (usage error, on stderr) for ``--auto-reset`` on hardware: the library's one check, before the
+    command loads anything else."""
+    from minitaur_hil.control.operator_flow import RunStopError, check_auto_reset
+
+    try:
+        check_auto_reset(auto_reset, is_emulated)
+    except RunStopError as exc:
+        fail(str(exc), exc.exit_code)
 
 
 def warn(message: str) -> None:

@@ -18,7 +18,7 @@ from rich import box
 from rich.console import Console
 from rich.table import Table
 
-from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot
+from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
 from minitaur_hil.cli.robot import _ask, _preflight_table
 
 if TYPE_CHECKING:
@@ -238,7 +238,6 @@ def evaluate(
     from minitaur_hil.system.rundir import run_policy_files
 
     console = Console(highlight=False, stderr=as_json)
-    err = Console(highlight=False, stderr=True)
     if (policy is None) == (run_dir is None):
         fail("give exactly one of --policy FILE or --run-dir RUN", ExitCode.USAGE)
     if checkpoints and run_dir is None:
@@ -246,11 +245,7 @@ def evaluate(
     config = load_robot(robot) if robot is not None or run_dir is None else _run_robot(run_dir)
     if auto_reset is None:
         auto_reset = config.is_emulated
-    if auto_reset and not config.is_emulated:
-        from minitaur_hil.control.operator_flow import AUTO_RESET_REFUSED
-
-        err.print(f"[red]{AUTO_RESET_REFUSED}[/red]")
-        raise typer.Exit(ExitCode.USAGE)
+    require_auto_reset_allowed(auto_reset, config.is_emulated)
     if max_steps is not None:
         config = config.model_copy(
             update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}

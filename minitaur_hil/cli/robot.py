@@ -17,7 +17,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot
+from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
@@ -280,16 +280,14 @@ def walk(
     re-runs the pre-flight check."""
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.loop import ControlLoop
-    from minitaur_hil.control.operator_flow import AUTO_RESET_REFUSED, run_episodes
+    from minitaur_hil.control.operator_flow import run_episodes
     from minitaur_hil.rl.numpy_policy import NumpyPolicy
     from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
     from minitaur_hil.safety.reasons import ReasonCode
 
     config: RobotConfig = _load(robot, clock)
     console = _console()
-    if auto_reset and not config.is_emulated:
-        console.print(f"[red]{AUTO_RESET_REFUSED}[/red]")
-        raise typer.Exit(ExitCode.USAGE)
+    require_auto_reset_allowed(auto_reset, config.is_emulated)
     try:
         net = NumpyPolicy.load(policy)
     except (OSError, ValueError, KeyError) as err:

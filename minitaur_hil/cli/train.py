@@ -11,7 +11,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
-from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot
+from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
 
 console = Console()
 
@@ -73,9 +73,7 @@ def _load(robot: Path | None, config: Path | None, **overrides: Any) -> tuple[An
 def _auto_reset(requested: bool | None, robot: Any) -> bool:
     if requested is None:
         return bool(robot.is_emulated)
-    if requested and not robot.is_emulated:
-        console.print("[red]--auto-reset is for the emulator only: on the robot a person resets it[/red]")
-        raise typer.Exit(ExitCode.USAGE)
+    require_auto_reset_allowed(requested, robot.is_emulated)
     return requested
 
 
