@@ -222,7 +222,8 @@ def test_natnet_client_reads_the_base_pose_in_z_up(rig: Rig) -> None:
     assert sample.tracked
     pos, _ = rig.emu.world.base_pose()
     assert sample.pos == pytest.approx(pos, abs=0.01)
-    assert sample.t_mocap == pytest.approx(rig.emu.sim_time, abs=0.01)
+    # Stamped with the sim time it was sent at: at most 1.5 frame periods old (``since``), never ahead.
+    assert sample.t_mocap is not None and since <= sample.t_mocap <= rig.emu.sim_time + 1e-9
 
 
 # ------------------------------------------------------------------------------------------- faults
