@@ -3,10 +3,13 @@ emulator put back to a clean state between tests (faults cleared, robot reset)."
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from typing import Any
 
+import pytest
+
 from minitaur_hil.config import RobotConfig, parse_robot_config
-from minitaur_hil.control.opened_robot import OpenedRobot
+from minitaur_hil.control.opened_robot import OpenedRobot, open_robot
 
 
 def merged_config(base: dict[str, Any], **sections: dict[str, Any]) -> RobotConfig:
@@ -23,3 +26,24 @@ def clean(robot: OpenedRobot) -> OpenedRobot:
     robot.emulator.clear_faults()
     robot.emulator.reset()
     return robot
+
+
+def robot_fixtures(
+    base: dict[str, Any],
+) -> tuple[Callable[..., RobotConfig], Callable[..., Any], Callable[..., Any]]:
+    """``config, robot, fresh = robot_fixtures(BASE)`` in a test module: ``config(**sections)`` merges into
+    ``base``, ``robot`` is one emulated robot per module, ``fresh`` the same robot reset for each test."""
+
+    def config(**sections: Any) -> RobotConfig:
+        return merged_config(base, **sections)
+
+    @pytest.fixture(scope="module")
+    def robot() -> Iterator[OpenedRobot]:
+        with open_robot(config()) as session:
+            yield session
+
+    @pytest.fixture
+    def fresh(robot: OpenedRobot) -> OpenedRobot:
+        return clean(robot)
+
+    return config, robot, fresh

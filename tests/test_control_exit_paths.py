@@ -9,18 +9,17 @@ from __future__ import annotations
 import os
 import signal
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 
 from minitaur_hil.can.motor_bus import MotorBusError
-from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.loop import ControlLoop
-from minitaur_hil.control.opened_robot import OpenedRobot, open_robot
+from minitaur_hil.control.opened_robot import OpenedRobot
 from minitaur_hil.safety.reasons import ReasonCode
-from tests.emulated_robot import clean, merged_config
+from tests.emulated_robot import robot_fixtures
 
 pytest.importorskip("pybullet")
 
@@ -30,20 +29,7 @@ BASE: dict[str, Any] = {
     "episode": {"max_steps": 10},
 }
 
-
-def config(**sections: Any) -> RobotConfig:
-    return merged_config(BASE, **sections)
-
-
-@pytest.fixture(scope="module")
-def robot() -> Iterator[OpenedRobot]:
-    with open_robot(config()) as session:
-        yield session
-
-
-@pytest.fixture
-def fresh(robot: OpenedRobot) -> OpenedRobot:
-    return clean(robot)
+config, robot, fresh = robot_fixtures(BASE)
 
 
 def all_disabled(robot: OpenedRobot) -> bool:

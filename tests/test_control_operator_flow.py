@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 
 from minitaur_hil.can.config import default_motor_configs
-from minitaur_hil.config import RobotConfig, parse_robot_config
+from minitaur_hil.config import parse_robot_config
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.opened_robot import OpenedRobot, open_robot
 from minitaur_hil.control.operator_flow import (
@@ -21,7 +20,7 @@ from minitaur_hil.control.operator_flow import (
     run_episodes,
 )
 from minitaur_hil.control.preflight import bus_load, run_preflight, worst_case_frame_bits
-from tests.emulated_robot import clean, merged_config
+from tests.emulated_robot import robot_fixtures
 
 pytest.importorskip("pybullet")
 
@@ -32,20 +31,7 @@ BASE: dict[str, Any] = {
     "episode": {"max_steps": 5},
 }
 
-
-def config(**sections: Any) -> RobotConfig:
-    return merged_config(BASE, **sections)
-
-
-@pytest.fixture(scope="module")
-def robot() -> Iterator[OpenedRobot]:
-    with open_robot(config()) as session:
-        yield session
-
-
-@pytest.fixture
-def fresh(robot: OpenedRobot) -> OpenedRobot:
-    return clean(robot)
+config, robot, fresh = robot_fixtures(BASE)
 
 
 def zeros(_: np.ndarray) -> np.ndarray:
