@@ -25,7 +25,7 @@ import torch
 OBS, ACT, BATCH, FILL = 112, 8, 256, 100_000
 
 
-def make_ours(device: str) -> Callable[[int], None]:
+def make_ours(device: str, split_update: bool) -> Callable[[int], None]:
     from minitaur_hil.rl.config import SACConfig
     from minitaur_hil.rl.replay import ReplayBuffer
     from minitaur_hil.rl.sac import SACAgent
@@ -41,7 +41,10 @@ def make_ours(device: str) -> Callable[[int], None]:
         np.zeros(t, bool),
         np.r_[np.zeros(t - 1, bool), True],
     )
-    agent = SACAgent(OBS, ACT, SACConfig(batch_size=BATCH), device=device, seed=0, tune_allocator=False)
+    agent = SACAgent(
+        OBS, ACT, SACConfig(batch_size=BATCH), device=device, seed=0, tune_allocator=False,
+        split_update=split_update,
+    )  # fmt: skip
 
     def run(n: int) -> None:
         for _ in range(n):
@@ -145,33 +148,44 @@ def main() -> None:
     if args.serve_sb3:
         serve_sb3(args.serve_sb3, int(args.threads))
         return
-    from minitaur_hil.rl.cpu_tuning import default_malloc, tune_malloc
+    from minitaur_hil.rl.cpu_tuning import default_malloc, learner_threads, tune_malloc
 
     settings = [("cpu", int(t)) for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:
         settings.append(("cuda", 1))
-    names = ("ours", "sb3", "sb3+malloc")
+    names = ("ours", "ours-1pool", "sb3", "sb3+malloc")
     rows = []
     for device, threads in settings:
+        # "ours" is the learner as `train` runs it with this many threads (learner_threads: from 2 threads the
+        # update's two halves run side by side); "ours-1pool" is the same update in one thread with torch's
+        # intra-op pool of `threads`, the way SB3 uses them.
+        split = learner_threads(threads) if device == "cpu" else False
+        impl_fns = {"ours": make_ours(device, split), "ours-1pool": make_ours(device, False)}
         torch.set_num_threads(threads)
-        ours, sb3_tuned = make_ours(device), make_sb3(device)
+        sb3_tuned = make_sb3(device)
         child = ChildSB3(device, threads, args.warmup)
-        ours(args.warmup)
-        sb3_tuned(args.warmup)
 
-        def run_ours(n: int, f: Callable[[int], None] = ours) -> float:
-            tune_malloc()
-            return measure(f, n)
+        def timed(
+            fn: Callable[[int], None], split_threads: bool, threads: int = threads
+        ) -> Callable[[int], float]:
+            def run(n: int) -> float:
+                if split_threads:
+                    learner_threads(threads)
+                else:
+                    torch.set_num_threads(threads)
+                tune_malloc()
+                return measure(fn, n)
 
-        def run_sb3_tuned(n: int, f: Callable[[int], None] = sb3_tuned) -> float:
-            tune_malloc()
-            return measure(f, n)
+            return run
 
         impls: dict[str, Callable[[int], float]] = {
-            "ours": run_ours,
+            "ours": timed(impl_fns["ours"], split),
+            "ours-1pool": timed(impl_fns["ours-1pool"], False),
             "sb3": child,
-            "sb3+malloc": run_sb3_tuned,
+            "sb3+malloc": timed(sb3_tuned, False),
         }
+        for name in ("ours", "ours-1pool", "sb3+malloc"):
+            impls[name](args.warmup)
         rates: dict[str, list[float]] = {name: [] for name in names}
         for rep in range(args.reps):
             order = list(names) if rep % 2 == 0 else list(reversed(names))
@@ -182,22 +196,25 @@ def main() -> None:
         med = {k: statistics.median(v) for k, v in rates.items()}
         per_rep = {
             base: statistics.median(o / s for o, s in zip(rates["ours"], rates[base], strict=True))
-            for base in ("sb3", "sb3+malloc")
+            for base in ("sb3", "sb3+malloc", "ours-1pool")
         }
         rows.append((device, threads, med, per_rep, rates))
         print(f"{device}/{threads} threads done: medians {med}, per-rep ratios {per_rep}", flush=True)
     print(f"SAC update throughput: obs {OBS}, act {ACT}, batch {BATCH}, 2x256, torch {torch.__version__}")
-    print("sb3 = SB3 as shipped (own process); sb3+malloc = SB3 with our glibc malloc thresholds")
+    print("ours = the learner as train runs it (from 2 threads: the update's two halves side by side)")
+    print("ours-1pool = the same update on one thread with torch's intra-op pool; sb3 = SB3 as shipped (own")
+    print("process); sb3+malloc = SB3 with our glibc malloc thresholds")
     header = (
-        f"{'device':<6} {'threads':>7} {'ours':>8} {'sb3':>8} {'sb3+malloc':>10} "
-        f"{'ours/sb3':>9} {'ours/sb3+malloc':>15}"
+        f"{'device':<6} {'threads':>7} {'ours':>8} {'ours-1pool':>10} {'sb3':>8} {'sb3+malloc':>10} "
+        f"{'ours/sb3':>9} {'ours/sb3+malloc':>15} {'ours/1pool':>10}"
     )
     print(header + "   (updates/s, medians; ratios = median of per-repetition ratios)")
     print("-" * len(header))
     for device, threads, med, per_rep, _ in rows:
         print(
-            f"{device:<6} {threads:>7} {med['ours']:>8.1f} {med['sb3']:>8.1f} {med['sb3+malloc']:>10.1f} "
-            f"{per_rep['sb3']:>9.2f} {per_rep['sb3+malloc']:>15.2f}"
+            f"{device:<6} {threads:>7} {med['ours']:>8.1f} {med['ours-1pool']:>10.1f} {med['sb3']:>8.1f} "
+            f"{med['sb3+malloc']:>10.1f} {per_rep['sb3']:>9.2f} {per_rep['sb3+malloc']:>15.2f} "
+            f"{per_rep['ours-1pool']:>10.2f}"
         )
     for device, threads, *_, rates in rows:
         raw = {k: [round(x) for x in v] for k, v in rates.items()}

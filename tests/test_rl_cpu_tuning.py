@@ -42,3 +42,24 @@ def test_tuned_allocator_has_almost_no_page_faults_per_update() -> None:
     tuned, untuned = faults(True), faults(False)
     assert tuned < 20, tuned
     assert untuned > 10 * max(tuned, 1.0), (tuned, untuned)
+
+
+@pytest.mark.parametrize(("threads", "intra_op", "split"), [(1, 1, False), (2, 1, True), (5, 2, True)])
+def test_learner_threads_splits_the_update_from_two_threads(threads: int, intra_op: int, split: bool) -> None:
+    import torch
+
+    from minitaur_hil.rl.cpu_tuning import learner_threads
+
+    before = torch.get_num_threads()
+    try:
+        assert learner_threads(threads) is split
+        assert torch.get_num_threads() == intra_op
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_learner_threads_refuses_zero() -> None:
+    from minitaur_hil.rl.cpu_tuning import learner_threads
+
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        learner_threads(0)

@@ -4,6 +4,7 @@ temperature, DroQ and the actor interval behave as configured."""
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -52,10 +53,12 @@ def reference_grads(agent: SACAgent, batch: Batch, gen_state: torch.Tensor) -> d
     }
 
 
+@pytest.mark.parametrize("split", [False, True], ids=["serial", "split"])
 @pytest.mark.parametrize("droq", [False, True])
-def test_single_backward_matches_separate_losses(droq: bool) -> None:
+def test_single_backward_matches_separate_losses(droq: bool, split: bool) -> None:
     cfg = small_cfg(critic_dropout=0.0, critic_layer_norm=droq)
-    agent = SACAgent(OBS, ACT, cfg, seed=0)
+    agent = SACAgent(OBS, ACT, cfg, seed=0, split_update=split)
+    assert agent.split_update is split
     for i in range(3):  # move away from the initial point so every term is non-trivial
         agent.update(make_batch(i))
     batch = make_batch(10)
@@ -72,6 +75,60 @@ def test_single_backward_matches_separate_losses(droq: bool) -> None:
         for g_ref, g in zip(grads, got[group], strict=True):
             assert g is not None
             torch.testing.assert_close(g, g_ref, rtol=1e-5, atol=1e-6, msg=group)
+
+
+@pytest.fixture
+def one_intra_op_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("interval", [1, 2])
+@pytest.mark.usefixtures("one_intra_op_thread")
+def test_split_update_is_bit_identical_to_the_serial_one(interval: int) -> None:
+    cfg = small_cfg(actor_update_interval=interval, alpha_lr=1e-2)
+    serial = SACAgent(OBS, ACT, cfg, seed=4)
+    split = SACAgent(OBS, ACT, cfg, seed=4, split_update=True)
+    try:
+        for i in range(6):
+            m_serial, m_split = serial.update(make_batch(i)), split.update(make_batch(i))
+            m_serial.pop("update_time_s"), m_split.pop("update_time_s")
+            assert m_serial.keys() == m_split.keys()
+            for key, value in m_serial.items():
+                assert value == m_split[key] or (math.isnan(value) and math.isnan(m_split[key])), key
+        assert split._policy_thread is not None  # the policy half did run on its own thread
+        for a, b in zip(
+            serial.state_dict()["actor"].values(), split.state_dict()["actor"].values(), strict=True
+        ):
+            assert torch.equal(a, b)
+        for a, b in zip(serial.critic_target.parameters(), split.critic_target.parameters(), strict=True):
+            assert torch.equal(a, b)
+        assert torch.equal(serial.log_alpha, split.log_alpha)
+        assert torch.equal(serial.generator.get_state(), split.generator.get_state())
+    finally:
+        split.close()
+        split.close()  # idempotent
+    assert split._policy_thread is None
+
+
+def test_split_update_propagates_an_error_of_the_policy_half(monkeypatch: pytest.MonkeyPatch) -> None:
+    agent = SACAgent(OBS, ACT, small_cfg(), seed=0, split_update=True)
+
+    def broken(*args: object) -> None:
+        raise FloatingPointError("policy half failed")
+
+    monkeypatch.setattr(agent, "_policy_half", broken)
+    with pytest.raises(FloatingPointError, match="policy half failed"):
+        agent.update(make_batch(0))
+    monkeypatch.undo()
+    assert math.isfinite(agent.update(make_batch(1))["actor_loss"])  # the agent goes on
+    agent.close()
+
+
+def test_split_update_stays_off_where_threads_would_reorder_dropout() -> None:
+    assert not SACAgent(OBS, ACT, small_cfg(critic_dropout=0.01), seed=0, split_update=True).split_update
 
 
 def test_targets_follow_by_polyak_tau() -> None:

@@ -41,3 +41,19 @@ def default_malloc() -> bool:
     """glibc's default thresholds again (for benchmarks that compare against untuned libraries)."""
     ok = _mallopt(_M_MMAP_THRESHOLD, _GLIBC_DEFAULT_THRESHOLD)
     return _mallopt(_M_TRIM_THRESHOLD, 2 * _GLIBC_DEFAULT_THRESHOLD) and ok
+
+
+def learner_threads(threads: int) -> bool:
+    """Give an SAC learner ``threads`` CPU threads; returns the agent's ``split_update``.
+
+    With 2 or more, the update's critic and policy halves run side by side on two threads, each op with
+    ``threads // 2`` intra-op threads: torch's own parallelism over the update's 256-wide matrices gains only
+    ~1.2x from a second core, the two halves ~1.45x (``scripts/bench_learner.py``). Sets torch's intra-op
+    thread count, which is process-wide.
+    """
+    import torch
+
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    torch.set_num_threads(max(1, threads // 2))
+    return threads >= 2

@@ -18,10 +18,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import torch
 
 from minitaur_hil.rl.checkpoint import load_checkpoint, save_checkpoint
 from minitaur_hil.rl.config import SACConfig
+from minitaur_hil.rl.cpu_tuning import learner_threads
 from minitaur_hil.rl.replay import ReplayBuffer
 from minitaur_hil.rl.sac import METRIC_KEYS, SACAgent
 
@@ -112,7 +112,8 @@ def train_gymnasium(
     :param cfg: SAC settings (paper defaults); ``learning_starts`` steps use uniform random actions.
     :param eval_every: evaluate every this many env steps (besides ``eval_at`` and the end of training).
     :param stop_at_return: stop early once an evaluation's mean return reaches this.
-    :param torch_threads: ``torch.set_num_threads`` for the run (None leaves it).
+    :param torch_threads: CPU threads of the learner (:func:`~minitaur_hil.rl.cpu_tuning.learner_threads`; None leaves
+        torch's setting).
     :param run_dir: if set, a checkpoint (agent, RNGs and the replay's contents) is written to
         ``run_dir/checkpoints/latest.pt`` every ``checkpoint_every_episodes`` episodes, per-episode metrics go
         to ``run_dir/metrics.csv``, and an existing checkpoint there is resumed: the run goes on from that
@@ -123,8 +124,7 @@ def train_gymnasium(
     import gymnasium as gym
 
     cfg = cfg if cfg is not None else SACConfig()
-    if torch_threads is not None:
-        torch.set_num_threads(torch_threads)
+    split = learner_threads(torch_threads) if torch_threads is not None else False
     env = gym.make(_env_id(env_id), **dict(env_kwargs or {}))
     eval_env = gym.make(_env_id(env_id), **dict(env_kwargs or {}))
     obs_space, act_space = env.observation_space, env.action_space
@@ -135,7 +135,7 @@ def train_gymnasium(
     obs_dim = int(np.prod(obs_space.shape))
     act_dim = int(np.prod(act_space.shape))
     scale = _ActionScaler(act_space.low.reshape(-1), act_space.high.reshape(-1))
-    agent = SACAgent(obs_dim, act_dim, cfg, device=device, seed=seed)
+    agent = SACAgent(obs_dim, act_dim, cfg, device=device, seed=seed, split_update=split)
     root = Path(run_dir) if run_dir is not None else None
     replay = ReplayBuffer(
         cfg.replay_capacity,
@@ -248,6 +248,7 @@ def train_gymnasium(
                     extra={"warmup_rng": warmup_rng.bit_generator.state, "env_id": env_id},
                 )
     finally:
+        agent.close()
         if csv_file is not None:
             csv_file.close()
         env.close()

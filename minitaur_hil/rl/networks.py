@@ -61,8 +61,12 @@ class GaussianActor(nn.Module):
         ``log(1 - tanh(u)^2)`` is computed as ``2 (log 2 - u - softplus(-2u))``, exact and stable for large |u|
         (SB3 adds 1e-6 inside the log instead, which biases the entropy of saturated actions).
         """
+        shape = (*obs.shape[:-1], self.act_dim)
+        return self.sample_from_noise(obs, torch.randn(shape, generator=generator, device=obs.device))
+
+    def sample_from_noise(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`sample` with its standard normal noise ``eps`` given (shape of the action batch)."""
         mean, log_std = self.forward(obs)
-        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         u = mean + log_std.exp() * eps
         gauss_logp = (-0.5 * eps.square() - log_std - _HALF_LOG_2PI).sum(-1)
         squash = (2.0 * (_LOG_2 - u - nnf.softplus(-2.0 * u))).sum(-1)

@@ -1,15 +1,19 @@
 """Soft actor-critic with automatic entropy adjustment (Algorithm 1 of Haarnoja et al. 2018).
 
-One update computes the three losses of the paper at the current parameters and takes one backward pass of
-their sum: the critic target is built under ``no_grad``, the policy loss sees the critics with detached weights
-and a detached alpha, and the temperature loss sees a detached log pi. Each parameter therefore receives exactly
-the gradient of its own objective, as with three separate backward passes, at about two thirds of the cost.
+One update computes the three losses of the paper at the current parameters in two independent halves: the
+critic half (the target under ``no_grad``, then J_Q) and the policy half (J_pi, which sees the critics with
+detached weights and a detached alpha, and J(alpha), which sees a detached log pi). The halves share no graph,
+so each parameter receives exactly the gradient of its own objective, as with three separate backward passes,
+at about two thirds of the cost; and with ``split_update`` the two halves run side by side on two threads,
+each with its own backward pass (torch's intra-op threads scale poorly on these small matrices: see
+:func:`minitaur_hil.rl.cpu_tuning.learner_threads`).
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -35,6 +39,20 @@ METRIC_KEYS = (
 )
 
 
+class _CriticHalf(NamedTuple):
+    loss: torch.Tensor
+    q: torch.Tensor  # (2, batch), detached
+    target_q: torch.Tensor
+    proj: torch.Tensor  # the critics' observation projection, for a policy half run after this one
+
+
+class _PolicyHalf(NamedTuple):
+    actor_loss: torch.Tensor
+    alpha_loss: torch.Tensor
+    entropy: torch.Tensor
+    q_pi: torch.Tensor
+
+
 def resolve_device(device: str | torch.device) -> torch.device:
     """``"auto"`` picks cuda when present; anything else is passed to torch.device."""
     if isinstance(device, str) and device == "auto":
@@ -52,6 +70,9 @@ class SACAgent:
     :param seed: seeds parameter initialisation and the agent's own sampling generator.
     :param tune_allocator: on CPU, raise glibc's malloc thresholds for the whole process (see cpu_tuning.py;
         ~20 % faster updates).
+    :param split_update: run the critic half and the policy half of each update on two threads (CPU, no
+        critic dropout: dropout masks come from torch's global generator, whose draws two threads would
+        interleave). Results are bit-identical to the serial update at the same intra-op thread count.
     """
 
     def __init__(
@@ -62,6 +83,7 @@ class SACAgent:
         device: str | torch.device = "cpu",
         seed: int | None = None,
         tune_allocator: bool = True,
+        split_update: bool = False,
     ) -> None:
         self.cfg = cfg if cfg is not None else SACConfig()
         self.obs_dim = obs_dim
@@ -105,6 +127,14 @@ class SACAgent:
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed if seed is not None else int(np.random.default_rng().integers(2**62)))
         self.num_updates = 0
+        self.split_update = split_update and self.device.type == "cpu" and self.cfg.critic_dropout == 0.0
+        self._policy_thread: ThreadPoolExecutor | None = None
+
+    def close(self) -> None:
+        """Stop the policy half's thread (idempotent; a later split update starts it again)."""
+        if self._policy_thread is not None:
+            self._policy_thread.shutdown(wait=True)
+            self._policy_thread = None
 
     @property
     def alpha(self) -> float:
@@ -140,60 +170,94 @@ class SACAgent:
         cfg = self.cfg
         obs, act, rew, next_obs, term = self._tensors(batch)
         do_actor = self.num_updates % cfg.actor_update_interval == 0
-        log_alpha = self.log_alpha
-        alpha = log_alpha.detach().exp()
-
-        with torch.no_grad():
-            next_a, next_logp = self.actor.sample(next_obs, self.generator)
-            q_next = self.critic_target(next_obs, next_a).min(dim=0).values
-            target_q = rew + cfg.gamma * (1.0 - term) * (q_next - alpha * next_logp)
-
-        proj = self.critic.project_obs(obs)  # shared by Q(s, a) and Q(s, pi(s))
-        q = self.critic.from_projection(proj, act)
-        # 0.5 * sum over both critics of the MSE (the paper's J_Q per critic; SB3's scaling).
-        critic_loss = 0.5 * (q - target_q).square().mean(dim=1).sum()
-        total = critic_loss
-        if do_actor:
-            a_pi, logp = self.actor.sample(obs, self.generator)
-            q_pi = self.critic.from_projection(proj.detach(), a_pi, detach_weights=True).min(dim=0).values
-            actor_loss = (alpha * logp - q_pi).mean()
-            gap = logp.detach() + self.target_entropy
-            if cfg.alpha_loss == "log_alpha":
-                alpha_loss = -(log_alpha * gap).mean()
-            else:
-                alpha_loss = -(log_alpha.exp() * gap).mean()
-            total = total + actor_loss + alpha_loss
-            entropy = -logp.detach().mean()
-            q_pi_mean = q_pi.detach().mean()
-        else:
-            nan = torch.full((), float("nan"), device=self.device)
-            actor_loss = alpha_loss = entropy = q_pi_mean = nan
+        alpha = self.log_alpha.detach().exp()
+        # The noise of both halves is drawn here, in one order, so that threads cannot reorder the generator.
+        shape = (obs.shape[0], self.act_dim)
+        noise_next = torch.randn(shape, generator=self.generator, device=self.device)
+        noise_pi = torch.randn(shape, generator=self.generator, device=self.device) if do_actor else None
 
         self.optimizer.zero_grad()
-        total.backward()
-        self.optimizer.step(None if do_actor else ("critic",))
+        policy: _PolicyHalf | None = None
+        if noise_pi is not None and self.split_update:
+            if self._policy_thread is None:
+                self._policy_thread = ThreadPoolExecutor(1, thread_name_prefix="sac-policy-half")
+            pending: Future[_PolicyHalf] = self._policy_thread.submit(self._policy_half, obs, noise_pi, alpha)
+            try:
+                critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha)
+            finally:
+                policy = pending.result()  # never leave the other half running into the next update
+        else:
+            critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha)
+            if noise_pi is not None:
+                policy = self._policy_half(obs, noise_pi, alpha, critic.proj)
+        self.optimizer.step(None if policy is not None else ("critic",))
         with torch.no_grad():
             self._target_flat.lerp_(self._critic_flat, cfg.tau)
         self.num_updates += 1
 
-        qd = q.detach()
+        nan = torch.full((), float("nan"), device=self.device)
         values = torch.stack(
             [
-                critic_loss.detach(),
-                actor_loss.detach(),
-                alpha_loss.detach(),
+                critic.loss.detach(),
+                nan if policy is None else policy.actor_loss,
+                nan if policy is None else policy.alpha_loss,
                 alpha,
-                entropy,
+                nan if policy is None else policy.entropy,
                 torch.tensor(self.target_entropy, device=self.device),
-                qd[0].mean(),
-                qd[1].mean(),
-                q_pi_mean,
-                target_q.mean(),
+                critic.q[0].mean(),
+                critic.q[1].mean(),
+                nan if policy is None else policy.q_pi,
+                critic.target_q.mean(),
             ]
         ).tolist()  # one host sync per update for all metrics
         metrics = dict(zip(METRIC_KEYS, values, strict=True))
         metrics["update_time_s"] = time.perf_counter() - t0
         return metrics
+
+    def _critic_half(
+        self,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        rew: torch.Tensor,
+        next_obs: torch.Tensor,
+        term: torch.Tensor,
+        noise_next: torch.Tensor,
+        alpha: torch.Tensor,
+    ) -> _CriticHalf:
+        """J_Q and its backward pass (gradients reach the critics only)."""
+        with torch.no_grad():
+            next_a, next_logp = self.actor.sample_from_noise(next_obs, noise_next)
+            q_next = self.critic_target(next_obs, next_a).min(dim=0).values
+            target_q = rew + self.cfg.gamma * (1.0 - term) * (q_next - alpha * next_logp)
+        proj = self.critic.project_obs(obs)  # shared by Q(s, a) and, in a serial update, Q(s, pi(s))
+        q = self.critic.from_projection(proj, act)
+        # 0.5 * sum over both critics of the MSE (the paper's J_Q per critic; SB3's scaling).
+        loss = 0.5 * (q - target_q).square().mean(dim=1).sum()
+        loss.backward()
+        return _CriticHalf(loss.detach(), q.detach(), target_q, proj.detach())
+
+    def _policy_half(
+        self, obs: torch.Tensor, noise: torch.Tensor, alpha: torch.Tensor, proj: torch.Tensor | None = None
+    ) -> _PolicyHalf:
+        """J_pi and J(alpha) and their backward pass (gradients reach the policy and log alpha only).
+
+        ``proj`` is the critic half's observation projection; without it (the halves run side by side) it is
+        computed again here, from the same weights, so the result is the same.
+        """
+        a_pi, logp = self.actor.sample_from_noise(obs, noise)
+        if proj is None:
+            proj = self.critic.project_obs(obs, detach_weights=True)
+        q_pi = self.critic.from_projection(proj, a_pi, detach_weights=True).min(dim=0).values
+        actor_loss = (alpha * logp - q_pi).mean()
+        gap = logp.detach() + self.target_entropy
+        if self.cfg.alpha_loss == "log_alpha":
+            alpha_loss = -(self.log_alpha * gap).mean()
+        else:
+            alpha_loss = -(self.log_alpha.exp() * gap).mean()
+        torch.autograd.backward(actor_loss + alpha_loss)
+        return _PolicyHalf(
+            actor_loss.detach(), alpha_loss.detach(), -logp.detach().mean(), q_pi.detach().mean()
+        )
 
     def state_dict(self) -> dict[str, Any]:
         """Everything the agent needs to resume exactly: weights, targets, log alpha, optimiser, generator."""

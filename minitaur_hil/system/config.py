@@ -47,7 +47,12 @@ class TrainConfig(BaseModel):
         "pass a multiple of this (the learning curve of `evaluate --checkpoints`); 0 = never",
     )
     device: Literal["cpu", "cuda", "auto"] = "cpu"
-    torch_threads: int | None = Field(default=None, ge=1, le=256, description="torch intra-op threads")
+    torch_threads: int | None = Field(
+        default=None,
+        ge=1,
+        le=256,
+        description="CPU threads of the learner (2 or more: the update's two halves run side by side, rl.cpu_tuning.learner_threads)",
+    )
     sac: SACConfig = Field(
         default_factory=SACConfig,
         description="the [sac] table: overrides of minitaur_hil.rl.config.SACConfig's paper defaults",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,8 +162,7 @@ class Learner:
     """
 
     def __init__(self, run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool = False) -> None:
-        import torch
-
+        from minitaur_hil.rl.cpu_tuning import learner_threads
         from minitaur_hil.rl.replay import ReplayBuffer
         from minitaur_hil.rl.sac import SACAgent
 
@@ -171,9 +171,12 @@ class Learner:
         self.train = train
         self.limits = EpisodeLimits.for_robot(robot)
         self.sac_cfg = train.sac_config()
-        if train.torch_threads is not None:
-            torch.set_num_threads(train.torch_threads)
-        self.agent = SACAgent(INPUT_DIM, ACT_DIM, self.sac_cfg, device=train.device, seed=train.seed)
+        # Unset, the learner has every core (the sync schedule alternates it with collection; the overlapped
+        # one sets torch_threads to leave the collector a core: learner_process.py).
+        split = learner_threads(train.torch_threads or os.cpu_count() or 1)
+        self.agent = SACAgent(
+            INPUT_DIM, ACT_DIM, self.sac_cfg, device=train.device, seed=train.seed, split_update=split
+        )
         self.inbox = Inbox(run.replay)
         self.replay = ReplayBuffer(self.sac_cfg.replay_capacity, INPUT_DIM, ACT_DIM, seed=train.seed + 1)
         self.counters: dict[str, int] = {
@@ -430,6 +433,7 @@ class Learner:
         self.counters.update(counters)
 
     def close(self) -> None:
+        self.agent.close()
         for csv_log in (self.episodes_log, self.updates_log):
             try:
                 csv_log.close()

@@ -69,10 +69,8 @@ def _serve(conn: Connection, run_root: str, robot_json: dict[str, Any], train_js
     if train_json.get("torch_threads") is None:
         import os
 
-        import torch
-
         # The collector (physics) keeps one core busy: the learner takes the rest, at least one.
-        torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
+        train_json = {**train_json, "torch_threads": max(1, (os.cpu_count() or 2) - 1)}
     try:
         learner = Learner(
             RunDir(Path(run_root)),
