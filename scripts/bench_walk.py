@@ -4,6 +4,7 @@ evaluates every kept policy snapshot deterministically with `minitaur-hil evalua
     python scripts/bench_walk.py --seeds 0 1 2 --steps 160000 --runs runs/walk      # train (or resume), evaluate
     python scripts/bench_walk.py --seeds 0 1 2 --steps 160000 --runs runs/walk --no-train   # evaluate only
     python scripts/bench_walk.py --seeds 0 1 2 --steps 20000 --runs runs/droq --config droq.toml  # [sac] overrides
+    python scripts/bench_walk.py --steps 80000 --runs runs/walk-overlap --schedule overlap --baseline runs/walk
 
 Each seed is a `minitaur-hil train` process (run dir RUNS/seed-N, log RUNS/seed-N.log; an existing run is
 resumed, so a sweep cut short goes on where it stopped). The training settings are RUNS/train.toml: one torch
@@ -21,6 +22,7 @@ import csv
 import json
 import math
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -165,6 +167,46 @@ def summarise(runs: Path, seeds: list[int], target: float, milestones: tuple[int
     return "\n".join(lines)
 
 
+def milestone_speeds(runs: Path, seeds: list[int], milestone: int) -> list[float]:
+    """Each seed's evaluated upright speed at ``milestone`` (NaN where a seed has no snapshot there)."""
+    speeds = []
+    for seed in seeds:
+        path = runs / f"seed-{seed}" / "evaluation.json"
+        reports = json.loads(path.read_text(encoding="utf-8")) if path.exists() else []
+        speeds.append(at_milestone(snapshot_speeds(reports), milestone))
+    return speeds
+
+
+def compare(runs: Path, baseline: Path, seeds: list[int], milestones: tuple[int, ...]) -> str:
+    """This sweep against a baseline sweep (same seeds) at each milestone: means, seed spreads, difference.
+
+    The seed spread is the sample standard deviation over seeds; "difference / spread" divides the difference
+    of the means by the pooled spread of the two sweeps, so values within about +-1 are seed noise.
+    """
+    lines = [
+        (
+            f"| steps | {runs.name} mean (sd) | {baseline.name} mean (sd) | difference | difference / pooled sd |"
+            " per seed (this, baseline) |"
+        ),
+        "|---|---|---|---|---|---|",
+    ]
+    for m in milestones:
+        this, base = milestone_speeds(runs, seeds, m), milestone_speeds(baseline, seeds, m)
+        if any(math.isnan(v) for v in this + base):
+            lines.append(f"| {m // 1000}k | - | - | - | - | not reached by every seed |")
+            continue
+        sd_this, sd_base = statistics.stdev(this), statistics.stdev(base)
+        pooled = math.sqrt((sd_this**2 + sd_base**2) / 2)
+        diff = statistics.mean(this) - statistics.mean(base)
+        pairs = ", ".join(f"{a:.3f}/{b:.3f}" for a, b in zip(this, base, strict=True))
+        ratio = diff / pooled if pooled > 0 else math.nan
+        lines.append(
+            f"| {m // 1000}k | {statistics.mean(this):.3f} ({sd_this:.3f}) | {statistics.mean(base):.3f} "
+            f"({sd_base:.3f}) | {diff:+.3f} | {fmt(ratio, '+.2f')} | {pairs} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -180,6 +222,8 @@ def main() -> None:
     parser.add_argument("--target", type=float, default=0.32, help="speed to reach, m/s (the paper's 0.32)")
     parser.add_argument("--schedule", choices=("sync", "overlap"), default="sync",
                         help="train's schedule: the paper's alternating one (default) or overlapped")  # fmt: skip
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="another sweep's folder (same seeds): also print this sweep against it")  # fmt: skip
     parser.add_argument("--no-train", action="store_true", help="evaluate and tabulate the runs as they are")
     parser.add_argument("--no-eval", action="store_true", help="tabulate the existing evaluation.json files")
     args = parser.parse_args()
@@ -200,6 +244,9 @@ def main() -> None:
             list(pool.map(lambda s: evaluate(args.runs, s, args.eval_episodes), args.seeds))
     milestones = tuple(m for m in MILESTONES if m <= args.steps) or (args.steps,)
     print(summarise(args.runs, args.seeds, args.target, milestones))
+    if args.baseline is not None:
+        print(f"\n{args.runs} against {args.baseline}:\n")
+        print(compare(args.runs, args.baseline, args.seeds, milestones))
     print(f"\nbench_walk wall time {time.monotonic() - started:.0f} s")
 
 
