@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import copy
 
+import pytest
 import torch
 
 from minitaur_hil.rl.flat_adam import FlatAdam, flatten_parameters
 
 
-def test_matches_torch_adam_bit_for_bit() -> None:
+@pytest.mark.parametrize("fused", [False, True], ids=["elementwise", "fused"])
+def test_matches_torch_adam_bit_for_bit(fused: bool) -> None:
     torch.manual_seed(0)
     net = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.ReLU(), torch.nn.Linear(7, 1))
     head = torch.nn.Linear(5, 2)
@@ -18,13 +20,14 @@ def test_matches_torch_adam_bit_for_bit() -> None:
         [
             {"params": list(ref_net.parameters()), "lr": 1e-2},
             {"params": list(ref_head.parameters()), "lr": 3e-3},
-        ]
+        ],
+        fused=fused,
     )
     flat, grad, segs = flatten_parameters(
         [("net", list(net.parameters())), ("head", list(head.parameters()))]
     )
     segs[0].lr, segs[1].lr = 1e-2, 3e-3
-    opt = FlatAdam(flat, grad, segs)
+    opt = FlatAdam(flat, grad, segs, fused=fused)
     assert flat.numel() == sum(p.numel() for p in [*net.parameters(), *head.parameters()])
     for i in range(25):
         x = torch.randn(16, 5)

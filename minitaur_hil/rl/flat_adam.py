@@ -82,6 +82,9 @@ class FlatAdam:
     :param flat: parameter buffer (from :func:`flatten_parameters`).
     :param grad: gradient buffer bound to the parameters' ``.grad``.
     :param segments: named slices with their learning rates.
+    :param fused: one torch fused-Adam kernel per segment run (``torch.optim.Adam(fused=True)``'s, bit for bit)
+        instead of six elementwise passes: ~5 % of an SAC update on one CPU thread. ``None`` fuses where this
+        torch has the kernel (2.4 and later on CPU).
     """
 
     def __init__(
@@ -91,7 +94,9 @@ class FlatAdam:
         segments: Sequence[Segment],
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
+        fused: bool | None = None,
     ) -> None:
+        self.fused = hasattr(torch, "_fused_adam_") if fused is None else fused
         self.flat = flat
         self.grad = grad
         self.segments = list(segments)
@@ -123,6 +128,13 @@ class FlatAdam:
             for run in runs:
                 lo, hi, lr, t = run[0].start, run[-1].end, run[0].lr, run[0].step
                 g, m, v, p = (x[lo:hi] for x in (self.grad, self.exp_avg, self.exp_avg_sq, self.flat))
+                if self.fused:
+                    step = torch.tensor(float(t), device=p.device)
+                    torch._fused_adam_(
+                        [p], [g], [m], [v], [], [step], amsgrad=False, lr=lr, beta1=beta1, beta2=beta2,
+                        weight_decay=0.0, eps=self.eps, maximize=False,
+                    )  # fmt: skip
+                    continue
                 m.lerp_(g, 1.0 - beta1)  # m = b1 m + (1 - b1) g, as torch's Adam writes it
                 v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
                 bias1 = 1.0 - beta1**t
