@@ -4,7 +4,9 @@ temperature, DroQ and the actor interval behave as configured."""
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -124,6 +126,21 @@ def test_split_update_propagates_an_error_of_the_policy_half(monkeypatch: pytest
         agent.update(make_batch(0))
     monkeypatch.undo()
     assert math.isfinite(agent.update(make_batch(1))["actor_loss"])  # the agent goes on
+
+    def slow_policy_half(*args: Any) -> Any:
+        time.sleep(0.2)
+        finished.append(True)
+        return half(*args)
+
+    def broken_critic_half(*args: object) -> None:
+        raise FloatingPointError("critic half failed")
+
+    half, finished = agent._policy_half, list[bool]()
+    monkeypatch.setattr(agent, "_policy_half", slow_policy_half)
+    monkeypatch.setattr(agent, "_critic_half", broken_critic_half)
+    with pytest.raises(FloatingPointError, match="critic half failed"):
+        agent.update(make_batch(2))
+    assert finished == [True]  # the policy half had ended before the error left update()
     agent.close()
 
 

@@ -12,7 +12,7 @@ each with its own backward pass (torch's intra-op threads scale poorly on these 
 from __future__ import annotations
 
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -184,8 +184,10 @@ class SACAgent:
             pending: Future[_PolicyHalf] = self._policy_thread.submit(self._policy_half, obs, noise_pi, alpha)
             try:
                 critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha)
-            finally:
-                policy = pending.result()  # never leave the other half running into the next update
+            except BaseException:
+                wait([pending])  # never leave the other half running into the next update
+                raise
+            policy = pending.result()
         else:
             critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha)
             if noise_pi is not None:
