@@ -47,9 +47,9 @@ def learner_threads(threads: int) -> bool:
     """Give an SAC learner ``threads`` CPU threads; returns the agent's ``split_update``.
 
     With 2 or more, the update's critic and policy halves run side by side on two threads, each op with
-    ``threads // 2`` intra-op threads: torch's own parallelism over the update's 256-wide matrices gains only
-    ~1.2x from a second core, the two halves ~1.45x (``scripts/bench_learner.py``). Sets torch's intra-op
-    thread count, which is process-wide.
+    ``threads // 2`` intra-op threads: on 2 cores torch's own parallelism over the update's 256-wide matrices
+    gave 1.33x the 1-thread updates/s, the two halves 1.61x (``scripts/bench_learner.py --threads 1,2``, idle).
+    Sets torch's intra-op thread count, which is process-wide.
     """
     import torch
 
