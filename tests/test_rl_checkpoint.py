@@ -17,8 +17,8 @@ from minitaur_hil.rl.replay import ReplayBuffer
 from minitaur_hil.rl.sac import SACAgent
 
 # One worker script for all three runs. Episodes come from numpy's global RNG and the critics use dropout
-# (torch's global RNG), so a resume that forgot either RNG state, the sampler state, the agent's generator,
-# the optimiser moments or log alpha would diverge.
+# (masks from the agent's generator), so a resume that forgot numpy's RNG state, the sampler state, the agent's
+# generator, the optimiser moments or log alpha would diverge.
 WORKER = textwrap.dedent(
     """
     import random, sys

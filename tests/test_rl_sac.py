@@ -40,13 +40,17 @@ def reference_grads(agent: SACAgent, batch: Batch, gen_state: torch.Tensor) -> d
     gen = torch.Generator().set_state(gen_state)
     obs, act, rew, nobs, term = (torch.as_tensor(x) for x in batch[:5])
     alpha = agent.log_alpha.detach().exp()
+    # The agent's order of draws: both action noises, then the masks of target, J_Q and J_pi.
+    noise_next, noise_pi = torch.randn(B, ACT, generator=gen), torch.randn(B, ACT, generator=gen)
+    m_target, m_q, m_pi = (agent.critic.dropout_masks(B, gen) for _ in range(3))
     with torch.no_grad():
-        na, nlogp = agent.actor.sample(nobs, gen)
-        y = rew + agent.cfg.gamma * (1 - term) * (agent.critic_target(nobs, na).min(0).values - alpha * nlogp)
-    q = agent.critic(obs, act)
+        na, nlogp = agent.actor.sample_from_noise(nobs, noise_next)
+        q_next = agent.critic_target(nobs, na, masks=m_target).min(0).values
+        y = rew + agent.cfg.gamma * (1 - term) * (q_next - alpha * nlogp)
+    q = agent.critic(obs, act, masks=m_q)
     critic_loss = 0.5 * ((q[0] - y).square().mean() + (q[1] - y).square().mean())
-    a_pi, logp = agent.actor.sample(obs, gen)
-    actor_loss = (alpha * logp - agent.critic(obs, a_pi).min(0).values).mean()
+    a_pi, logp = agent.actor.sample_from_noise(obs, noise_pi)
+    actor_loss = (alpha * logp - agent.critic(obs, a_pi, masks=m_pi).min(0).values).mean()
     alpha_loss = -(agent.log_alpha * (logp.detach() + agent.target_entropy)).mean()
     return {
         "critic": list(torch.autograd.grad(critic_loss, list(agent.critic.parameters()))),
@@ -58,7 +62,8 @@ def reference_grads(agent: SACAgent, batch: Batch, gen_state: torch.Tensor) -> d
 @pytest.mark.parametrize("split", [False, True], ids=["serial", "split"])
 @pytest.mark.parametrize("droq", [False, True])
 def test_single_backward_matches_separate_losses(droq: bool, split: bool) -> None:
-    cfg = small_cfg(critic_dropout=0.0, critic_layer_norm=droq)
+    # A large dropout rate, so that a mask applied in the wrong place changes every gradient.
+    cfg = small_cfg(critic_dropout=0.2 if droq else 0.0, critic_layer_norm=droq)
     agent = SACAgent(OBS, ACT, cfg, seed=0, split_update=split)
     assert agent.split_update is split
     for i in range(3):  # move away from the initial point so every term is non-trivial
@@ -87,10 +92,11 @@ def one_intra_op_thread() -> Iterator[None]:
     torch.set_num_threads(before)
 
 
+@pytest.mark.parametrize("dropout", [0.0, 0.1], ids=["sac", "droq"])
 @pytest.mark.parametrize("interval", [1, 2])
 @pytest.mark.usefixtures("one_intra_op_thread")
-def test_split_update_is_bit_identical_to_the_serial_one(interval: int) -> None:
-    cfg = small_cfg(actor_update_interval=interval, alpha_lr=1e-2)
+def test_split_update_is_bit_identical_to_the_serial_one(interval: int, dropout: float) -> None:
+    cfg = small_cfg(actor_update_interval=interval, alpha_lr=1e-2, critic_dropout=dropout)
     serial = SACAgent(OBS, ACT, cfg, seed=4)
     split = SACAgent(OBS, ACT, cfg, seed=4, split_update=True)
     try:
@@ -144,8 +150,24 @@ def test_split_update_propagates_an_error_of_the_policy_half(monkeypatch: pytest
     agent.close()
 
 
-def test_split_update_stays_off_where_threads_would_reorder_dropout() -> None:
-    assert not SACAgent(OBS, ACT, small_cfg(critic_dropout=0.01), seed=0, split_update=True).split_update
+def test_dropout_masks_come_from_the_agents_generator_only() -> None:
+    """Two DroQ agents of one seed agree whatever torch's global generator does; the global one is not drawn."""
+    cfg = small_cfg(critic_dropout=0.1, critic_layer_norm=True)
+    a, b = SACAgent(OBS, ACT, cfg, seed=3), SACAgent(OBS, ACT, cfg, seed=3)
+    torch.manual_seed(0)
+    global_before = torch.get_rng_state()
+    m_a = a.update(make_batch(0))
+    assert torch.equal(torch.get_rng_state(), global_before)
+    torch.manual_seed(12345)
+    m_b = b.update(make_batch(0))
+    m_a.pop("update_time_s"), m_b.pop("update_time_s")
+    assert m_a == m_b
+    masks = a.critic.dropout_masks(4096, a.generator)
+    assert masks is not None and len(masks) == 2
+    assert torch.unique(masks[0]).tolist() == [0.0, pytest.approx(1 / 0.9)]
+    assert float((masks[0] == 0).float().mean()) == pytest.approx(0.1, abs=0.01)
+    with pytest.raises(ValueError, match="need the masks"):
+        a.critic(torch.zeros(2, OBS), torch.zeros(2, ACT))
 
 
 def test_targets_follow_by_polyak_tau() -> None:

@@ -83,7 +83,10 @@ class TwinCritic(nn.Module):
     observation columns in the policy loss: about 8 % fewer FLOPs per update than concatenating (s, a).
 
     With ``dropout > 0`` and ``layer_norm`` each hidden layer is Linear -> Dropout -> LayerNorm -> ReLU, the
-    DroQ critic (Hiraoka et al. 2022, used by "A Walk in the Park").
+    DroQ critic (Hiraoka et al. 2022, used by "A Walk in the Park"). The dropout masks are arguments, drawn by
+    :meth:`dropout_masks` from the caller's generator rather than from torch's global one: the agent then owns
+    every random draw of an update (its checkpoint holds them all), and draws them in one fixed order before
+    the two halves of the update run side by side on two threads.
     """
 
     def __init__(
@@ -99,6 +102,7 @@ class TwinCritic(nn.Module):
         self.n_critics = n_critics
         self.dropout = dropout
         self.layer_norm = layer_norm
+        self.hidden_sizes = hidden_sizes
         n, h1 = n_critics, hidden_sizes[0]
         # Same initialisation as nn.Linear: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.
         bound = 1.0 / math.sqrt(obs_dim + act_dim)
@@ -118,6 +122,20 @@ class TwinCritic(nn.Module):
                 self.ln_scales.append(nn.Parameter(torch.ones(n, 1, h)))
                 self.ln_shifts.append(nn.Parameter(torch.zeros(n, 1, h)))
 
+    def dropout_masks(self, batch: int, generator: torch.Generator | None) -> list[torch.Tensor] | None:
+        """Inverted-dropout masks for one evaluation of both critics (one per hidden layer, (n_critics, batch,
+        H_k), entries 0 or 1 / (1 - p)); None without dropout."""
+        if self.dropout == 0.0:
+            return None
+        keep = 1.0 - self.dropout
+        device = self.obs_weight.device
+        return [
+            torch.empty(self.n_critics, batch, h, device=device)
+            .bernoulli_(keep, generator=generator)
+            .div_(keep)
+            for h in self.hidden_sizes
+        ]
+
     def project_obs(self, obs: torch.Tensor, detach_weights: bool = False) -> torch.Tensor:
         """The observation part of the first layer (bias included), shape (n_critics, batch, H1)."""
         w: torch.Tensor = self.obs_weight
@@ -127,24 +145,37 @@ class TwinCritic(nn.Module):
         return torch.addmm(b, obs, w).view(obs.shape[0], self.n_critics, -1).transpose(0, 1)
 
     def from_projection(
-        self, proj: torch.Tensor, act: torch.Tensor, detach_weights: bool = False
+        self,
+        proj: torch.Tensor,
+        act: torch.Tensor,
+        detach_weights: bool = False,
+        masks: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """Q values of shape (n_critics, batch) from :meth:`project_obs` output and the actions."""
+        """Q values of shape (n_critics, batch) from :meth:`project_obs` output and the actions.
+
+        ``masks`` (from :meth:`dropout_masks`) is required when the critics use dropout.
+        """
+        if masks is None and self.dropout > 0.0:
+            raise ValueError(f"critics with dropout {self.dropout} need the masks of dropout_masks()")
+        if masks is not None and len(masks) != len(self.hidden_sizes):
+            raise ValueError(f"{len(masks)} dropout masks for {len(self.hidden_sizes)} hidden layers")
         wa = self.act_weight.detach() if detach_weights else self.act_weight
         h = torch.baddbmm(proj, act.unsqueeze(0).expand(self.n_critics, *act.shape), wa)
-        h = self._activate(h, 0, detach_weights)
+        h = self._activate(h, 0, detach_weights, masks)
         last = len(self.weights) - 1
         for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if detach_weights:
                 w, b = w.detach(), b.detach()
             h = torch.baddbmm(b, h, w)
             if k < last:
-                h = self._activate(h, k + 1, detach_weights)
+                h = self._activate(h, k + 1, detach_weights, masks)
         return h.squeeze(-1)
 
-    def _activate(self, h: torch.Tensor, layer: int, detach_weights: bool) -> torch.Tensor:
-        if self.dropout > 0.0:
-            h = nnf.dropout(h, self.dropout, training=True)
+    def _activate(
+        self, h: torch.Tensor, layer: int, detach_weights: bool, masks: list[torch.Tensor] | None
+    ) -> torch.Tensor:
+        if masks is not None:
+            h = h * masks[layer]
         if self.layer_norm:
             g, s = self.ln_scales[layer], self.ln_shifts[layer]
             if detach_weights:
@@ -152,10 +183,16 @@ class TwinCritic(nn.Module):
             h = nnf.layer_norm(h, h.shape[-1:]) * g + s
         return nnf.relu(h)
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor, detach_weights: bool = False) -> torch.Tensor:
+    def forward(
+        self,
+        obs: torch.Tensor,
+        act: torch.Tensor,
+        detach_weights: bool = False,
+        masks: list[torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """Q values of shape (n_critics, batch).
 
         ``detach_weights`` evaluates the critics as constants of the graph: gradients reach the action (for the
         policy loss) but not the critic parameters, so one backward pass can serve all three SAC losses.
         """
-        return self.from_projection(self.project_obs(obs, detach_weights), act, detach_weights)
+        return self.from_projection(self.project_obs(obs, detach_weights), act, detach_weights, masks)

@@ -46,6 +46,14 @@ class _CriticHalf(NamedTuple):
     proj: torch.Tensor  # the critics' observation projection, for a policy half run after this one
 
 
+class _Masks(NamedTuple):
+    """The critics' dropout masks of one update (all None without dropout)."""
+
+    target: list[torch.Tensor] | None  # target critics at (s', a')
+    critic: list[torch.Tensor] | None  # critics at (s, a), in J_Q
+    policy: list[torch.Tensor] | None  # critics at (s, pi(s)), in J_pi; None in critic-only updates
+
+
 class _PolicyHalf(NamedTuple):
     actor_loss: torch.Tensor
     alpha_loss: torch.Tensor
@@ -70,9 +78,8 @@ class SACAgent:
     :param seed: seeds parameter initialisation and the agent's own sampling generator.
     :param tune_allocator: on CPU, raise glibc's malloc thresholds for the whole process (see cpu_tuning.py;
         ~20 % faster updates).
-    :param split_update: run the critic half and the policy half of each update on two threads (CPU, no
-        critic dropout: dropout masks come from torch's global generator, whose draws two threads would
-        interleave). Results are bit-identical to the serial update at the same intra-op thread count.
+    :param split_update: run the critic half and the policy half of each update on two threads (CPU).
+        Results are bit-identical to the serial update at the same intra-op thread count.
     """
 
     def __init__(
@@ -127,7 +134,7 @@ class SACAgent:
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed if seed is not None else int(np.random.default_rng().integers(2**62)))
         self.num_updates = 0
-        self.split_update = split_update and self.device.type == "cpu" and self.cfg.critic_dropout == 0.0
+        self.split_update = split_update and self.device.type == "cpu"
         self._policy_thread: ThreadPoolExecutor | None = None
 
     def close(self) -> None:
@@ -171,27 +178,36 @@ class SACAgent:
         obs, act, rew, next_obs, term = self._tensors(batch)
         do_actor = self.num_updates % cfg.actor_update_interval == 0
         alpha = self.log_alpha.detach().exp()
-        # The noise of both halves is drawn here, in one order, so that threads cannot reorder the generator.
-        shape = (obs.shape[0], self.act_dim)
-        noise_next = torch.randn(shape, generator=self.generator, device=self.device)
-        noise_pi = torch.randn(shape, generator=self.generator, device=self.device) if do_actor else None
+        # Every random draw of both halves (action noise, dropout masks) is made here, in one order, so that
+        # threads cannot reorder the generator.
+        gen, n = self.generator, obs.shape[0]
+        shape = (n, self.act_dim)
+        noise_next = torch.randn(shape, generator=gen, device=self.device)
+        noise_pi = torch.randn(shape, generator=gen, device=self.device) if do_actor else None
+        masks = _Masks(
+            self.critic.dropout_masks(n, gen),
+            self.critic.dropout_masks(n, gen),
+            self.critic.dropout_masks(n, gen) if do_actor else None,
+        )
 
         self.optimizer.zero_grad()
         policy: _PolicyHalf | None = None
         if noise_pi is not None and self.split_update:
             if self._policy_thread is None:
                 self._policy_thread = ThreadPoolExecutor(1, thread_name_prefix="sac-policy-half")
-            pending: Future[_PolicyHalf] = self._policy_thread.submit(self._policy_half, obs, noise_pi, alpha)
+            pending: Future[_PolicyHalf] = self._policy_thread.submit(
+                self._policy_half, obs, noise_pi, alpha, masks.policy
+            )
             try:
-                critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha)
+                critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha, masks)
             except BaseException:
                 wait([pending])  # never leave the other half running into the next update
                 raise
             policy = pending.result()
         else:
-            critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha)
+            critic = self._critic_half(obs, act, rew, next_obs, term, noise_next, alpha, masks)
             if noise_pi is not None:
-                policy = self._policy_half(obs, noise_pi, alpha, critic.proj)
+                policy = self._policy_half(obs, noise_pi, alpha, masks.policy, critic.proj)
         self.optimizer.step(None if policy is not None else ("critic",))
         with torch.no_grad():
             self._target_flat.lerp_(self._critic_flat, cfg.tau)
@@ -225,21 +241,27 @@ class SACAgent:
         term: torch.Tensor,
         noise_next: torch.Tensor,
         alpha: torch.Tensor,
+        masks: _Masks,
     ) -> _CriticHalf:
         """J_Q and its backward pass (gradients reach the critics only)."""
         with torch.no_grad():
             next_a, next_logp = self.actor.sample_from_noise(next_obs, noise_next)
-            q_next = self.critic_target(next_obs, next_a).min(dim=0).values
+            q_next = self.critic_target(next_obs, next_a, masks=masks.target).min(dim=0).values
             target_q = rew + self.cfg.gamma * (1.0 - term) * (q_next - alpha * next_logp)
         proj = self.critic.project_obs(obs)  # shared by Q(s, a) and, in a serial update, Q(s, pi(s))
-        q = self.critic.from_projection(proj, act)
+        q = self.critic.from_projection(proj, act, masks=masks.critic)
         # 0.5 * sum over both critics of the MSE (the paper's J_Q per critic; SB3's scaling).
         loss = 0.5 * (q - target_q).square().mean(dim=1).sum()
         loss.backward()
         return _CriticHalf(loss.detach(), q.detach(), target_q, proj.detach())
 
     def _policy_half(
-        self, obs: torch.Tensor, noise: torch.Tensor, alpha: torch.Tensor, proj: torch.Tensor | None = None
+        self,
+        obs: torch.Tensor,
+        noise: torch.Tensor,
+        alpha: torch.Tensor,
+        masks: list[torch.Tensor] | None,
+        proj: torch.Tensor | None = None,
     ) -> _PolicyHalf:
         """J_pi and J(alpha) and their backward pass (gradients reach the policy and log alpha only).
 
@@ -249,7 +271,7 @@ class SACAgent:
         a_pi, logp = self.actor.sample_from_noise(obs, noise)
         if proj is None:
             proj = self.critic.project_obs(obs, detach_weights=True)
-        q_pi = self.critic.from_projection(proj, a_pi, detach_weights=True).min(dim=0).values
+        q_pi = self.critic.from_projection(proj, a_pi, detach_weights=True, masks=masks).min(dim=0).values
         actor_loss = (alpha * logp - q_pi).mean()
         gap = logp.detach() + self.target_entropy
         if self.cfg.alpha_loss == "log_alpha":
