@@ -1,7 +1,8 @@
-"""The malloc tuning removes the per-update page faults that fresh mmaps of activation buffers cost."""
+"""CPU tuning: malloc thresholds that remove the per-update page faults, and the learner's thread count."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -63,3 +64,16 @@ def test_learner_threads_refuses_zero() -> None:
 
     with pytest.raises(ValueError, match="threads must be >= 1"):
         learner_threads(0)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this platform")
+def test_available_cores_follows_the_affinity_mask_not_the_machine() -> None:
+    from minitaur_hil.rl.cpu_tuning import available_cores
+
+    before = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(before)})  # as taskset -c or a 1-CPU container would
+        assert available_cores() == 1
+    finally:
+        os.sched_setaffinity(0, before)
+    assert available_cores() == len(before)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
 
 _M_TRIM_THRESHOLD = -1
@@ -41,6 +42,15 @@ def default_malloc() -> bool:
     """glibc's default thresholds again (for benchmarks that compare against untuned libraries)."""
     ok = _mallopt(_M_MMAP_THRESHOLD, _GLIBC_DEFAULT_THRESHOLD)
     return _mallopt(_M_TRIM_THRESHOLD, 2 * _GLIBC_DEFAULT_THRESHOLD) and ok
+
+
+def available_cores() -> int:
+    """The CPUs this process may run on (its affinity mask, which taskset and container cpusets narrow), not
+    the machine's count: a learner sized by ``os.cpu_count()`` in a 2-CPU container of a 64-core host would run
+    32 threads on 2 cores."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
 
 
 def learner_threads(threads: int) -> bool:
