@@ -96,7 +96,9 @@ def one_intra_op_thread() -> Iterator[None]:
 @pytest.mark.parametrize("interval", [1, 2])
 @pytest.mark.usefixtures("one_intra_op_thread")
 def test_split_update_is_bit_identical_to_the_serial_one(interval: int, dropout: float) -> None:
-    cfg = small_cfg(actor_update_interval=interval, alpha_lr=1e-2, critic_dropout=dropout)
+    cfg = small_cfg(
+        actor_update_interval=interval, alpha_lr=1e-2, critic_dropout=dropout, critic_layer_norm=dropout > 0
+    )
     serial = SACAgent(OBS, ACT, cfg, seed=4)
     split = SACAgent(OBS, ACT, cfg, seed=4, split_update=True)
     try:
