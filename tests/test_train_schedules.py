@@ -98,3 +98,20 @@ def test_a_refused_resume_is_a_clear_error_from_the_learner_process(tmp_path: Pa
     with pytest.raises(TrainerError) as refused:
         run(root, "overlap", total_steps=60, resume=True)
     assert refused.value.exit_code == 2 and "latest.pt" in str(refused.value)
+
+
+@pytest.mark.parametrize("schedule", ["sync", "overlap"])
+def test_a_damaged_stored_episode_does_not_cost_the_episodes_after_it(tmp_path: Path, schedule: str) -> None:
+    """The next episode's seq follows every stored episode, the damaged one too: counting only the usable
+    ones handed out a stored seq again, and each new episode was then taken for a duplicate."""
+    root = tmp_path / "run"
+    run(root, schedule, total_steps=10_000, max_episodes=2)
+    (damaged,) = (root / "replay").glob("00000001__*.msgpack")
+    damaged.write_bytes(b"\x93 not msgpack of an episode")
+    for checkpoint in (root / "checkpoints").glob("*.pt"):  # killed before a checkpoint saw episode 1
+        checkpoint.unlink()
+    resumed = run(root, schedule, total_steps=10_000, max_episodes=2, resume=True)
+    stored = sorted(p.name.split("__")[2] for p in (root / "replay").glob("*.msgpack"))
+    assert stored == [f"{seq:010d}.msgpack" for seq in range(4)]
+    assert resumed.episodes == 3  # the usable stored one and the two new ones, the damaged one left out
+    assert [int(r["seq"]) for r in rows(root)] == [0, 1, 2, 3]

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -159,10 +159,15 @@ class Learner:
     :param robot: the robot config (reward weights, episode length); its hash is the link's config hash.
     :param train: the training settings.
     :param resume: continue from ``run``'s latest checkpoint (and its replay) instead of starting fresh.
+    :param catch_up: add the stored episodes the checkpoint has not seen to the replay now. The overlapped
+        schedule passes False: it first reruns the training owed at the checkpoint, then ingests them
+        (:meth:`ingest_stored`), the order the uninterrupted run had.
     """
 
-    def __init__(self, run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool = False) -> None:
-        from minitaur_hil.rl.cpu_tuning import learner_threads
+    def __init__(
+        self, run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool = False, catch_up: bool = True
+    ) -> None:
+        from minitaur_hil.rl.cpu_tuning import available_cores, learner_threads
         from minitaur_hil.rl.replay import ReplayBuffer
         from minitaur_hil.rl.sac import SACAgent
 
@@ -173,7 +178,7 @@ class Learner:
         self.sac_cfg = train.sac_config()
         # Unset, the learner has every core (the sync schedule alternates it with collection; the overlapped
         # one sets torch_threads to leave the collector a core: learner_process.py).
-        split = learner_threads(train.torch_threads or os.cpu_count() or 1)
+        split = learner_threads(train.torch_threads or available_cores())
         self.agent = SACAgent(
             INPUT_DIM, ACT_DIM, self.sac_cfg, device=train.device, seed=train.seed, split_update=split
         )
@@ -181,11 +186,13 @@ class Learner:
         self.replay = ReplayBuffer(self.sac_cfg.replay_capacity, INPUT_DIM, ACT_DIM, seed=train.seed + 1)
         self.counters: dict[str, int] = {
             "episodes": 0, "env_steps": 0, "updates": 0, "policy_version": 0, "inbox_applied": 0,
-            "exported_at_updates": -1,
+            "exported_at_updates": -1, "snapshot_multiple": 0,
         }  # fmt: skip
         self._exported: dict[str, np.ndarray] | None = None
         self.last_update: dict[str, float] = {}
         self._pending_rows: list[dict[str, Any]] = []
+        # Stored episodes not yet in the replay, as parsed when stored (by inbox position): never read back.
+        self._held: dict[int, tuple[Episode, Transitions]] = {}
         self.unusable_episodes = 0
         # After a crash, episodes past the last checkpoint are ingested again: their rows are already written.
         self._rows_done = _episodes_written(run.metrics)
@@ -199,9 +206,8 @@ class Learner:
             raise FileExistsError(
                 f"{run.root} already holds a run; pass --resume or choose another --run-dir"
             )
-        self._catch_up_inbox()
-        every = train.policy_snapshot_steps
-        self._snapshot_multiple = self.counters["env_steps"] // every if every else 0
+        if catch_up:
+            self.ingest_stored()
 
     # -- data ----------------------------------------------------------------------------------------------
     def parse(self, envelope: dict[str, Any]) -> tuple[Episode, Transitions]:
@@ -217,10 +223,23 @@ class Learner:
         return episode, check_transitions(episode_to_transitions(episode, self.robot, self.train))
 
     def accept(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
-        """Store an episode durably and add it to the replay. Returns True once stored (also for duplicates).
+        """Store an episode durably and add it (and any stored before it) to the replay.
+
+        Returns True once stored, also for a duplicate (False only from :meth:`store`).
+
+        :raises WireError: for an envelope that is not a well-formed episode of ``collector_id``'s ``seq``.
+        :raises OSError: when it cannot be stored (a full disk): nothing is stored, it may be offered again.
+        """
+        self.store(collector_id, seq, envelope)
+        self.ingest_stored()
+        return True
+
+    def store(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
+        """Store an episode durably (fsynced) without adding it to the replay yet; False for a duplicate.
 
         The episode is checked completely before anything is stored, so what is stored can always be trained
-        on.
+        on. The overlapped schedule stores each episode as soon as it is collected, while the learner is still
+        training on the one before, and adds it to the replay (:meth:`ingest_stored`) once that training ends.
 
         :raises WireError: for an envelope that is not a well-formed episode of ``collector_id``'s ``seq``.
         :raises OSError: when it cannot be stored (a full disk): nothing is stored, it may be offered again.
@@ -231,16 +250,15 @@ class Learner:
                 f"episode of collector {episode.collector_id!r} seq {episode.seq} offered as "
                 f"{collector_id!r} seq {seq}"
             )
-        if (collector_id, seq) in self.inbox:
-            return True
-        up_to_date = self.counters["inbox_applied"] == len(self.inbox)
-        self.inbox.accept(collector_id, seq, envelope)
-        if up_to_date:
-            # Stored (fsynced) once; the replay takes the episode as parsed, not read back from the disk.
-            self._ingest(episode, transitions)
-            self.counters["inbox_applied"] += 1
-        self._catch_up_inbox()
+        if not self.inbox.accept(collector_id, seq, envelope):
+            return False
+        self._held[len(self.inbox) - 1] = (episode, transitions)
         return True
+
+    @property
+    def stored_not_ingested(self) -> int:
+        """Episodes stored durably that the replay has not taken yet."""
+        return len(self.inbox) - self.counters["inbox_applied"]
 
     def _stored_episode(self, position: int) -> tuple[Episode, Transitions] | None:
         """The stored episode at ``position``, or None (logged, counted) when it cannot be used: one bad
@@ -254,12 +272,14 @@ class Learner:
             )
             return None
 
-    def _catch_up_inbox(self) -> None:
-        """Add every inbox episode the replay has not seen (after a crash between the two writes, too)."""
+    def ingest_stored(self) -> None:
+        """Add every stored episode the replay has not taken, in arrival order: as parsed when stored, or read
+        back from the disk after a restart (an unusable file is left out, logged and counted)."""
         while self.counters["inbox_applied"] < len(self.inbox):
-            stored = self._stored_episode(self.counters["inbox_applied"])
+            position = self.counters["inbox_applied"]
+            stored = self._held.pop(position, None) or self._stored_episode(position)
             if stored is not None:
-                self._ingest(*stored)
+                self._ingest(*stored, position)
             self.counters["inbox_applied"] += 1
 
     def replay_from_inbox(self, count: int) -> None:
@@ -274,7 +294,7 @@ class Learner:
                     tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated
                 )
 
-    def _ingest(self, ep: Episode, tr: Transitions) -> None:
+    def _ingest(self, ep: Episode, tr: Transitions, position: int) -> None:
         if len(tr.actions):
             self.replay.add_episode(tr.obs, tr.actions, tr.rewards, tr.next_obs, tr.terminated, tr.truncated)
         self.counters["episodes"] += 1
@@ -284,7 +304,9 @@ class Learner:
                         ep.index, ep.collector_id, tr.stale_steps)  # fmt: skip
         self._pending_rows.append(
             {
-                "episode": self.counters["episodes"] - 1,  # this episode's index in the run, from 0
+                # The episode's index in the run, from 0: its position in the durable store, which a damaged
+                # file before it (left out of the replay) does not shift.
+                "episode": position,
                 "collector": ep.collector_id,
                 "seq": ep.seq,
                 "steps": ep.steps,
@@ -314,8 +336,12 @@ class Learner:
         owed = int(self.sac_cfg.utd_ratio) * (self.counters["env_steps"] - int(self.sac_cfg.learning_starts))
         return max(0, owed - self.counters["updates"])
 
-    def update(self, max_updates: int | None = None) -> int:
-        """Run the owed gradient steps (at most ``max_updates``); returns how many ran."""
+    def update(self, max_updates: int | None = None, between: Callable[[], None] | None = None) -> int:
+        """Run the owed gradient steps (at most ``max_updates``); returns how many ran.
+
+        ``between`` is called after each step (the overlapped learner stores newly collected episodes there);
+        it must not change the replay.
+        """
         n = self.updates_owed()
         if max_updates is not None:
             n = min(n, max_updates)
@@ -325,6 +351,8 @@ class Learner:
             self.last_update = metrics
             if self.counters["updates"] > self._updates_done:
                 self.updates_log.write({"update": self.counters["updates"], **metrics})
+            if between is not None:
+                between()
         return n
 
     def finish_episode_rows(self, wall_s: float = 0.0, update_s: float = 0.0) -> list[dict[str, Any]]:
@@ -385,14 +413,14 @@ class Learner:
         if not every or not self.counters["updates"]:
             return None
         multiple = self.counters["env_steps"] // every
-        if multiple <= self._snapshot_multiple:
+        if multiple <= self.counters["snapshot_multiple"]:
             return None
         from minitaur_hil.durable import copy_atomic
 
         self.export_weights(cfg_hash)
         target = self.run.policy_snapshot(self.counters["env_steps"])
         copy_atomic(self.run.policy_latest, target)
-        self._snapshot_multiple = multiple
+        self.counters["snapshot_multiple"] = multiple
         return target
 
     def weights_envelope(self, cfg_hash: str) -> dict[str, Any]:
@@ -404,10 +432,13 @@ class Learner:
         }  # fmt: skip
 
     def checkpoint(self, extra: dict[str, Any] | None = None) -> Path:
+        """Checkpoint the agent, replay and counters, and the metrics rows still owed: a resume that reruns the
+        training of an ingested episode writes its row then (the episode is not ingested again)."""
         from minitaur_hil.system.checkpointing import save_run_checkpoint
 
+        extra = {**(extra or {}), "pending_rows": self._pending_rows}
         return save_run_checkpoint(
-            self.run, self.agent, self.replay, self.counters, self.train.checkpoint_keep_every, extra or {}
+            self.run, self.agent, self.replay, self.counters, self.train.checkpoint_keep_every, extra
         )
 
     def _resume(self) -> None:
@@ -430,6 +461,10 @@ class Learner:
         counters, self.resume_extra = load_run_checkpoint(
             self.run, self.agent, self.replay, len(self.inbox), rebuild
         )
+        self._pending_rows = list(self.resume_extra.pop("pending_rows", []))
+        if "snapshot_multiple" not in counters:  # a checkpoint from before the counter was kept
+            every = self.train.policy_snapshot_steps
+            counters["snapshot_multiple"] = counters.get("env_steps", 0) // every if every else 0
         self.counters.update(counters)
 
     def close(self) -> None:

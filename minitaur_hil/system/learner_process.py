@@ -3,18 +3,22 @@
 pybullet holds the GIL while it steps, so a learner thread would mostly wait for it; a child process gets a core
 of its own. The trainer (the parent) keeps the robot, the recorder and the operator flow; the child keeps the
 :class:`~minitaur_hil.system.learner.Learner` (durable replay, updates, metrics, checkpoints, policy files).
-They speak msgpack with raw arrays (``system.wire``) over a pipe, never pickle.
+They speak msgpack with raw arrays (``system.wire``) over a pipe, never pickle; every reply names its request.
 
 The overlapped schedule, per episode k::
 
-    parent:  collect k (policy W_{k-2}) ─┐ wait(train ≤ k-1) → W_{k-1} │ accept k │ train ≤ k ─┐ collect k+1 (W_{k-1})
-    child:   ...train on episodes ≤ k-1 ─┘                              │ store, checkpoint │ ...
+    parent:  collect k (W_{k-2}) │ store k │ wait(train ≤ k-1) → W_{k-1} │ ingest k │ train ≤ k ─┐ collect k+1 (W_{k-1})
+    child:   ...train on ≤ k-1 ──│─ fsync k ─────────────┘                │ + checkpoint │ ...
 
-Updates stay UTD × the steps of the episodes accepted (never ahead of the data); each episode runs the weights
-of the training that ended before it started, one episode behind the strictly alternating (``--sync``)
-schedule, and records their version. The child checkpoints right after storing an episode, before training on
-it: the agent then holds exactly the weights the next episode runs, so a resumed run continues the same
-schedule bit for bit (the training owed for the stored episode runs again while the next one is collected).
+An episode is stored durably (fsynced) as soon as it is collected: the child answers a store between two
+gradient steps of the training still running, so a crash of either process during that training loses no
+episode. It enters the replay only once that training ends (so the training on k-1 samples the same buffer
+whatever the timing), and the child checkpoints right then, before training on it: the agent then holds
+exactly the weights the next episode runs. Updates stay UTD × the steps of the episodes ingested (never ahead
+of the data); each episode runs the weights of the training that ended before it started, one episode behind
+the strictly alternating (``--sync``) schedule, and records their version. A resumed run continues the same
+schedule bit for bit: the training owed at the checkpoint runs again, then an episode stored after it is
+ingested and trained on, in the order the uninterrupted run had.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import signal
+import time
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -47,12 +52,24 @@ class LearnerProcessError(RuntimeError):
         self.exit_code = exit_code
 
 
-def _reply(conn: Connection, **fields: Any) -> None:
-    conn.send_bytes(pack({"ok": True, **fields}))
+class _ParentGoneError(Exception):
+    """The pipe to the parent closed: the last checkpoint stands."""
 
 
-def _fail(conn: Connection, exc: BaseException, exit_code: int = 1) -> None:
-    conn.send_bytes(pack({"ok": False, "error": f"{type(exc).__name__}: {exc}", "exit_code": exit_code}))
+def _reply(conn: Connection, op: str, **fields: Any) -> None:
+    conn.send_bytes(pack({"ok": True, "op": op, **fields}))
+
+
+def _fail(conn: Connection, op: str, exc: BaseException, exit_code: int = 1) -> None:
+    error = f"{type(exc).__name__}: {exc}"
+    conn.send_bytes(pack({"ok": False, "op": op, "error": error, "exit_code": exit_code}))
+
+
+def _receive_request(conn: Connection) -> dict[str, Any]:
+    try:
+        return unpack(conn.recv_bytes())
+    except (EOFError, OSError):
+        raise _ParentGoneError from None
 
 
 def _serve(conn: Connection, run_root: str, robot_json: dict[str, Any], train_json: dict[str, Any],
@@ -61,78 +78,88 @@ def _serve(conn: Connection, run_root: str, robot_json: dict[str, Any], train_js
     # The parent owns Ctrl-C and SIGTERM: it stops the episode safely, then tells this process to close.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    import time
-
+    from minitaur_hil.rl.cpu_tuning import available_cores
     from minitaur_hil.system.learner import Learner
     from minitaur_hil.system.rundir import RunDir
 
     if train_json.get("torch_threads") is None:
-        import os
-
         # The collector (physics) keeps one core busy: the learner takes the rest, at least one.
-        train_json = {**train_json, "torch_threads": max(1, (os.cpu_count() or 2) - 1)}
+        train_json = {**train_json, "torch_threads": max(1, available_cores() - 1)}
     try:
         learner = Learner(
             RunDir(Path(run_root)),
             RobotConfig.model_validate(robot_json),
             TrainConfig.model_validate(train_json),
             resume=resume,
+            catch_up=False,  # episodes stored after the checkpoint: ingested after its owed training
         )
     except Exception as exc:  # noqa: BLE001 - every refusal goes back to the parent, which says it
-        _fail(conn, exc, exit_code=int(getattr(exc, "exit_code", 2)))
+        _fail(conn, "start", exc, exit_code=int(getattr(exc, "exit_code", 2)))
         return
-    _reply(conn, counters=learner.counters, owed=learner.updates_owed())
+    _reply(conn, "start", counters=learner.counters, owed=learner.updates_owed(),
+           stored=learner.stored_not_ingested)  # fmt: skip
     try:
-        while True:
-            try:
-                request = unpack(conn.recv_bytes())
-            except (EOFError, OSError):
-                return  # the parent is gone: the last checkpoint stands
-            op = request.get("op")
-            try:
-                if op == "accept":
-                    learner.accept(str(request["collector"]), int(request["seq"]), request["envelope"])
-                    learner.checkpoint({"trainer": "overlapped"})
-                    _reply(conn, counters=learner.counters)
-                elif op == "train":
-                    started = time.monotonic()
-                    learner.update()
-                    update_s = time.monotonic() - started
-                    learner.snapshot_policy_if_due(cfg_hash)
-                    rows = learner.finish_episode_rows(
-                        wall_s=float(request.get("wall_s", 0.0)), update_s=update_s
-                    )
-                    version, arrays = (
-                        learner.export_weights(cfg_hash) if learner.counters["updates"] else (0, {})
-                    )
-                    _reply(conn, rows=rows, counters=learner.counters, version=version, arrays=arrays,
-                           update_s=update_s)  # fmt: skip
-                elif op == "weights":
-                    version, arrays = learner.export_weights(cfg_hash)
-                    _reply(conn, version=version, arrays=arrays, counters=learner.counters)
-                elif op == "finish":
-                    # The run is complete: keep every update made (a stop mid-run keeps the accept checkpoint).
-                    learner.checkpoint({"trainer": "overlapped"})
-                    if learner.counters["updates"]:
-                        learner.export_weights(cfg_hash)
-                    _reply(conn, counters=learner.counters)
-                elif op == "close":
-                    _reply(conn, counters=learner.counters)
-                    return
-                else:
-                    _fail(conn, ValueError(f"unknown request {op!r}"))
-            except WireError as exc:
-                _fail(conn, exc, exit_code=2)
-            except Exception as exc:
-                log.exception("learner process: %s failed", op)
-                _fail(conn, exc)
+        while _handle(conn, learner, _receive_request(conn), cfg_hash):
+            pass
+    except _ParentGoneError:
+        pass
     finally:
         learner.close()
 
 
+def _handle(conn: Connection, learner: Any, request: dict[str, Any], cfg_hash: str) -> bool:
+    """Answer one request; False after ``close``."""
+    op = str(request.get("op"))
+    try:
+        if op == "store":
+            stored = learner.store(str(request["collector"]), int(request["seq"]), request["envelope"])
+            _reply(conn, op, stored=stored, counters=learner.counters)
+        elif op == "ingest":
+            learner.ingest_stored()
+            learner.checkpoint({"trainer": "overlapped"})
+            _reply(conn, op, counters=learner.counters)
+        elif op == "train":
+            started = time.monotonic()
+
+            def serve_stores() -> None:  # between two gradient steps: store what the parent collected
+                while conn.poll():
+                    _handle(conn, learner, _receive_request(conn), cfg_hash)
+
+            learner.update(between=serve_stores)
+            update_s = time.monotonic() - started
+            learner.snapshot_policy_if_due(cfg_hash)
+            rows = learner.finish_episode_rows(wall_s=float(request.get("wall_s", 0.0)), update_s=update_s)
+            version, arrays = learner.export_weights(cfg_hash) if learner.counters["updates"] else (0, {})
+            _reply(conn, op, rows=rows, counters=learner.counters, version=version, arrays=arrays,
+                   update_s=update_s)  # fmt: skip
+        elif op == "weights":
+            version, arrays = learner.export_weights(cfg_hash)
+            _reply(conn, op, version=version, arrays=arrays, counters=learner.counters)
+        elif op == "finish":
+            # The run is complete: keep every update made (a stop mid-run keeps the ingest checkpoint).
+            learner.checkpoint({"trainer": "overlapped"})
+            if learner.counters["updates"]:
+                learner.export_weights(cfg_hash)
+            _reply(conn, op, counters=learner.counters)
+        elif op == "close":
+            _reply(conn, op, counters=learner.counters)
+            return False
+        else:
+            _fail(conn, op, ValueError(f"unknown request {op!r}"))
+    except _ParentGoneError:
+        raise
+    except WireError as exc:
+        _fail(conn, op, exc, exit_code=2)
+    except Exception as exc:
+        log.exception("learner process: %s failed", op)
+        _fail(conn, op, exc)
+    return True
+
+
 class LearnerProcess:
-    """The parent's handle on the learner process. One request at a time; ``train`` may be left running
-    (:meth:`start_train`) while the parent collects, and collected later (:meth:`wait_train`)."""
+    """The parent's handle on the learner process. One request at a time, except that ``train`` may be left
+    running (:meth:`start_train`) while the parent collects and stores episodes, and collected later
+    (:meth:`wait_train`)."""
 
     def __init__(
         self, run_root: Path, robot: RobotConfig, train: TrainConfig, *, resume: bool, cfg_hash: str
@@ -149,35 +176,66 @@ class LearnerProcess:
         self._process.start()
         child.close()
         self._training = False
-        first = self._receive(START_TIMEOUT_S)
-        self.counters: dict[str, int] = {str(k): int(v) for k, v in first["counters"].items()}
+        self._train_reply: dict[str, Any] | None = None  # arrived while the parent waited for another reply
+        self.counters: dict[str, int] = {}
+        try:
+            first = self._receive("start", START_TIMEOUT_S)
+        except BaseException:
+            self.close()
+            raise
         self.owed_at_start = int(first["owed"])
+        self.stored_at_start = int(first["stored"])
         self.weights: tuple[int, dict[str, np.ndarray]] | None = None
 
     # -- requests ---------------------------------------------------------------------------------------------
-    def _receive(self, timeout_s: float | None = None) -> dict[str, Any]:
+    def _read(self, timeout_s: float | None) -> dict[str, Any]:
         if timeout_s is not None and not self._conn.poll(timeout_s):
             raise LearnerProcessError(f"the learner process did not answer within {timeout_s:.0f} s")
         try:
             reply = unpack(self._conn.recv_bytes())
         except (EOFError, OSError) as exc:
+            self._process.join(1.0)  # reaped, so that its exit code is known
             code = self._process.exitcode
             raise LearnerProcessError(f"the learner process is gone (exit code {code}): {exc}") from None
-        if not reply.get("ok"):
-            raise LearnerProcessError(str(reply.get("error")), int(reply.get("exit_code", 1)))
-        if "counters" in reply:
+        if reply.get("ok") and "counters" in reply:  # replies arrive in the order the child acted
             self.counters = {str(k): int(v) for k, v in reply["counters"].items()}
         return reply
+
+    def _receive(self, op: str, timeout_s: float | None = None) -> dict[str, Any]:
+        """The reply to ``op``; a training's reply that comes first is kept for :meth:`wait_train`."""
+        while True:
+            if op == "train" and self._train_reply is not None:
+                reply, self._train_reply = self._train_reply, None
+            else:
+                reply = self._read(timeout_s)
+                if reply.get("op") == "train" and op != "train":
+                    self._train_reply = reply
+                    continue
+            if reply.get("op") != op:
+                raise LearnerProcessError(
+                    f"learner process protocol: reply to {reply.get('op')!r}, not {op!r}"
+                )
+            if not reply.get("ok"):
+                raise LearnerProcessError(str(reply.get("error")), int(reply.get("exit_code", 1)))
+            return reply
 
     def _request(self, op: str, **fields: Any) -> dict[str, Any]:
         if self._training:
             raise LearnerProcessError(f"{op} while training is still running (wait for it first)")
         self._conn.send_bytes(pack({"op": op, **fields}))
-        return self._receive()
+        return self._receive(op)
 
-    def accept(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> None:
-        """Store an episode durably (fsynced, then checkpointed) before this returns."""
-        self._request("accept", collector=collector_id, seq=seq, envelope=envelope)
+    def store(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
+        """Store an episode durably (fsynced) before this returns, also while a training runs; False for one
+        stored already."""
+        self._conn.send_bytes(
+            pack({"op": "store", "collector": collector_id, "seq": seq, "envelope": envelope})
+        )
+        return bool(self._receive("store")["stored"])
+
+    def ingest(self) -> None:
+        """Add the stored episodes to the replay and checkpoint (after the training before them ended)."""
+        self._request("ingest")
 
     def start_train(self, wall_s: float = 0.0) -> None:
         """Run the owed updates in the child; the parent goes on meanwhile."""
@@ -195,7 +253,7 @@ class LearnerProcess:
         if not self._training:
             return []
         self._training = False
-        reply = self._receive()
+        reply = self._receive("train")
         if reply.get("arrays"):
             arrays = {str(k): np.asarray(v) for k, v in reply["arrays"].items()}
             self.weights = (int(reply["version"]), arrays)
@@ -216,15 +274,16 @@ class LearnerProcess:
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Let a running training end (its rows and policy are written), then stop the child. Idempotent."""
-        if not self._process.is_alive():
-            return
         try:
-            self.wait_train()
-            self._request("close")
-        except LearnerProcessError as exc:
-            log.warning("learner process: %s", exc)
-        self._process.join(timeout_s)
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join(5.0)
-        self._conn.close()
+            if self._process.is_alive():
+                for step in (self.wait_train, lambda: self._request("close")):
+                    try:
+                        step()
+                    except (LearnerProcessError, OSError) as exc:  # a failed training still lets it close
+                        log.warning("learner process: %s", exc)
+                self._process.join(timeout_s)
+                if self._process.is_alive():
+                    self._process.terminate()
+                    self._process.join(5.0)
+        finally:
+            self._conn.close()

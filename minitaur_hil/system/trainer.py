@@ -140,7 +140,9 @@ class _LearnerSink:
         self.progress.rows(ready, self.side.counters)
 
     def next_index(self) -> int:
-        return self.side.counters["episodes"]
+        # Every stored episode has taken a position, one the replay had to leave out (a damaged file) too:
+        # counting only the ingested ones would hand out a stored episode's seq again.
+        return self.side.counters["inbox_applied"]
 
     def wants_more(self) -> bool:
         return self.side.counters["env_steps"] < self.train.total_steps and (
@@ -201,35 +203,37 @@ def train_in_process(
         side = open_learner_side(schedule, run, robot, train, resume, link_hash)
     except LearnerProcessError as exc:
         raise TrainerError(str(exc), exc.exit_code) from exc
-    attachments = log_attachments(robot, run.config.read_bytes())
-    if "calibration.toml" in attachments and not run.calibration.exists():
-        run.calibration.write_bytes(attachments["calibration.toml"])
-    # On the robot the encoding and disk writes get a process of their own, off the control loop's GIL.
-    recorder = open_recorder(
-        run.episodes,
-        attachments,
-        {"config_hash": run_hash, "robot": robot.name},
-        writer="thread" if robot.is_emulated else "process",
-    )
-    operator = OperatorStop()
-    split = TimeSplit()
-    started = time.monotonic()
-    progress = TrainProgress(console, train.total_steps, side.counters["env_steps"])
-    learner = _LearnerSink(side, train, link_hash, progress, split, max_episodes)
     try:
-        with progress:
-            outcome = run_collection(
-                robot, collector_id=COLLECTOR_ID, seed=train.seed, emulator_seed=train.seed,
-                recorder=recorder, operator=operator, source=learner, sink=learner, auto_reset=auto_reset,
-                ask=progress.ask, say=progress.say, announce=False, split=split,
-                show_preflight=None if console is None else lambda report: console.print(preflight_table(report)),
-            )  # fmt: skip
-        with split.measure(LEARNER_SPLIT):
-            learner._show(side.end(side.counters["env_steps"] >= train.total_steps, link_hash))
+        attachments = log_attachments(robot, run.config.read_bytes())
+        if "calibration.toml" in attachments and not run.calibration.exists():
+            run.calibration.write_bytes(attachments["calibration.toml"])
+        # On the robot the encoding and disk writes get a process of their own, off the control loop's GIL.
+        recorder = open_recorder(
+            run.episodes,
+            attachments,
+            {"config_hash": run_hash, "robot": robot.name},
+            writer="thread" if robot.is_emulated else "process",
+        )
+        operator = OperatorStop()
+        split = TimeSplit()
+        started = time.monotonic()
+        progress = TrainProgress(console, train.total_steps, side.counters["env_steps"])
+        learner = _LearnerSink(side, train, link_hash, progress, split, max_episodes)
+        try:
+            with progress:
+                outcome = run_collection(
+                    robot, collector_id=COLLECTOR_ID, seed=train.seed, emulator_seed=train.seed,
+                    recorder=recorder, operator=operator, source=learner, sink=learner, auto_reset=auto_reset,
+                    ask=progress.ask, say=progress.say, announce=False, split=split,
+                    show_preflight=None if console is None else lambda report: console.print(preflight_table(report)),
+                )  # fmt: skip
+            with split.measure(LEARNER_SPLIT):
+                learner._show(side.end(side.counters["env_steps"] >= train.total_steps, link_hash))
+        finally:
+            recorder.close()
     except LearnerProcessError as exc:
         raise TrainerError(str(exc), exc.exit_code) from exc
     finally:
-        recorder.close()
         side.close()
     last = side.counters
     rows = [row for row in learner.rows if "speed_m_s" in row]

@@ -1,0 +1,171 @@
+"""The schedules behind `train` under crashes: an episode is durable before anything waits on it, and a run
+resumed after a crash in the middle of a training continues the interrupted schedule bit for bit.
+
+Synthetic episodes (fixed data, whatever the weights), so a difference can only come from the schedule: which
+updates run on which replay contents, in which order.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from minitaur_hil.config import load_robot_config
+from minitaur_hil.system.config import TrainConfig
+from minitaur_hil.system.metrics import read_csv
+from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.schedules import OverlapSide, SyncSide
+from minitaur_hil.system.trainer import TrainerError
+from tests.helpers import SMALL_SAC, synthetic_episode
+
+pytest.importorskip("torch")
+
+ROBOT = load_robot_config(None)
+# Many updates per episode (UTD 20: 800 for the second one), so that a training is still running when the
+# next episode arrives; two learner threads, so that the update runs split in two halves end to end.
+TRAIN = TrainConfig(seed=3, sac={**SMALL_SAC, "utd_ratio": 20}, torch_threads=2, policy_snapshot_steps=30)
+DETERMINISTIC = ("episode", "seq", "total_steps", "updates", "alpha", "entropy", "critic_loss", "actor_loss")
+
+
+def envelope(seq: int) -> dict[str, object]:
+    return synthetic_episode(seq).to_envelope("h")
+
+
+def stored_files(root: Path) -> list[str]:
+    return sorted(p.name for p in (root / "replay").glob("*.msgpack"))
+
+
+def table(root: Path) -> list[tuple[str, ...]]:
+    return [tuple(row[c] for c in DETERMINISTIC) for row in read_csv(root / "metrics.csv")]
+
+
+def same_weights(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
+    return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a if k != "meta")
+
+
+def overlap(root: Path, resume: bool = False) -> OverlapSide:
+    return OverlapSide(RunDir(root).create(), ROBOT, TRAIN, resume, "h")
+
+
+@pytest.fixture(scope="module")
+def straight_overlap(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, np.ndarray]]:
+    root = tmp_path_factory.mktemp("straight") / "run"
+    side = overlap(root)
+    try:
+        for seq in range(4):
+            side.submit("emu", seq, envelope(seq), 0.0)
+        side.end(complete=False, cfg_hash="h")
+        _, weights = side.process.current_weights()
+    finally:
+        side.close()
+    return root, weights
+
+
+def test_overlap_stores_an_episode_while_the_last_one_trains_and_a_learner_crash_loses_none(
+    tmp_path: Path, straight_overlap: tuple[Path, dict[str, np.ndarray]]
+) -> None:
+    root = tmp_path / "run"
+    side = overlap(root)
+    seen: list[tuple[bool, int]] = []
+    wait = side._wait
+
+    def observed_wait() -> list[dict[str, object]]:
+        seen.append((side.process.training, len(stored_files(root))))
+        return wait()
+
+    side._wait = observed_wait  # type: ignore[method-assign]
+    for seq in range(3):  # from episode 1 on, 800 updates owed: each training runs on past the next episode
+        side.submit("emu", seq, envelope(seq), 0.0)
+    # Each episode was on disk before the parent waited for the training on the one before it.
+    assert seen == [(False, 1), (True, 2), (True, 3)]
+    assert side.process.store("emu", 3, envelope(3)) and side.process.training
+    side.process._process.kill()  # the learner dies in the middle of the training on episode 2
+    side.process._process.join()
+    side.close()
+    assert len(stored_files(root)) == 4
+
+    back = overlap(root, resume=True)
+    try:
+        assert (back.process.owed_at_start, back.process.stored_at_start) == (20 * 30, 1)
+        assert back.process.counters["episodes"] == 4  # nothing lost, nothing ingested twice
+        back.end(complete=False, cfg_hash="h")
+        _, weights = back.process.current_weights()
+    finally:
+        back.close()
+    straight_root, straight_weights = straight_overlap
+    assert same_weights(weights, straight_weights)
+    assert table(root) == table(straight_root)  # every episode's row, once, with the same learner state
+    assert sorted(p.name for p in (root / "policy").glob("steps_*.npz")) == sorted(
+        p.name for p in (straight_root / "policy").glob("steps_*.npz")
+    )
+
+
+def test_overlap_resumes_exactly_after_the_parent_stored_an_episode_and_died(
+    tmp_path: Path, straight_overlap: tuple[Path, dict[str, np.ndarray]]
+) -> None:
+    root = tmp_path / "run"
+    side = overlap(root)
+    for seq in range(2):
+        side.submit("emu", seq, envelope(seq), 0.0)
+    assert side.process.store("emu", 2, envelope(2)) and side.process.training
+    side.process._conn.close()  # the parent dies while episode 1 trains: the child ends where it is
+    side.process._process.join(30)
+    assert side.process._process.exitcode == 0
+
+    back = overlap(root, resume=True)
+    try:
+        assert back.process.stored_at_start == 1
+        back.submit("emu", 3, envelope(3), 0.0)
+        back.end(complete=False, cfg_hash="h")
+        _, weights = back.process.current_weights()
+    finally:
+        back.close()
+    straight_root, straight_weights = straight_overlap
+    assert same_weights(weights, straight_weights)
+    assert table(root) == table(straight_root)
+
+
+def test_sync_resume_after_a_crash_in_training_runs_that_training_before_the_next_episode(
+    tmp_path: Path,
+) -> None:
+    def sync(root: Path, resume: bool = False) -> SyncSide:
+        return SyncSide(RunDir(root).create(), ROBOT, TRAIN, resume, "h")
+
+    straight = sync(tmp_path / "straight")
+    for seq in range(3):
+        straight.submit("emu", seq, envelope(seq), 0.0)
+    _, after_2 = straight.weights_for_next("h")[0]
+    straight.submit("emu", 3, envelope(3), 0.0)
+    _, after_3 = straight.weights_for_next("h")[0]
+    straight.close()
+
+    root = tmp_path / "crashed"
+    side = sync(root)
+    for seq in range(2):
+        side.submit("emu", seq, envelope(seq), 0.0)
+    side.learner.store("emu", 2, envelope(2))  # stored, then killed during its training: no checkpoint
+    side.learner.close()
+
+    back = sync(root, resume=True)
+    (_, resumed_after_2), rows = back.weights_for_next("h")
+    assert same_weights(resumed_after_2, after_2)  # the next episode runs the weights it would have
+    assert [row["episode"] for row in rows] == [2]
+    back.submit("emu", 3, envelope(3), 0.0)
+    assert same_weights(back.weights_for_next("h")[0][1], after_3)
+    back.close()
+    assert table(root) == table(tmp_path / "straight")
+
+
+@pytest.mark.parametrize("schedule", ["sync", "overlap"])
+def test_an_episode_already_stored_is_refused_not_silently_dropped(tmp_path: Path, schedule: str) -> None:
+    from minitaur_hil.system.schedules import open_learner_side
+
+    side = open_learner_side(schedule, RunDir(tmp_path / "run").create(), ROBOT, TRAIN, False, "h")  # type: ignore[arg-type]
+    try:
+        side.submit("emu", 0, envelope(0), 0.0)
+        with pytest.raises(TrainerError, match="already stored"):
+            side.submit("emu", 0, envelope(0), 0.0)
+    finally:
+        side.close()
