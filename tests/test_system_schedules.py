@@ -81,6 +81,7 @@ def test_overlap_stores_an_episode_while_the_last_one_trains_and_a_learner_crash
     # Each episode was on disk before the parent waited for the training on the one before it.
     assert seen == [(False, 1), (True, 2), (True, 3)]
     assert side.process.store("emu", 3, envelope(3)) and side.process.training
+    assert side.process._train_reply is None  # answered between two gradient steps, before the training ended
     side.process._process.kill()  # the learner dies in the middle of the training on episode 2
     side.process._process.join()
     side.close()
@@ -168,4 +169,35 @@ def test_an_episode_already_stored_is_refused_not_silently_dropped(tmp_path: Pat
         with pytest.raises(TrainerError, match="already stored"):
             side.submit("emu", 0, envelope(0), 0.0)
     finally:
+        side.close()
+
+
+def test_a_training_that_ends_during_collection_does_not_deadlock_the_next_store(tmp_path: Path) -> None:
+    """Paper-sized nets and episodes: the child's reply at the end of a training and the parent's next store
+    are each more than a pipe buffer would hold if the reply carried the weights; sent at the same time,
+    both sides would wait forever in send."""
+    import threading
+
+    train = TrainConfig(
+        seed=0, torch_threads=1, sac={"hidden_sizes": [256, 256], "batch_size": 16, "learning_starts": 0}
+    )
+    side = OverlapSide(RunDir(tmp_path / "run").create(), ROBOT, train, False, "h")
+    try:
+        side.submit("emu", 0, synthetic_episode(0, steps=500).to_envelope("h"), 0.0)
+        assert side.process._conn.poll(120)  # the training ended and replied while "collecting"
+        done = threading.Event()
+        worker = threading.Thread(
+            target=lambda: (
+                side.submit("emu", 1, synthetic_episode(1, steps=500).to_envelope("h"), 0.0),
+                done.set(),
+            ),
+            daemon=True,
+        )
+        worker.start()
+        worker.join(60)
+        assert done.is_set(), "store and the training's reply deadlocked"
+        assert side.process.counters["episodes"] == 2
+    finally:
+        if not done.is_set():
+            side.process._process.kill()
         side.close()

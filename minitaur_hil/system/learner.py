@@ -125,8 +125,9 @@ def check_transitions(tr: Transitions) -> Transitions:
 
 
 def _episodes_written(path: Path) -> int:
-    """How many episodes a run's metrics.csv already has a row for. Rows carry the episode's index, counted from
-    0; files written before that change counted from 1, and their last value is already the count."""
+    """The episode index after the last one a run's metrics.csv has a row for. Rows carry the episode's index
+    from 0 (its position among the stored episodes); files written before that counted from 1, with seq 0 in
+    their first row, and their last value is already the count."""
     if not path.exists():
         return 0
     from minitaur_hil.system.metrics import read_csv
@@ -134,9 +135,11 @@ def _episodes_written(path: Path) -> int:
     rows = read_csv(path)
     try:
         first, last = int(rows[0]["episode"]), int(rows[-1]["episode"])
+        seq = rows[0].get("seq")
+        legacy = first == 1 and (seq is None or int(seq) == 0)
     except (IndexError, KeyError, ValueError):
         return 0
-    return last if first == 1 else last + 1
+    return last if legacy else last + 1
 
 
 def _last_int(path: Path, column: str) -> int:

@@ -56,13 +56,19 @@ class _ParentGoneError(Exception):
     """The pipe to the parent closed: the last checkpoint stands."""
 
 
+def _send(conn: Connection, message: dict[str, Any]) -> None:
+    try:
+        conn.send_bytes(pack(message))
+    except (BrokenPipeError, ConnectionResetError, EOFError):
+        raise _ParentGoneError from None
+
+
 def _reply(conn: Connection, op: str, **fields: Any) -> None:
-    conn.send_bytes(pack({"ok": True, "op": op, **fields}))
+    _send(conn, {"ok": True, "op": op, **fields})
 
 
 def _fail(conn: Connection, op: str, exc: BaseException, exit_code: int = 1) -> None:
-    error = f"{type(exc).__name__}: {exc}"
-    conn.send_bytes(pack({"ok": False, "op": op, "error": error, "exit_code": exit_code}))
+    _send(conn, {"ok": False, "op": op, "error": f"{type(exc).__name__}: {exc}", "exit_code": exit_code})
 
 
 def _receive_request(conn: Connection) -> dict[str, Any]:
@@ -123,15 +129,21 @@ def _handle(conn: Connection, learner: Any, request: dict[str, Any], cfg_hash: s
 
             def serve_stores() -> None:  # between two gradient steps: store what the parent collected
                 while conn.poll():
-                    _handle(conn, learner, _receive_request(conn), cfg_hash)
+                    during = _receive_request(conn)
+                    if during.get("op") == "store":
+                        _handle(conn, learner, during, cfg_hash)
+                    else:  # anything else would change the replay or the agent under the training
+                        _fail(conn, str(during.get("op")), ValueError("only store while training"))
 
             learner.update(between=serve_stores)
             update_s = time.monotonic() - started
             learner.snapshot_policy_if_due(cfg_hash)
+            if learner.counters["updates"]:
+                learner.export_weights(cfg_hash)  # policy/latest.npz; the arrays go out on request
             rows = learner.finish_episode_rows(wall_s=float(request.get("wall_s", 0.0)), update_s=update_s)
-            version, arrays = learner.export_weights(cfg_hash) if learner.counters["updates"] else (0, {})
-            _reply(conn, op, rows=rows, counters=learner.counters, version=version, arrays=arrays,
-                   update_s=update_s)  # fmt: skip
+            # A small reply: it lands in the pipe's buffer even while the parent is busy sending a store, which
+            # a reply with the weights (~0.4 MB) would not, and both sides would wait on each other's send.
+            _reply(conn, op, rows=rows, counters=learner.counters, update_s=update_s)
         elif op == "weights":
             version, arrays = learner.export_weights(cfg_hash)
             _reply(conn, op, version=version, arrays=arrays, counters=learner.counters)
@@ -219,18 +231,24 @@ class LearnerProcess:
                 raise LearnerProcessError(str(reply.get("error")), int(reply.get("exit_code", 1)))
             return reply
 
+    def _send(self, message: dict[str, Any]) -> None:
+        try:
+            self._conn.send_bytes(pack(message))
+        except OSError as exc:  # BrokenPipeError: it died (OOM killer, kill -9) since the last reply
+            self._process.join(1.0)
+            code = self._process.exitcode
+            raise LearnerProcessError(f"the learner process is gone (exit code {code}): {exc}") from None
+
     def _request(self, op: str, **fields: Any) -> dict[str, Any]:
         if self._training:
             raise LearnerProcessError(f"{op} while training is still running (wait for it first)")
-        self._conn.send_bytes(pack({"op": op, **fields}))
+        self._send({"op": op, **fields})
         return self._receive(op)
 
     def store(self, collector_id: str, seq: int, envelope: dict[str, Any]) -> bool:
         """Store an episode durably (fsynced) before this returns, also while a training runs; False for one
         stored already."""
-        self._conn.send_bytes(
-            pack({"op": "store", "collector": collector_id, "seq": seq, "envelope": envelope})
-        )
+        self._send({"op": "store", "collector": collector_id, "seq": seq, "envelope": envelope})
         return bool(self._receive("store")["stored"])
 
     def ingest(self) -> None:
@@ -241,7 +259,7 @@ class LearnerProcess:
         """Run the owed updates in the child; the parent goes on meanwhile."""
         if self._training:
             raise LearnerProcessError("training is already running")
-        self._conn.send_bytes(pack({"op": "train", "wall_s": wall_s}))
+        self._send({"op": "train", "wall_s": wall_s})
         self._training = True
 
     @property
@@ -252,11 +270,14 @@ class LearnerProcess:
         """The metrics rows of the training started last; the new weights become :attr:`weights`."""
         if not self._training:
             return []
-        self._training = False
-        reply = self._receive("train")
-        if reply.get("arrays"):
-            arrays = {str(k): np.asarray(v) for k, v in reply["arrays"].items()}
-            self.weights = (int(reply["version"]), arrays)
+        try:
+            reply = self._receive("train")
+        except LearnerProcessError:
+            self._training = False  # it failed or the child is gone: over either way
+            raise
+        self._training = False  # only now: interrupted before the reply, close() still collects it
+        if self.counters.get("updates", 0):
+            self.current_weights()
         rows: list[dict[str, Any]] = list(reply.get("rows", []))
         return rows
 

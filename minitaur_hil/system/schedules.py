@@ -78,7 +78,11 @@ class SyncSide:
         self.waited_s = 0.0
         # Killed while training on the last stored episode: that training first, so that the next episode
         # runs the weights it would have run.
-        self._rows = self._train(0.0) if self.learner.updates_owed() else []
+        try:
+            self._rows = self._train(0.0) if self.learner.updates_owed() else []
+        except BaseException:
+            self.learner.close()
+            raise
 
     @property
     def counters(self) -> dict[str, int]:
