@@ -49,6 +49,25 @@ def overlap(root: Path, resume: bool = False) -> OverlapSide:
     return OverlapSide(RunDir(root).create(), ROBOT, TRAIN, resume, "h")
 
 
+def finish_and_compare(
+    side: OverlapSide, root: Path, straight: tuple[Path, dict[str, np.ndarray]], more: tuple[int, ...]
+) -> None:
+    """Submit the episodes ``more``, end, and check the run equals the uninterrupted one."""
+    try:
+        for seq in more:
+            side.submit("emu", seq, envelope(seq), 0.0)
+        side.end(complete=False, cfg_hash="h")
+        _, weights = side.process.current_weights()
+    finally:
+        side.close()
+    straight_root, straight_weights = straight
+    assert same_weights(weights, straight_weights)
+    assert table(root) == table(straight_root)  # every episode's row, once, with the same learner state
+    assert sorted(p.name for p in (root / "policy").glob("steps_*.npz")) == sorted(
+        p.name for p in (straight_root / "policy").glob("steps_*.npz")
+    )
+
+
 @pytest.fixture(scope="module")
 def straight_overlap(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, np.ndarray]]:
     root = tmp_path_factory.mktemp("straight") / "run"
@@ -88,19 +107,9 @@ def test_overlap_stores_an_episode_while_the_last_one_trains_and_a_learner_crash
     assert len(stored_files(root)) == 4
 
     back = overlap(root, resume=True)
-    try:
-        assert (back.process.owed_at_start, back.process.stored_at_start) == (20 * 30, 1)
-        assert back.process.counters["episodes"] == 4  # nothing lost, nothing ingested twice
-        back.end(complete=False, cfg_hash="h")
-        _, weights = back.process.current_weights()
-    finally:
-        back.close()
-    straight_root, straight_weights = straight_overlap
-    assert same_weights(weights, straight_weights)
-    assert table(root) == table(straight_root)  # every episode's row, once, with the same learner state
-    assert sorted(p.name for p in (root / "policy").glob("steps_*.npz")) == sorted(
-        p.name for p in (straight_root / "policy").glob("steps_*.npz")
-    )
+    assert (back.process.owed_at_start, back.process.stored_at_start) == (20 * 30, 1)
+    assert back.process.counters["episodes"] == 4  # nothing lost, nothing ingested twice
+    finish_and_compare(back, root, straight_overlap, more=())
 
 
 def test_overlap_resumes_exactly_after_the_parent_stored_an_episode_and_died(
@@ -116,16 +125,8 @@ def test_overlap_resumes_exactly_after_the_parent_stored_an_episode_and_died(
     assert side.process._process.exitcode == 0
 
     back = overlap(root, resume=True)
-    try:
-        assert back.process.stored_at_start == 1
-        back.submit("emu", 3, envelope(3), 0.0)
-        back.end(complete=False, cfg_hash="h")
-        _, weights = back.process.current_weights()
-    finally:
-        back.close()
-    straight_root, straight_weights = straight_overlap
-    assert same_weights(weights, straight_weights)
-    assert table(root) == table(straight_root)
+    assert back.process.stored_at_start == 1
+    finish_and_compare(back, root, straight_overlap, more=(3,))
 
 
 def test_sync_resume_after_a_crash_in_training_runs_that_training_before_the_next_episode(
