@@ -8,6 +8,7 @@ ratios, which is less sensitive to a noisy neighbour).
 
     .venv/bin/python scripts/bench_learner.py                  # 1 and 2 threads, cuda too when present
     .venv/bin/python scripts/bench_learner.py --reps 7 --updates 300 --threads 2
+    .venv/bin/python scripts/bench_learner.py --droq     # adds our learner with DroQ critics (no SB3 twin)
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import torch
 OBS, ACT, BATCH, FILL = 112, 8, 256, 100_000
 
 
-def make_ours(device: str, split_update: bool) -> Callable[[int], None]:
+def make_ours(device: str, split_update: bool, droq: bool = False) -> Callable[[int], None]:
     from minitaur_hil.rl.config import SACConfig
     from minitaur_hil.rl.replay import ReplayBuffer
     from minitaur_hil.rl.sac import SACAgent
@@ -41,9 +42,9 @@ def make_ours(device: str, split_update: bool) -> Callable[[int], None]:
         np.zeros(t, bool),
         np.r_[np.zeros(t - 1, bool), True],
     )
+    cfg = SACConfig.droq(utd_ratio=1, batch_size=BATCH) if droq else SACConfig(batch_size=BATCH)
     agent = SACAgent(
-        OBS, ACT, SACConfig(batch_size=BATCH), device=device, seed=0, tune_allocator=False,
-        split_update=split_update,
+        OBS, ACT, cfg, device=device, seed=0, tune_allocator=False, split_update=split_update
     )  # fmt: skip
 
     def run(n: int) -> None:
@@ -143,6 +144,11 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=200, help="warm-up updates before timing (default 200)")
     parser.add_argument("--threads", default="1,2", help="CPU thread counts, comma separated (default 1,2)")
     parser.add_argument("--no-cuda", action="store_true", help="skip the cuda rows even when cuda is present")
+    parser.add_argument(
+        "--droq",
+        action="store_true",
+        help="also time our learner with DroQ critics (dropout 0.01 + layer norm)",
+    )
     parser.add_argument("--serve-sb3", metavar="DEVICE", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.serve_sb3:
@@ -153,7 +159,9 @@ def main() -> None:
     settings = [("cpu", int(t)) for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:
         settings.append(("cuda", 1))
-    names = ("ours", "ours-1pool", "sb3", "sb3+malloc")
+    names: tuple[str, ...] = ("ours", "ours-1pool", "sb3", "sb3+malloc") + (
+        ("ours-droq",) if args.droq else ()
+    )
     rows = []
     for device, threads in settings:
         # "ours" is the learner as `train` runs it with this many threads (learner_threads: from 2 threads the
@@ -161,6 +169,8 @@ def main() -> None:
         # intra-op pool of `threads`, the way SB3 uses them.
         split = learner_threads(threads) if device == "cpu" else False
         impl_fns = {"ours": make_ours(device, split), "ours-1pool": make_ours(device, False)}
+        if args.droq:
+            impl_fns["ours-droq"] = make_ours(device, split, droq=True)
         torch.set_num_threads(threads)
         sb3_tuned = make_sb3(device)
         child = ChildSB3(device, threads, args.warmup)
@@ -184,8 +194,11 @@ def main() -> None:
             "sb3": child,
             "sb3+malloc": timed(sb3_tuned, False),
         }
-        for name in ("ours", "ours-1pool", "sb3+malloc"):
-            impls[name](args.warmup)
+        if args.droq:
+            impls["ours-droq"] = timed(impl_fns["ours-droq"], split)
+        for name in names:
+            if name != "sb3":  # the child warmed up on start
+                impls[name](args.warmup)
         rates: dict[str, list[float]] = {name: [] for name in names}
         for rep in range(args.reps):
             order = list(names) if rep % 2 == 0 else list(reversed(names))
@@ -208,14 +221,18 @@ def main() -> None:
         f"{'device':<6} {'threads':>7} {'ours':>8} {'ours-1pool':>10} {'sb3':>8} {'sb3+malloc':>10} "
         f"{'ours/sb3':>9} {'ours/sb3+malloc':>15} {'ours/1pool':>10}"
     )
+    if args.droq:
+        print("ours-droq = ours with DroQ critics (dropout 0.01 + layer norm), threads used the same way")
+        header += f" {'ours-droq':>9}"
     print(header + "   (updates/s, medians; ratios = median of per-repetition ratios)")
     print("-" * len(header))
     for device, threads, med, per_rep, _ in rows:
-        print(
+        line = (
             f"{device:<6} {threads:>7} {med['ours']:>8.1f} {med['ours-1pool']:>10.1f} {med['sb3']:>8.1f} "
             f"{med['sb3+malloc']:>10.1f} {per_rep['sb3']:>9.2f} {per_rep['sb3+malloc']:>15.2f} "
             f"{per_rep['ours-1pool']:>10.2f}"
         )
+        print(line + (f" {med['ours-droq']:>9.1f}" if args.droq else ""))
     for device, threads, *_, rates in rows:
         raw = {k: [round(x) for x in v] for k, v in rates.items()}
         print(f"raw {device}/{threads}: {raw}")
