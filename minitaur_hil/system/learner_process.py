@@ -29,13 +29,16 @@ import signal
 import time
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.wire import WireError, pack, unpack
+
+if TYPE_CHECKING:
+    from minitaur_hil.system.learner import Learner
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +116,7 @@ def _serve(conn: Connection, run_root: str, robot_json: dict[str, Any], train_js
         learner.close()
 
 
-def _handle(conn: Connection, learner: Any, request: dict[str, Any], cfg_hash: str) -> bool:
+def _handle(conn: Connection, learner: Learner, request: dict[str, Any], cfg_hash: str) -> bool:
     """Answer one request; False after ``close``."""
     op = str(request.get("op"))
     try:

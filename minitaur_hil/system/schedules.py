@@ -65,7 +65,17 @@ class LearnerSide(Protocol):
     def close(self) -> None: ...
 
 
-class SyncSide:
+class _ResumeRows:
+    """Metrics rows of the training a resume reran, handed out with the next answer to the trainer."""
+
+    _rows: list[dict[str, Any]]
+
+    def _ready(self, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        ready, self._rows = self._rows + rows, []
+        return ready
+
+
+class SyncSide(_ResumeRows):
     """The learner in this process: accept, train, checkpoint, one after the other."""
 
     def __init__(self, run: Any, robot: RobotConfig, train: TrainConfig, resume: bool, cfg_hash: str) -> None:
@@ -87,10 +97,6 @@ class SyncSide:
     @property
     def counters(self) -> dict[str, int]:
         return self.learner.counters
-
-    def _ready(self, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        ready, self._rows = self._rows + rows, []
-        return ready
 
     def weights_for_next(self, cfg_hash: str) -> tuple[Weights, list[dict[str, Any]]]:
         return self.learner.export_weights(cfg_hash), self._ready([])
@@ -123,7 +129,7 @@ class SyncSide:
         self.learner.close()
 
 
-class OverlapSide:
+class OverlapSide(_ResumeRows):
     """The learner in its own process, training while the next episode is collected."""
 
     def __init__(self, run: Any, robot: RobotConfig, train: TrainConfig, resume: bool, cfg_hash: str) -> None:
@@ -162,10 +168,6 @@ class OverlapSide:
         rows = self.process.wait_train()
         self.waited_s += time.monotonic() - started
         return rows
-
-    def _ready(self, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        ready, self._rows = self._rows + rows, []
-        return ready
 
     def weights_for_next(self, cfg_hash: str) -> tuple[Weights, list[dict[str, Any]]]:
         if self.process.weights is not None:
