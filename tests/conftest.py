@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import loopback_bench
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 #: Real captured data, kept in the repository with its licence (tests/fixtures/README.md).
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -56,54 +58,9 @@ def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture
 def bench(tmp_path: Path) -> Iterator[Path]:
-    """A robot file for the hardware path without hardware (the control and train hardware-path tests): a
-    socketcand server on loopback bridging to a real-time light rig (StandRig), a NatNet server streaming a
-    fixed pose, and a calibration file on disk."""
-    from minitaur_hil.can.socketcand import SocketcandServer
-    from minitaur_hil.can.stand_rig import RigSettings, StandRig
-    from minitaur_hil.mocap.natnet_server import NatNetServer
-    from minitaur_hil.mocap.sample import RigidBodyPose
-    from minitaur_hil.resources import data_dir
-
-    rig = StandRig(RigSettings(pose=2.0)).start()
-    server = SocketcandServer(f"virtual:{rig.channel}").start()
-    natnet = NatNetServer(
-        rate_hz=100.0, pose_provider=lambda: [RigidBodyPose(1, "minitaur", (0.1, 0.0, 0.18), (0, 0, 0, 1))]
-    )
-    natnet.start()
-    calibration = tmp_path / "robot-cal.toml"
-    calibration.write_text(data_dir("calibration").joinpath("emulated.toml").read_text(), encoding="utf-8")
-    robot = tmp_path / "robot.toml"
-    robot.write_text(
-        f"""
-name = "loopback-bench"
-mode = "hardware"
-calibration = "robot-cal.toml"
-[bus]
-spec = "{server.spec}"
-reply_timeout_s = 0.05
-[mocap]
-url = "{natnet.url}"
-[rates]
-bus_multiple = 4
-[gains]
-stand_ramp_s = 0.1
-[safestop]
-damping_s = 0.1
-[safety]  # a loaded CI machine is slower than a robot's computer: wide margins, the wiring is under test
-can_timeout_cycles = 20
-imu_timeout_s = 0.5
-mocap_max_age_s = 0.5
-overrun_streak = 1000
-""",
-        encoding="utf-8",
-    )
-    try:
+    """:func:`loopback_bench` as a fixture."""
+    with loopback_bench(tmp_path) as robot:
         yield robot
-    finally:
-        natnet.close()
-        server.close()
-        rig.close()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

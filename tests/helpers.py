@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
 
@@ -18,6 +19,7 @@ import numpy as np
 if TYPE_CHECKING:
     import zmq
 
+    from minitaur_hil.mocap.natnet_faults import NatNetFaults
     from minitaur_hil.system.episode import Episode
     from minitaur_hil.system.learner import Learner
     from minitaur_hil.system.zmq_link import LearnerEndpoints
@@ -163,3 +165,60 @@ def make_learner(root: Path, resume: bool = False) -> Learner:
 
     train = TrainConfig(seed=3, sac=SMALL_SAC, torch_threads=1)
     return Learner(RunDir(root).create(), load_robot_config(None), train, resume=resume)
+
+
+# -- the hardware path without hardware ----------------------------------------------------------------------
+
+
+@contextmanager
+def loopback_bench(tmp_path: Path, natnet_faults: NatNetFaults | None = None) -> Iterator[Path]:
+    """A robot file for the hardware path without hardware (the control and train hardware-path tests): a
+    socketcand server on loopback bridging to a real-time light rig (StandRig), a NatNet server streaming a
+    fixed pose (with ``natnet_faults``, if given), and a calibration file on disk."""
+    from minitaur_hil.can.socketcand import SocketcandServer
+    from minitaur_hil.can.stand_rig import RigSettings, StandRig
+    from minitaur_hil.mocap.natnet_server import NatNetServer
+    from minitaur_hil.mocap.sample import RigidBodyPose
+    from minitaur_hil.resources import data_dir
+
+    rig = StandRig(RigSettings(pose=2.0)).start()
+    server = SocketcandServer(f"virtual:{rig.channel}").start()
+    natnet = NatNetServer(
+        rate_hz=100.0,
+        pose_provider=lambda: [RigidBodyPose(1, "minitaur", (0.1, 0.0, 0.18), (0, 0, 0, 1))],
+        faults=natnet_faults,
+    )
+    natnet.start()
+    calibration = tmp_path / "robot-cal.toml"
+    calibration.write_text(data_dir("calibration").joinpath("emulated.toml").read_text(), encoding="utf-8")
+    robot = tmp_path / "robot.toml"
+    robot.write_text(
+        f"""
+name = "loopback-bench"
+mode = "hardware"
+calibration = "robot-cal.toml"
+[bus]
+spec = "{server.spec}"
+reply_timeout_s = 0.05
+[mocap]
+url = "{natnet.url}"
+[rates]
+bus_multiple = 4
+[gains]
+stand_ramp_s = 0.1
+[safestop]
+damping_s = 0.1
+[safety]  # a loaded CI machine is slower than a robot's computer: wide margins, the wiring is under test
+can_timeout_cycles = 20
+imu_timeout_s = 0.5
+mocap_max_age_s = 0.5
+overrun_streak = 1000
+""",
+        encoding="utf-8",
+    )
+    try:
+        yield robot
+    finally:
+        natnet.close()
+        server.close()
+        rig.close()

@@ -18,8 +18,10 @@ from minitaur_hil.control.clock import RealTimeClock
 from minitaur_hil.control.loop import ControlLoop
 from minitaur_hil.control.opened_robot import open_robot
 from minitaur_hil.control.preflight import run_preflight
+from minitaur_hil.mocap.natnet_faults import NatNetFaults
 from minitaur_hil.resources import data_dir
 from minitaur_hil.safety.reasons import ReasonCode
+from tests.helpers import loopback_bench
 
 
 def test_hardware_session_and_preflight(bench: Path) -> None:
@@ -39,17 +41,30 @@ def test_hardware_session_and_preflight(bench: Path) -> None:
         assert "robot-cal.toml" in rows["calibration loaded"].detail
 
 
-def test_stand_over_the_hardware_path(bench: Path) -> None:
-    config = load_robot_config(bench)
+def _stand_from_the_first_pose(robot_file: Path) -> None:
+    config = load_robot_config(robot_file)
     with open_robot(config) as robot:
         loop = ControlLoop(config, robot.io, robot.clock)
         result = loop.stand(duration_s=0.3)
-        # Real time on a shared CPU: a stall long enough for a timeout watchdog is possible (and then correctly
-        # ends the stand); whatever ended it, the motors must end disabled, confirmed.
-        timing_trips = {ReasonCode.CAN_TIMEOUT, ReasonCode.IMU_TIMEOUT, ReasonCode.MOCAP_STALE}
+        # Real time on a shared CPU: a stall long enough for a bus or IMU timeout is possible (and then correctly
+        # ends the stand); whatever ended it, the motors must end disabled, confirmed. A missing first pose is not
+        # such a stall: opening waits for the body's pose, so the stand never starts without one.
+        timing_trips = {ReasonCode.CAN_TIMEOUT, ReasonCode.IMU_TIMEOUT}
         assert result.reason is ReasonCode.TIME_LIMIT or result.reason in timing_trips, result.event
         assert result.safe_stop is not None and result.safe_stop.confirmed
         assert loop.status is not None and loop.status.pose is not None and loop.status.pose.tracked
+
+
+def test_stand_over_the_hardware_path(bench: Path) -> None:
+    _stand_from_the_first_pose(bench)
+
+
+def test_stand_waits_for_the_body_to_be_named(tmp_path: Path) -> None:
+    """Frames stream before the server's model definitions name their bodies (here the first two requests go
+    unanswered, ~1 s): the robot opened on the first frame alone started the stand without a pose of the body
+    and tripped ``mocap_stale`` at once."""
+    with loopback_bench(tmp_path, NatNetFaults(modeldef_unanswered=2)) as robot_file:
+        _stand_from_the_first_pose(robot_file)
 
 
 @pytest.fixture

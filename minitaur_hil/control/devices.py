@@ -37,6 +37,7 @@ __all__ = [
     "MotorBusAdapter",
     "MultiBusAdapter",
     "RobotIO",
+    "mocap_body_key",
     "readings_from_states",
     "rig_clock",
     "rig_io",
@@ -160,12 +161,17 @@ class ImuAdapter:
         )
 
 
+def mocap_body_key(body: str) -> str | int:
+    """The key a mocap source knows a configured body by: its streaming id if numeric, else its name."""
+    return int(body) if body.isdigit() else body
+
+
 class MocapAdapter:
     """``MocapIO`` over a started ``MocapSource`` for one rigid body (by name, or id if numeric)."""
 
     def __init__(self, source: MocapSource, body: str) -> None:
         self.source = source
-        self.body: str | int = int(body) if body.isdigit() else body
+        self.body = mocap_body_key(body)
 
     def latest(self) -> PoseReading | None:
         s = self.source.latest(self.body)

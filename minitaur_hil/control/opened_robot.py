@@ -43,6 +43,7 @@ from minitaur_hil.control.devices import (
     MotorBusAdapter,
     MultiBusAdapter,
     RobotIO,
+    mocap_body_key,
 )
 from minitaur_hil.robot.io import MocapIO
 from minitaur_hil.target import RobotTarget, target_for
@@ -175,7 +176,7 @@ def _open_emulated(
         mocap = open_source(emulator.natnet_url)
         mocap.start()
         closers.append(mocap.close)
-        _prime(motor_bus, mocap, lockstep)
+        _prime(motor_bus, mocap, mocap_body_key(config.mocap.body), lockstep)
     clock: LoopClock
     if lockstep:
 
@@ -197,8 +198,8 @@ def _open_emulated(
     return OpenedRobot(config, io, clock, motor_bus, imu, calibration, source, mocap, emulator, closers)
 
 
-def _prime(motor_bus: MotorBus, mocap: MocapSource, lockstep: bool) -> None:
-    """Wait for the first mocap pose. In lockstep nothing moves (and no pose is sent) until commands arrive,
+def _prime(motor_bus: MotorBus, mocap: MocapSource, body: str | int, lockstep: bool) -> None:
+    """Wait for the first mocap pose of the robot's body. In lockstep nothing moves (and no pose is sent) until commands arrive,
     so cycle limp commands (kp = kd = 0 while disabled: harmless, and the stored command stays limp)."""
     from minitaur_hil.can.motor_bus import MotorCommand
 
@@ -206,7 +207,7 @@ def _prime(motor_bus: MotorBus, mocap: MocapSource, lockstep: bool) -> None:
     while time.monotonic() < deadline:
         if lockstep:
             motor_bus.cycle([MotorCommand.limp()] * len(motor_bus.configs))
-        if mocap.wait_for_sample(0.01):
+        if mocap.wait_for_body(body, 0.01):
             return
 
 
@@ -241,7 +242,9 @@ def _open_hardware(
         mocap = open_source(config.mocap.url)
         mocap.start()
         closers.append(mocap.close)
-        mocap.wait_for_sample(MOCAP_WAIT_S)
+        # The loop must start from a pose of this body, as pre-flight's "mocap live" promises: frames arrive
+        # before the model definitions name their bodies, so the first frame alone is not enough.
+        mocap.wait_for_body(mocap_body_key(config.mocap.body), MOCAP_WAIT_S)
     io = RobotIO(
         parts[0][0] if len(parts) == 1 else MultiBusAdapter(parts),
         ImuAdapter(imu, calibration.imu),

@@ -25,6 +25,8 @@ class NatNetFaults:
     :ivar version_mismatch: send frames in the other layout than the announced NatNet version.
     :ivar announce_version: announce this NatNet version instead of the profile's (e.g. (0, 0, 0, 0)).
     :ivar name_garbage: fill the server-name field after its NUL with junk, as real Motive does.
+    :ivar modeldef_unanswered: leave this many model-definition requests unanswered (a lost UDP reply, or a
+        Motive busy loading a take): frames stream meanwhile, but a client cannot name their bodies yet.
     """
 
     drop_rate: float = 0.0
@@ -35,3 +37,4 @@ class NatNetFaults:
     version_mismatch: bool = False
     announce_version: Version | None = None
     name_garbage: bool = False
+    modeldef_unanswered: int = 0

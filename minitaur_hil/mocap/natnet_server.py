@@ -398,6 +398,9 @@ class NatNetServer:
                 self._clients.pop(address, None)
             return None
         if message_id == MessageId.REQUEST_MODELDEF:
+            if self.faults.modeldef_unanswered > 0:
+                self.faults.modeldef_unanswered -= 1
+                return None
             with self._lock:
                 self._models_changed_left = 0
             version = self.natnet_version

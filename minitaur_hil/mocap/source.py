@@ -90,9 +90,12 @@ class MocapSource(ABC):
     def latest(self, body: str | int) -> MocapSample | None:
         """The newest sample of a body, by streaming id (int) or name (str); None if never seen."""
         with self._lock:
-            if isinstance(body, int):
-                return self._latest_by_id.get(body)
-            return self._latest_by_name.get(body)
+            return self._latest_unlocked(body)
+
+    def _latest_unlocked(self, body: str | int) -> MocapSample | None:
+        if isinstance(body, int):
+            return self._latest_by_id.get(body)
+        return self._latest_by_name.get(body)
 
     def bodies(self) -> dict[int, MocapSample]:
         """The newest sample of every body seen so far, by id."""
@@ -119,6 +122,21 @@ class MocapSource(ABC):
                     return False
                 self._new_sample.wait(remaining)
             return bool(self._queue)
+
+    def wait_for_body(self, body: str | int, timeout: float) -> bool:
+        """Block until :meth:`latest` has a sample of ``body``; False on timeout or close.
+
+        Not the same as :meth:`wait_for_sample`: a NatNet client receives frames before the server's model
+        definitions name their bodies, so the first samples may not yet be the body asked for by name.
+        """
+        deadline = time.monotonic() + timeout
+        with self._new_sample:
+            while self._latest_unlocked(body) is None and not self._closed:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._new_sample.wait(remaining)
+            return self._latest_unlocked(body) is not None
 
     @property
     def drops(self) -> dict[str, int]:
