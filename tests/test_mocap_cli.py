@@ -135,3 +135,21 @@ def test_serve_streams_a_circling_body_to_a_client() -> None:
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [
+        ("--radius", "nan"),
+        ("--radius", "inf"),
+        ("--radius", "-1"),
+        ("--speed", "nan"),
+        ("--speed", "-inf"),
+    ],
+)
+def test_serve_refuses_non_finite_and_out_of_range_numbers(option: str, value: str) -> None:
+    """Issue 25.11a: `--radius nan` was accepted and served NaN positions."""
+    args = ["mocap", "serve", "--port", "0", "--data-port", "0", "--duration", "0.05"]
+    result = runner.invoke(app, [*args, f"{option}={value}"])
+    assert result.exit_code == 2, result.output
+    assert option in result.output

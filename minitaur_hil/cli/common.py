@@ -10,6 +10,7 @@ Without ``--robot`` every command runs the same built-in emulated robot, in the 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -33,6 +34,7 @@ __all__ = [
     "YesOpt",
     "connected",
     "fail",
+    "finite",
     "info",
     "load_robot",
     "reply_timeout_option",
@@ -101,6 +103,16 @@ BusOpt = Annotated[
     ),
 ]
 YesOpt = Annotated[bool, typer.Option("--yes", "-y", help="Answer yes to every confirmation (scripted use).")]
+
+
+def finite(value: float | None) -> float | None:
+    """An option callback (``typer.Option(..., callback=finite)``): exit 2 naming the option for nan or ±inf.
+
+    click's ``min``/``max`` let nan through (every comparison with it is false), so a range alone is not
+    enough; give both."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"must be a finite number, got {value}")
+    return value
 
 
 def reply_timeout_option() -> typer.models.OptionInfo:

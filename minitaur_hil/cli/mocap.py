@@ -15,7 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from minitaur_hil.cli.common import ExitCode, fail
+from minitaur_hil.cli.common import ExitCode, fail, finite
 from minitaur_hil.mocap.monitor import SourceMonitor
 from minitaur_hil.mocap.scripted import CirclingBody
 from minitaur_hil.mocap.source import MocapSource
@@ -94,9 +94,13 @@ def _status_table(url: str, source: MocapSource, monitor: SourceMonitor, elapsed
 def status(
     source: SourceOption,
     duration: Annotated[
-        float, typer.Option(help="Seconds to watch; 0 watches until Ctrl-C. Default 0.", min=0.0)
+        float,
+        typer.Option(help="Seconds to watch; 0 watches until Ctrl-C. Default 0.", min=0.0, callback=finite),
     ] = 0.0,
-    refresh_hz: Annotated[float, typer.Option(help="Display refresh rate in Hz. Default 4.", min=0.5)] = 4.0,
+    refresh_hz: Annotated[
+        float,
+        typer.Option(help="Display refresh rate in Hz. Default 4.", min=0.5, max=100.0, callback=finite),
+    ] = 4.0,
 ) -> None:
     """Watch a mocap source live: sample rate, latency, tracked bodies, last pose and drop counters.
 
@@ -133,7 +137,8 @@ def echo(
         int, typer.Option(help="Stop after this many samples; 0 = never. Default 0.", min=0)
     ] = 0,
     timeout: Annotated[
-        float, typer.Option(help="Give up after this many seconds; 0 = never. Default 0.", min=0.0)
+        float,
+        typer.Option(help="Give up after this many seconds; 0 = never. Default 0.", min=0.0, callback=finite),
     ] = 0.0,
 ) -> None:
     """Print every decoded sample, one JSON object per line, for scripts and for checking a lab's set-up.
@@ -190,19 +195,44 @@ def serve(
         int, typer.Option(help="NatNet command port; 0 picks a free one. Default 1510.", min=0, max=65535)
     ] = 1510,
     data_port: Annotated[
-        int, typer.Option(help="NatNet data port (multicast destination); 0 = free one. Default 1511.", min=0)
+        int,
+        typer.Option(
+            help="NatNet data port (multicast destination); 0 = free one. Default 1511.", min=0, max=65535
+        ),
     ] = 1511,
     profile: Annotated[str, typer.Option(help="NatNet bitstream: 4.1 or 3.1. Default 4.1.")] = "4.1",
     multicast: Annotated[
         str | None, typer.Option(help="Multicast group (e.g. 239.255.42.99); default: unicast to clients.")
     ] = None,
-    rate: Annotated[float, typer.Option(help="Frame rate in Hz. Default 120.", min=1.0, max=2000.0)] = 120.0,
-    radius: Annotated[float, typer.Option(help="Radius of the body's circle in metres. Default 1.0.")] = 1.0,
-    speed: Annotated[float, typer.Option(help="Speed along the circle in m/s. Default 0.3.")] = 0.3,
+    rate: Annotated[
+        float, typer.Option(help="Frame rate in Hz. Default 120.", min=1.0, max=2000.0, callback=finite)
+    ] = 120.0,
+    radius: Annotated[
+        float,
+        typer.Option(
+            help="Radius of the body's circle in metres (0 = still; at most 100, a large capture volume). "
+            "Default 1.0.",
+            min=0.0,
+            max=100.0,
+            callback=finite,
+        ),
+    ] = 1.0,
+    speed: Annotated[
+        float,
+        typer.Option(
+            help="Speed along the circle in m/s (negative: clockwise; at most 20). Default 0.3.",
+            min=-20.0,
+            max=20.0,
+            callback=finite,
+        ),
+    ] = 0.3,
     name: Annotated[str, typer.Option(help="Rigid-body name. Default 'robot'.")] = "robot",
-    body_id: Annotated[int, typer.Option(help="Rigid-body streaming id. Default 1.")] = 1,
+    body_id: Annotated[
+        int, typer.Option(help="Rigid-body streaming id (int32). Default 1.", min=0, max=2**31 - 1)
+    ] = 1,
     drop_rate: Annotated[
-        float, typer.Option(help="Fraction of frames to drop (0..1). Default 0.", min=0, max=1)
+        float,
+        typer.Option(help="Fraction of frames to drop (0..1). Default 0.", min=0, max=1, callback=finite),
     ] = 0.0,
     protocol: Annotated[
         ServeProtocol, typer.Option(help="natnet (a Motive stand-in, default) or vicon (UDP object stream).")
@@ -211,7 +241,8 @@ def serve(
         str, typer.Option(help="vicon only: HOST:PORT to send to. Default 127.0.0.1:51001.")
     ] = "127.0.0.1:51001",
     duration: Annotated[
-        float, typer.Option(help="Seconds to serve; 0 = until Ctrl-C. Default 0.", min=0.0)
+        float,
+        typer.Option(help="Seconds to serve; 0 = until Ctrl-C. Default 0.", min=0.0, callback=finite),
     ] = 0.0,
 ) -> None:
     """Serve a scripted body circling at --radius and --speed (a NatNet server, or a Vicon stream).
