@@ -222,3 +222,27 @@ overrun_streak = 1000
         natnet.close()
         server.close()
         rig.close()
+
+
+# -- the command line ----------------------------------------------------------------------------------------------
+
+
+def run_until_the_reader_leaves(args: list[str], timeout_s: float = 60.0) -> tuple[int, bytes, str]:
+    """``minitaur-hil ARGS | head -1``: the command's stdout goes into a 4 KiB pipe whose reader takes one line
+    and closes it; returns (exit status, that line, stderr). A command printing more than 8 KiB is then
+    certain to write into the closed pipe, whatever the scheduling."""
+    import fcntl
+    import os
+    import subprocess
+    import sys
+
+    read_end, write_end = os.pipe()
+    fcntl.fcntl(read_end, fcntl.F_SETPIPE_SZ, 4096)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "minitaur_hil", *args], stdout=write_end, stderr=subprocess.PIPE, text=True
+    )
+    os.close(write_end)
+    with os.fdopen(read_end, "rb") as reader:
+        line = reader.readline()
+    _, stderr = proc.communicate(timeout=timeout_s)
+    return proc.returncode, line, stderr

@@ -12,6 +12,7 @@ from minitaur_hil.cli.main import app
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.reader import read_episode
 from minitaur_hil.logs.recorder import EpisodeRecorder
+from tests.helpers import run_until_the_reader_leaves
 
 runner = CliRunner()
 
@@ -147,3 +148,12 @@ def test_export_of_a_damaged_file_salvages_what_it_can_and_says_so(tmp_path: Pat
     assert "000000.mcap is damaged" in result.output and "partly exported" in result.output
     rows = (out / "000000" / "observation.csv").read_text().splitlines()
     assert 1 < len(rows) < 41  # a header and some, not all, of the 40 observations
+
+
+def test_info_into_a_pipe_closed_early_exits_0_quietly(tmp_path: Path) -> None:
+    """Issue 25.11b: `log info RUN | head -1` exited 1: a reader that has seen enough is not an error."""
+    run = _run(tmp_path, episodes=100)  # more than 8 KiB of output in either form
+    for args in (["log", "info", str(run)], ["log", "info", str(run), "--json"]):
+        code, line, stderr = run_until_the_reader_leaves(args)
+        assert line.strip(), args
+        assert (code, stderr) == (0, ""), args

@@ -21,6 +21,7 @@ from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.mocap.scripted import CirclingBody
 from minitaur_hil.mocap.urls import open_source
 from minitaur_hil.mocap.vicon import ViconSender
+from tests.helpers import run_until_the_reader_leaves
 
 runner = CliRunner()
 SERVE = [sys.executable, "-m", "minitaur_hil", "mocap", "serve"]
@@ -153,3 +154,13 @@ def test_serve_refuses_non_finite_and_out_of_range_numbers(option: str, value: s
     result = runner.invoke(app, [*args, f"{option}={value}"])
     assert result.exit_code == 2, result.output
     assert option in result.output
+
+
+@pytest.mark.parametrize("form", ["jsonl", "table"])
+def test_echo_into_a_pipe_closed_early_exits_0_quietly(server: NatNetServer, form: str) -> None:
+    """Issue 25.11b: `mocap echo ... | head -1` exited 1. Echo never stops by itself (no --count), so it
+    certainly writes into the closed pipe; --timeout only bounds a failing run."""
+    args = ["mocap", "echo", "--source", server.url, "--format", form, "--timeout", "60"]
+    code, line, stderr = run_until_the_reader_leaves(args)
+    assert line.strip()  # a sample (its name may still be unknown: model definitions come later)
+    assert (code, stderr) == (0, "")
