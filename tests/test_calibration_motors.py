@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import random
+import threading
 from collections.abc import Iterator, Sequence
 
 import pytest
@@ -25,7 +26,7 @@ from minitaur_hil.calibration.refusal import CalibrationRefusedError
 from minitaur_hil.can.config import default_motor_configs
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
-from minitaur_hil.can.stand_rig import StandRig
+from minitaur_hil.can.stand_rig import RigSettings, StandRig
 
 FAST_CHECK = DirectionCheckSettings(duration_s=0.2, settle_s=0.1, rate_hz=200.0)
 LIMITS = ReadingLimits(samples=30, rate_hz=200.0)
@@ -297,3 +298,76 @@ def test_direction_check_settings_are_bounded() -> None:
         DirectionCheckSettings(kp=50.0)
     with pytest.raises(ValueError, match="duration_s"):
         DirectionCheckSettings(duration_s=0.05)
+
+
+# -- issue 25: the motors are held while the operator is asked --------------------------------------------
+
+
+class _SlowOperator(RigObserver):
+    """Watches the rig like an operator who takes ``think_s`` to answer each question."""
+
+    def __init__(self, rig: StandRig, think_s: float) -> None:
+        super().__init__(rig)
+        self.think_s = think_s
+        self.cycles_while_asked: list[int] = []
+
+    def after(self, motor: str) -> int:
+        before = self.rig.motor(motor).counters.commands
+        threading.Event().wait(self.think_s)  # the operator looks, then answers
+        self.cycles_while_asked.append(self.rig.motor(motor).counters.commands - before)
+        return super().after(motor)
+
+
+#: The rig's firmware watchdog in the hold test: the STM32's 25 ms stretched so that a shared machine's
+#: scheduling stalls (seen up to 90 ms at a load of 3 on 2 cores) cannot trip it, while every question (0.3 s)
+#: still outlasts it twice over when nothing is sent.
+HOLD_TEST_WATCHDOG_S = 0.15
+
+
+def test_motors_stay_held_while_the_operator_answers() -> None:
+    """No motor goes limp on its firmware watchdog while a direction question is open: the bus is cycled
+    throughout each question, so the held leg does not sag and the return ramp starts from the set-point."""
+    with StandRig(RigSettings(motor_timeout_s=HOLD_TEST_WATCHDOG_S)) as rig:
+        for motor in BASE.motors:
+            rig.set_joint(motor.name, direction=motor.direction)
+        rig.set_joint("BR-L", direction=-1)  # base says +1
+        rig.pose(math.pi / 2)
+        operator = _SlowOperator(rig, think_s=2 * HOLD_TEST_WATCHDOG_S)
+        with _bus(rig) as bus:
+            result = calibrate_motors(
+                bus, BASE, limits=LIMITS, direction_check=FAST_CHECK, observer=operator, confirm_motion=_yes
+            )
+        trips = {m.config.name: m.counters.watchdog_trips for m in rig.motors}
+        assert trips == dict.fromkeys(BASE.motor_names(), 0)
+        assert result.flipped() == ["BR-L"]
+        assert len(operator.cycles_while_asked) == 8 and min(operator.cycles_while_asked) > 0
+        assert not any(rig.enabled().values())
+
+
+class _FaultWhileAsked(RigObserver):
+    """The motor faults while the operator is still deciding what they saw."""
+
+    disabled_while_asked = False
+
+    def after(self, motor: str) -> int:
+        self.rig.motor(motor).faults.fault_code = 2
+        pause = threading.Event()
+        # The hold sees the fault and disables at once, not after the answer: wait up to 2 s for it.
+        for _ in range(200):
+            if not any(self.rig.enabled().values()):
+                break
+            pause.wait(0.01)
+        self.disabled_while_asked = not any(self.rig.enabled().values())
+        return super().after(motor)
+
+
+def test_a_fault_while_the_operator_is_asked_disables_at_once(rig: StandRig) -> None:
+    operator = _FaultWhileAsked(rig)
+    with _bus(rig, ["FR-L", "FR-R"]) as bus, pytest.raises(CalibrationRefusedError) as info:
+        calibrate_motors(
+            bus, BASE, limits=LIMITS, direction_check=FAST_CHECK, observer=operator, confirm_motion=_yes
+        )
+    assert operator.disabled_while_asked
+    assert _reasons(info.value) == {("FR-L", "aborted")}
+    assert "over-current" in str(info.value)
+    assert not any(rig.enabled().values())

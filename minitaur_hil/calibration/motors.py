@@ -227,7 +227,7 @@ def calibrate_motors(
             "back. Robot on its stand, legs free, hands clear?"
         )
         if confirm_motion(message):
-            directions = check_directions(bus, assumed, observer, direction_check, sleep)
+            directions = check_directions(bus, assumed, observer, direction_check)
     final = {n: directions[n].direction if n in directions else assumed[n] for n in bus.names}
     offsets = compute_offsets(readings, final, pose)
 
