@@ -20,6 +20,7 @@ from rich.table import Table
 
 from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
 from minitaur_hil.cli.robot import _ask, _preflight_table
+from minitaur_hil.rl.config import SEED_MAX
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
@@ -213,7 +214,8 @@ def evaluate(
         ),
     ] = False,
     seed: Annotated[
-        int, typer.Option("--seed", min=0, help="Emulator seed (terrain layout, randomisation).")
+        int,
+        typer.Option("--seed", min=0, max=SEED_MAX, help="Emulator seed (terrain layout, randomisation)."),
     ] = 0,
     auto_reset: Annotated[
         bool | None,

@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from minitaur_hil.can.config import ImuConfig, MotorConfig, default_motor_configs
 from minitaur_hil.emulator.randomization import RandomizationRanges
+from minitaur_hil.rl.config import SEED_MAX
 
 ClockMode = Literal["lockstep", "realtime"]
 
@@ -47,7 +48,7 @@ class EmulatorConfig(BaseModel):
     can: str = "virtual:minitaur-emulator"
     clock: ClockMode = "lockstep"
     #: Seeds the terrain layout, the randomiser and the fault-injection generators.
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, le=SEED_MAX)
     #: ``flat``, ``slope:DEG``, ``blocks:N``, ``steps:H`` (see ``terrain.py``).
     terrain: str = "flat"
     gui: bool = False

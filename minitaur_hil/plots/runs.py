@@ -58,9 +58,10 @@ def _float(text: str | None) -> float:
 
 
 def _read_rows(path: Path) -> list[dict[str, str]]:
+    from minitaur_hil.system.metrics import read_csv
+
     try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            return list(csv.DictReader(fh))
+        return read_csv(path)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise RunDataError(f"{path}: cannot be read ({exc})") from None
 

@@ -37,6 +37,11 @@ def canonical_hash(data: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+#: The largest seed a run accepts: numpy's legacy and torch's generators and gymnasium's resets all take it, and
+#: every seed derived from it (``seed * 100 + i``, ``seed + 1_000_000``) stays far inside 64 bits.
+SEED_MAX = 2**32 - 1
+
+
 class SACConfig(BaseModel):
     """Hyperparameters of soft actor-critic with automatic temperature (Algorithm 1 of the paper).
 

@@ -30,7 +30,8 @@ from minitaur_hil.system.episode_loop import (
     run_collection,
 )
 from minitaur_hil.system.keys import CurveKeys
-from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.run_lock import lock_run
+from minitaur_hil.system.rundir import RunDir, RunDirError
 from minitaur_hil.system.spool import CollectorIdError, Spool, check_collector_id
 from minitaur_hil.system.zmq_clients import CollectorClient
 from minitaur_hil.system.zmq_link import LearnerEndpoints
@@ -136,35 +137,39 @@ def run_collector(
     except RunStopError as exc:
         raise TrainerError(str(exc), exc.exit_code) from exc
     run = RunDir(run_root)
-    run.root.mkdir(parents=True, exist_ok=True)
-    cfg_hash = config_hash(robot)
-    spool = Spool(run.spool(collector_id))
-    seq = load_next_seq(run, collector_id, spool)
-    client = CollectorClient(endpoints, collector_id, cfg_hash, spool, keys=keys)
-    recorder = open_recorder(
-        run.episodes / collector_id,
-        log_attachments(robot, tomli_w.dumps(robot.model_dump(mode="json", exclude_none=True)).encode()),
-        {"config_hash": cfg_hash, "collector": collector_id},
-        writer="thread" if robot.is_emulated else "process",
-    )
-    stop = stop or threading.Event()
-    say = console.print if console is not None else print
-    job = _LinkSink(client, spool, run, collector_id, cfg_hash, seq, max_episodes, stop, console)
     try:
-        # A short wait for the handshake, so a collector with the wrong config fails before it moves the
-        # robot; a learner that is simply away is not waited for.
-        deadline = time.monotonic() + handshake_wait_s
-        while not client.connected and time.monotonic() < deadline:
-            client.service(timeout_s=0.05)
+        lock = lock_run(run, "collect", new_run=False)
+    except RunDirError as exc:
+        raise TrainerError(str(exc), ExitCode.USAGE) from exc
+    with lock:
+        cfg_hash = config_hash(robot)
+        spool = Spool(run.spool(collector_id))
+        seq = load_next_seq(run, collector_id, spool)
+        client = CollectorClient(endpoints, collector_id, cfg_hash, spool, keys=keys)
+        recorder = open_recorder(
+            run.episodes / collector_id,
+            log_attachments(robot, tomli_w.dumps(robot.model_dump(mode="json", exclude_none=True)).encode()),
+            {"config_hash": cfg_hash, "collector": collector_id},
+            writer="thread" if robot.is_emulated else "process",
+        )
+        stop = stop or threading.Event()
+        say = console.print if console is not None else print
+        job = _LinkSink(client, spool, run, collector_id, cfg_hash, seq, max_episodes, stop, console)
         try:
-            run_collection(
-                robot, collector_id=collector_id, seed=seed, emulator_seed=collector_seed(seed, collector_id) + seq,
-                recorder=recorder, operator=OperatorStop(), source=job, sink=job, auto_reset=auto_reset, say=say,
-                announce=False,
-            )  # fmt: skip
+            # A short wait for the handshake, so a collector with the wrong config fails before it moves the
+            # robot; a learner that is simply away is not waited for.
+            deadline = time.monotonic() + handshake_wait_s
+            while not client.connected and time.monotonic() < deadline:
+                client.service(timeout_s=0.05)
+            try:
+                run_collection(
+                    robot, collector_id=collector_id, seed=seed, emulator_seed=collector_seed(seed, collector_id) + seq,
+                    recorder=recorder, operator=OperatorStop(), source=job, sink=job, auto_reset=auto_reset, say=say,
+                    announce=False,
+                )  # fmt: skip
+            finally:
+                client.flush(flush_timeout_s)
         finally:
-            client.flush(flush_timeout_s)
-    finally:
-        client.close()
-        recorder.close()
+            client.close()
+            recorder.close()
     return job.stored

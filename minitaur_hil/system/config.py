@@ -14,7 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer
 
 from minitaur_hil.config import RobotConfig
-from minitaur_hil.rl.config import SACConfig, canonical_hash, describe_errors
+from minitaur_hil.rl.config import SEED_MAX, SACConfig, canonical_hash, describe_errors
 
 
 class TrainConfigError(ValueError):
@@ -26,7 +26,9 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    seed: int = Field(default=0, ge=0, description="seeds the agent, the replay sampling and the emulator")
+    seed: int = Field(
+        default=0, ge=0, le=SEED_MAX, description="seeds the agent, the replay sampling and the emulator"
+    )
     total_steps: int = Field(default=160_000, ge=1, description="control steps to collect in the whole run")
     reward_scale: float = Field(
         default=1.0, gt=0.0, le=10_000.0, description="multiplies every reward before it enters the replay"

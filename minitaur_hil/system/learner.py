@@ -198,10 +198,11 @@ class Learner:
         self._held: dict[int, tuple[Episode, Transitions]] = {}
         self.unusable_episodes = 0
         # After a crash, episodes past the last checkpoint are ingested again: their rows are already written.
-        self._rows_done = _episodes_written(run.metrics)
-        self._updates_done = _last_int(run.updates, "update")
+        # Opened first: opening drops a last line a crash cut short, which the counts below must not read.
         self.episodes_log = CsvLog(run.metrics, EPISODE_COLUMNS)
         self.updates_log = CsvLog(run.updates, UPDATE_COLUMNS)
+        self._rows_done = _episodes_written(run.metrics)
+        self._updates_done = _last_int(run.updates, "update")
         self.resume_extra: dict[str, Any] = {}
         if resume:
             self._resume()

@@ -151,11 +151,26 @@ def serve_learner(
     on_status: Callable[[LearnerJobStatus], None] | None = None,
 ) -> Learner:
     """Serve until ``stop`` is set (or forever). Returns the learner (closed) for inspection."""
-    from minitaur_hil.system.trainer import write_run_config
+    from minitaur_hil.system.trainer import lock_run, write_run_config
 
     stop = stop or threading.Event()
-    run.create()
-    write_run_config(run, robot, train, resume)  # the same run identity rules as `train`
+    with lock_run(run, "learn", new_run=not resume):
+        write_run_config(run, robot, train, resume)  # the same run identity rules as `train`
+        run.create()
+        return _serve(run, robot, train, cfg_hash, endpoints, keys, resume, stop, on_status)
+
+
+def _serve(
+    run: RunDir,
+    robot: RobotConfig,
+    train: TrainConfig,
+    cfg_hash: str,
+    endpoints: LearnerEndpoints,
+    keys: CurveKeys | None,
+    resume: bool,
+    stop: threading.Event,
+    on_status: Callable[[LearnerJobStatus], None] | None,
+) -> Learner:
     learner = Learner(run, robot, train, resume=resume)
     poses = PoseStores(run.root / "mocap")
     intake = LearnerIntake(learner, poses)

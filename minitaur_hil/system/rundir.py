@@ -16,10 +16,48 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+__all__ = ["RunDir", "RunDirError", "run_policy_files"]
+
+
+class RunDirError(ValueError):
+    """The run directory cannot be used as asked (a configuration error: exit 2); nothing was written."""
+
 
 @dataclass(frozen=True)
 class RunDir:
     root: Path
+
+    def check(self, *, new_run: bool) -> None:
+        """Refuse, before anything is written, a directory that is not a run's or holds something else where
+        the run keeps its files: a regular file for ``episodes/``, a folder for ``metrics.csv``, and (for a
+        ``new_run`` of `train` or `learn`) a run's logs or data without the ``config.toml`` that says whose.
+
+        :raises RunDirError: naming the path and what to do.
+        """
+        if self.root.exists() and not self.root.is_dir():
+            raise RunDirError(f"--run-dir {self.root} is a file, not a directory: choose another --run-dir")
+        for folder in (self.episodes, self.replay, self.checkpoints, self.policy_dir, self.root / "spool"):
+            if folder.exists() and not folder.is_dir():
+                raise RunDirError(
+                    f"{folder} is a file where a run keeps its folder {folder.name}/: this is not a run directory "
+                    "of minitaur-hil; choose another --run-dir"
+                )
+        for file in (self.config, self.calibration, self.metrics, self.updates):
+            if file.exists() and not file.is_file():
+                raise RunDirError(
+                    f"{file} is not a regular file: this is not a run directory of minitaur-hil; choose another "
+                    "--run-dir"
+                )
+        if new_run and not self.config.exists():
+            found = [p.name for p in (self.metrics, self.updates, self.checkpoint_latest) if p.exists()]
+            found += [
+                f"{d.name}/" for d in (self.replay, self.checkpoints) if d.is_dir() and any(d.iterdir())
+            ]
+            if found:
+                raise RunDirError(
+                    f"{self.root} holds {', '.join(found)} but no config.toml: not a run this tool started (or one "
+                    "whose config.toml is lost), and a new run would append to it. Choose another --run-dir"
+                )
 
     def create(self) -> RunDir:
         for sub in (self.episodes, self.replay, self.checkpoints, self.policy_dir):

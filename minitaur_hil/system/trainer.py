@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from minitaur_hil.config import RobotConfig, config_hash
 from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.safety.operator import OperatorStop
+from minitaur_hil.system import run_lock
 from minitaur_hil.system.config import TrainConfig, run_config_hash
 from minitaur_hil.system.episode_loop import (
     MAX_EMPTY_IN_A_ROW,
@@ -28,7 +29,8 @@ from minitaur_hil.system.episode_loop import (
     open_robot_seeded,
     run_collection,
 )
-from minitaur_hil.system.rundir import RunDir
+from minitaur_hil.system.run_lock import RunLock
+from minitaur_hil.system.rundir import RunDir, RunDirError
 from minitaur_hil.system.schedules import LearnerSide, Schedule
 from minitaur_hil.system.timing_split import TimeSplit
 
@@ -90,6 +92,14 @@ def _stored_run_hash(path: Path) -> object:
         "as its config.toml attachment), or choose another --run-dir",
         exit_code=ExitCode.USAGE,
     )
+
+
+def lock_run(run: RunDir, command: str, *, new_run: bool) -> RunLock:
+    """:func:`run_lock.lock_run` with its refusal as a :class:`TrainerError` (exit 2)."""
+    try:
+        return run_lock.lock_run(run, command, new_run=new_run)
+    except RunDirError as exc:
+        raise TrainerError(str(exc), ExitCode.USAGE) from exc
 
 
 def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool) -> str:
@@ -196,45 +206,46 @@ def train_in_process(
     run = RunDir(run_root)
     if resume and not run.config.exists():
         raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", ExitCode.USAGE)
-    run.create()
-    run_hash = write_run_config(run, robot, train, resume)
-    link_hash = config_hash(robot)
-    try:
-        side = open_learner_side(schedule, run, robot, train, resume, link_hash)
-    except LearnerProcessError as exc:
-        raise TrainerError(str(exc), exc.exit_code) from exc
-    try:
-        attachments = log_attachments(robot, run.config.read_bytes())
-        if "calibration.toml" in attachments and not run.calibration.exists():
-            run.calibration.write_bytes(attachments["calibration.toml"])
-        # On the robot the encoding and disk writes get a process of their own, off the control loop's GIL.
-        recorder = open_recorder(
-            run.episodes,
-            attachments,
-            {"config_hash": run_hash, "robot": robot.name},
-            writer="thread" if robot.is_emulated else "process",
-        )
-        operator = OperatorStop()
-        split = TimeSplit()
-        started = time.monotonic()
-        progress = TrainProgress(console, train.total_steps, side.counters["env_steps"])
-        learner = _LearnerSink(side, train, link_hash, progress, split, max_episodes)
+    with lock_run(run, "train", new_run=not resume):
+        run_hash = write_run_config(run, robot, train, resume)  # first: it refuses a run that is not this one
+        run.create()
+        link_hash = config_hash(robot)
         try:
-            with progress:
-                outcome = run_collection(
-                    robot, collector_id=COLLECTOR_ID, seed=train.seed, emulator_seed=train.seed,
-                    recorder=recorder, operator=operator, source=learner, sink=learner, auto_reset=auto_reset,
-                    ask=progress.ask, say=progress.say, announce=False, split=split,
-                    show_preflight=None if console is None else lambda report: console.print(preflight_table(report)),
-                )  # fmt: skip
-            with split.measure(LEARNER_SPLIT):
-                learner._show(side.end(side.counters["env_steps"] >= train.total_steps, link_hash))
+            side = open_learner_side(schedule, run, robot, train, resume, link_hash)
+        except LearnerProcessError as exc:
+            raise TrainerError(str(exc), exc.exit_code) from exc
+        try:
+            attachments = log_attachments(robot, run.config.read_bytes())
+            if "calibration.toml" in attachments and not run.calibration.exists():
+                run.calibration.write_bytes(attachments["calibration.toml"])
+            # On the robot the encoding and disk writes get a process of their own, off the control loop's GIL.
+            recorder = open_recorder(
+                run.episodes,
+                attachments,
+                {"config_hash": run_hash, "robot": robot.name},
+                writer="thread" if robot.is_emulated else "process",
+            )
+            operator = OperatorStop()
+            split = TimeSplit()
+            started = time.monotonic()
+            progress = TrainProgress(console, train.total_steps, side.counters["env_steps"])
+            learner = _LearnerSink(side, train, link_hash, progress, split, max_episodes)
+            try:
+                with progress:
+                    outcome = run_collection(
+                        robot, collector_id=COLLECTOR_ID, seed=train.seed, emulator_seed=train.seed,
+                        recorder=recorder, operator=operator, source=learner, sink=learner, auto_reset=auto_reset,
+                        ask=progress.ask, say=progress.say, announce=False, split=split,
+                        show_preflight=None if console is None else lambda report: console.print(preflight_table(report)),
+                    )  # fmt: skip
+                with split.measure(LEARNER_SPLIT):
+                    learner._show(side.end(side.counters["env_steps"] >= train.total_steps, link_hash))
+            finally:
+                recorder.close()
+        except LearnerProcessError as exc:
+            raise TrainerError(str(exc), exc.exit_code) from exc
         finally:
-            recorder.close()
-    except LearnerProcessError as exc:
-        raise TrainerError(str(exc), exc.exit_code) from exc
-    finally:
-        side.close()
+            side.close()
     last = side.counters
     rows = [row for row in learner.rows if "speed_m_s" in row]
     speed = float(rows[-1]["speed_m_s"]) if learner.stored and rows else 0.0
