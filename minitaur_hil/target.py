@@ -138,7 +138,7 @@ def target_for(
         parse_bus_spec(bus)
     spec = bus if bus is not None else (None if config.is_emulated else config.bus.spec)
     cal, source = _calibration(config, spec, calibration, uncalibrated_ok)
-    return RobotTarget(config, spec, cal, source, apply_to_motor_configs(cal, config.motors))
+    return RobotTarget(config, spec, cal, source, apply_to_motor_configs(cal, config.motors, config.imu))
 
 
 def resolve_target(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from minitaur_hil.calibration.apply import (
@@ -13,12 +15,15 @@ from minitaur_hil.calibration.apply import (
 )
 from minitaur_hil.calibration.model import (
     BUILTIN_RANGE_SETS,
+    Calibration,
     CalibrationError,
     default_calibration,
     provenance_now,
     shipped_calibration,
 )
-from minitaur_hil.can.config import MitRanges, check_unique_ids, default_motor_configs
+from minitaur_hil.can.config import ImuConfig, MitRanges, check_unique_ids, default_motor_configs
+from minitaur_hil.resources import data_dir
+from minitaur_hil.target import resolve_target
 
 
 def test_emulated_calibration_agrees_with_the_drivers_defaults() -> None:
@@ -86,3 +91,42 @@ def test_calibration_from_configs_names_custom_ranges() -> None:
     assert cal.motor("FL-L").range_set == "mit-default"
     assert cal.motor("BL-L").range_set == cal.motor("BL-R").range_set == "bl-l-ranges"
     assert apply_to_motor_configs(cal, configs) == configs
+
+
+# -- issue 25: a calibration's CAN ID override is checked as the robot file's IDs are ----------------------
+
+
+def _moved(cal: Calibration, **ids: int) -> Calibration:
+    """``cal`` with motors moved to other CAN IDs, built past the file's own checks (as code may build one)."""
+    motors = [m.model_copy(update={"can_id": ids[m.name]}) if m.name in ids else m for m in cal.motors]
+    return cal.model_copy(update={"motors": motors})
+
+
+def test_apply_refuses_a_motor_moved_onto_an_imu_identifier() -> None:
+    imu = ImuConfig()
+    assert 0x05 in imu.ids()  # the Xsens SampleTime identifier
+    with pytest.raises(CalibrationError, match=r"motor FL-L on CAN ID 0x05 .*IMU"):
+        apply_to_motor_configs(_moved(default_calibration(), **{"FL-L": 0x05}), default_motor_configs(), imu)
+    # An IMU with other identifiers leaves 0x05 free; no IMU at all, too.
+    other = ImuConfig(sample_time_id=0x105)
+    assert apply_to_motor_configs(
+        _moved(default_calibration(), **{"FL-L": 0x05}), default_motor_configs(), other
+    )
+    assert apply_to_motor_configs(
+        _moved(default_calibration(), **{"FL-L": 0x05}), default_motor_configs(), None
+    )
+
+
+def test_apply_refuses_two_motors_on_one_can_id() -> None:
+    cal = _moved(default_calibration(), **{"BR-R": 0x08})  # FL-L's
+    with pytest.raises(CalibrationError, match=r"motors FL-L and BR-R both on CAN ID 0x08"):
+        apply_to_motor_configs(cal, default_motor_configs())
+
+
+def test_the_resolver_refuses_a_calibration_that_moves_a_motor_onto_the_imu(tmp_path: Path) -> None:
+    text = data_dir("calibration").joinpath("emulated.toml").read_text(encoding="utf-8")
+    (tmp_path / "cal.toml").write_text(text.replace("can_id = 9\n", "can_id = 1\n"), encoding="utf-8")
+    robot = tmp_path / "robot.toml"
+    robot.write_text('calibration = "cal.toml"\n', encoding="utf-8")
+    with pytest.raises(CalibrationError, match=r"motor FL-R on CAN ID 0x01 \(1\)"):
+        resolve_target(robot)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import random
+import re
 from pathlib import Path
 
 import pytest
@@ -288,3 +289,39 @@ def test_help_states_units_and_defaults() -> None:
     result = runner.invoke(app, ["calibrate", "imu", "--help"], env=wide)
     text = _flat(result.output)
     assert "at rest, s. [default: 5.0]" in text and "--duration" in text
+
+
+# -- issue 25: a calibration that cannot be applied to the robot is a configuration error ------------------
+
+
+def _robot_with_calibration(tmp_path: Path, name: str, edit: tuple[str, str] = ("", "")) -> Path:
+    """An emulated robot file named ``name`` whose calibration is the shipped emulated one with ``edit``."""
+    shipped = shipped_calibration_dir()
+    assert shipped is not None
+    text = (shipped / "emulated.toml").read_text(encoding="utf-8")
+    text = re.sub(r"^robot = .*$", f'robot = "{name}"', text, count=1, flags=re.MULTILINE)
+    if edit[0]:
+        assert edit[0] in text
+        text = text.replace(*edit, 1)
+    (tmp_path / "cal.toml").write_text(text, encoding="utf-8")
+    robot = tmp_path / "robot.toml"
+    robot.write_text(f'name = "{name}"\ncalibration = "cal.toml"\n', encoding="utf-8")
+    return robot
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["calibrate", "motors", "--no-direction-check"],
+        ["calibrate", "imu"],
+        ["motors", "enable", "--hold-s", "0.1"],
+    ],
+)
+def test_a_calibration_moving_a_motor_onto_an_imu_id_is_exit_2(tmp_path: Path, command: list[str]) -> None:
+    robot = _robot_with_calibration(tmp_path, "emulated-minitaur", ("can_id = 12\n", "can_id = 5\n"))
+    output = ["-o", str(tmp_path / "out.toml")] if command[0] == "calibrate" else []
+    result = runner.invoke(app, [*command, "--robot", str(robot), *output, "--yes"])
+    assert result.exit_code == 2, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+    assert "motor FR-L on CAN ID 0x05 (5)" in _flat(result.output) and "IMU" in result.output
+    assert not (tmp_path / "out.toml").exists()

@@ -20,7 +20,7 @@ from minitaur_hil.calibration.model import (
     ProvenanceRecord,
     RangeSet,
 )
-from minitaur_hil.can.config import MitRanges, MotorConfig
+from minitaur_hil.can.config import ImuConfig, MitRanges, MotorConfig
 
 
 def mit_ranges(ranges: RangeSet) -> MitRanges:
@@ -58,11 +58,22 @@ def range_set_of(ranges: MitRanges) -> RangeSet:
     )
 
 
-def apply_to_motor_configs(cal: Calibration, motors: Sequence[MotorConfig]) -> list[MotorConfig]:
+#: The drivers' default IMU: what a motor must keep clear of when the caller names no IMU.
+DEFAULT_IMU = ImuConfig()
+
+
+def apply_to_motor_configs(
+    cal: Calibration, motors: Sequence[MotorConfig], imu: ImuConfig | None = DEFAULT_IMU
+) -> list[MotorConfig]:
     """The robot's motor configs with CAN ID, direction, offset and ranges taken from ``cal`` (by name).
 
+    The robot file refuses a motor on an IMU identifier or two motors on one ID; a calibration's ``can_id``
+    overrides the file's, so the same is checked again on the result.
+
+    :param imu: the IMU on the motors' bus (default: the drivers' default IMU); None: no IMU to keep clear of.
     :raises CalibrationError: when a motor of the robot is missing from the calibration or the other way
-        round, or when the result is not a valid motor config (e.g. a CAN ID equal to the reply ID).
+        round, or when the result is not a valid motor config (e.g. a CAN ID equal to the reply ID), puts a
+        motor on an IMU identifier or two motors on one CAN ID.
     """
     robot_names = [m.name for m in motors]
     missing = [name for name in robot_names if name not in cal.motor_names()]
@@ -87,7 +98,28 @@ def apply_to_motor_configs(cal: Calibration, motors: Sequence[MotorConfig]) -> l
             raise CalibrationError(
                 f"motor {config.name}: calibration gives an invalid config: {exc}"
             ) from None
+    _check_ids(cal, result, imu)
     return result
+
+
+def _check_ids(cal: Calibration, motors: Sequence[MotorConfig], imu: ImuConfig | None) -> None:
+    """Refuse what would make ``MotorBus`` raise at connect: a motor on an IMU identifier, a shared CAN ID."""
+    imu_ids = imu.ids() if imu is not None else frozenset()
+    seen: dict[int, str] = {}
+    for m in motors:
+        if m.can_id in imu_ids:
+            listed = ", ".join(f"{i:#04x}" for i in sorted(imu_ids))
+            raise CalibrationError(
+                f"calibration for robot {cal.robot!r}: motor {m.name} on CAN ID {m.can_id:#04x} ({m.can_id}) "
+                f"collides with the IMU's identifiers ({listed}): give {m.name} a can_id the IMU does not use "
+                "in the calibration"
+            )
+        if m.can_id in seen:
+            raise CalibrationError(
+                f"calibration for robot {cal.robot!r}: motors {seen[m.can_id]} and {m.name} both on CAN ID "
+                f"{m.can_id:#04x} ({m.can_id}): every motor needs its own can_id"
+            )
+        seen[m.can_id] = m.name
 
 
 def raw_motor_configs(motors: Sequence[MotorConfig]) -> list[MotorConfig]:
