@@ -109,16 +109,23 @@ class RobotTarget:
 def _calibration(
     config: RobotConfig, spec: str | None, path: Path | None, uncalibrated_ok: bool
 ) -> tuple[Calibration, str]:
-    from minitaur_hil.calibration.apply import calibration_from_motor_configs
+    from minitaur_hil.calibration.apply import calibration_from_motor_configs, check_robot_name
     from minitaur_hil.calibration.model import default_calibration, load_calibration, provenance_now
 
+    def named(file: Path) -> tuple[Calibration, str]:
+        cal = load_calibration(file)
+        check_robot_name(cal, config.name, str(file))
+        return cal, str(file)
+
     if path is not None:
-        return load_calibration(path), str(path)
+        return named(path)
     configured = config.calibration
     if configured is not None and (configured.exists() or not uncalibrated_ok):
-        return load_calibration(configured), str(configured)
+        return named(configured)
     if spec is None:
-        return default_calibration(), SHIPPED_SOURCE
+        # The shipped file stands in for every emulated robot's own: it carries the robot's name, so what the
+        # calibration procedures write from it belongs to this robot.
+        return default_calibration().model_copy(update={"robot": config.name}), SHIPPED_SOURCE
     record = provenance_now("from-robot-config")
     return calibration_from_motor_configs(config.motors, robot=config.name, record=record), FROM_MOTOR_CONFIGS
 

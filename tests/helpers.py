@@ -190,7 +190,11 @@ def loopback_bench(tmp_path: Path, natnet_faults: NatNetFaults | None = None) ->
     )
     natnet.start()
     calibration = tmp_path / "robot-cal.toml"
-    calibration.write_text(data_dir("calibration").joinpath("emulated.toml").read_text(), encoding="utf-8")
+    shipped = data_dir("calibration").joinpath("emulated.toml").read_text()
+    # A calibration names its robot, and only that robot may use it.
+    calibration.write_text(
+        shipped.replace('robot = "emulated-minitaur"', 'robot = "loopback-bench"', 1), encoding="utf-8"
+    )
     robot = tmp_path / "robot.toml"
     robot.write_text(
         f"""

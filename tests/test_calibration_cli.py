@@ -325,3 +325,49 @@ def test_a_calibration_moving_a_motor_onto_an_imu_id_is_exit_2(tmp_path: Path, c
     assert result.exception is None or isinstance(result.exception, SystemExit)
     assert "motor FR-L on CAN ID 0x05 (5)" in _flat(result.output) and "IMU" in result.output
     assert not (tmp_path / "out.toml").exists()
+
+
+def test_a_calibration_of_another_robot_is_exit_2_naming_both(tmp_path: Path) -> None:
+    robot = _robot_with_calibration(tmp_path, "mine")
+    text = (tmp_path / "cal.toml").read_text(encoding="utf-8")
+    (tmp_path / "cal.toml").write_text(
+        text.replace('robot = "mine"', 'robot = "someone-elses"'), encoding="utf-8"
+    )
+    for command in (
+        ["motors", "enable", "--hold-s", "0.1"],
+        ["calibrate", "imu", "-o", str(tmp_path / "o.toml")],
+    ):
+        result = runner.invoke(app, [*command, "--robot", str(robot), "--yes"])
+        assert result.exit_code == 2, result.output
+        flat = _flat(result.output)
+        assert "'someone-elses', not of 'mine'" in flat and "set robot = 'mine'" in flat
+    assert not (tmp_path / "o.toml").exists()
+
+
+def test_an_emulated_robot_file_calibrates_under_its_own_name(tmp_path: Path) -> None:
+    """Starting from the shipped emulated calibration, what is written names the robot that was calibrated,
+    so the next command on that robot accepts it."""
+    robot = tmp_path / "emu.toml"
+    robot.write_text('name = "my-emu"\ncalibration = "my-emu-cal.toml"\n', encoding="utf-8")
+    out = tmp_path / "my-emu-cal.toml"
+    result = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "motors",
+            "--robot",
+            str(robot),
+            "-o",
+            str(out),
+            "--yes",
+            "--no-direction-check",
+            *FAST,
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert load_calibration(out).robot == "my-emu"
+    result = runner.invoke(
+        app, ["calibrate", "imu", "--robot", str(robot), "-o", str(out), "--yes", "--duration", "0.5"]
+    )
+    assert result.exit_code == 0, result.output
+    assert load_calibration(out).robot == "my-emu"

@@ -85,7 +85,7 @@ def test_minimal_file_parses_with_defaults() -> None:
 
 def test_shipped_emulated_file_is_the_default() -> None:
     cal = default_calibration()
-    assert cal.robot == "emulated"
+    assert cal.robot == "emulated-minitaur"  # the built-in emulated robot's name (RobotConfig's default)
     assert cal.motor_names() == EMULATOR_ORDER
     # pybullet Minitaur: left-side motors are mirrored (docs/reference/minitaur_sim.md §3), no offsets by construction.
     assert [m.direction for m in cal.motors] == [-1, -1, -1, -1, 1, 1, 1, 1]

@@ -74,7 +74,11 @@ def two_bus_bench(tmp_path: Path) -> Iterator[tuple[Path, list[StandRig]]]:
     right = StandRig(RigSettings(motors=configs[4:], pose=2.0)).start()
     servers = [SocketcandServer(f"virtual:{rig.channel}").start() for rig in (left, right)]
     calibration = tmp_path / "robot-cal.toml"
-    calibration.write_text(data_dir("calibration").joinpath("emulated.toml").read_text(), encoding="utf-8")
+    shipped = data_dir("calibration").joinpath("emulated.toml").read_text()
+    # A calibration names its robot, and only that robot may use it.
+    calibration.write_text(
+        shipped.replace('robot = "emulated-minitaur"', 'robot = "two-bus-bench"', 1), encoding="utf-8"
+    )
     names = [[c.name for c in configs[:4]], [c.name for c in configs[4:]]]
     robot = tmp_path / "robot.toml"
     robot.write_text(

@@ -77,3 +77,39 @@ def test_the_light_rig_is_the_same_robot_the_emulator_starts_as() -> None:
         raw = [m.direction * math.pi / 2 + m.offset for m in target.motors]
         assert [s.q for s in states] == pytest.approx([math.pi / 2] * 8, abs=1e-3)
         assert [s.q_motor for s in states] == pytest.approx(raw, abs=1e-3)
+
+
+# -- issue 25: a calibration belongs to one robot --------------------------------------------------------------
+
+
+def _foreign(tmp_path: Path) -> tuple[Path, Path]:
+    """A robot file named ``mine`` whose calibration is someone else's robot's."""
+    cal = default_calibration().model_copy(update={"robot": "someone-elses"})
+    save_calibration(cal, tmp_path / "theirs.toml")
+    robot = tmp_path / "robot.toml"
+    robot.write_text('name = "mine"\ncalibration = "theirs.toml"\n', encoding="utf-8")
+    return robot, tmp_path / "theirs.toml"
+
+
+def test_a_calibration_of_another_robot_is_refused_naming_both(tmp_path: Path) -> None:
+    robot, theirs = _foreign(tmp_path)
+    for uncalibrated_ok in (False, True):
+        with pytest.raises(CalibrationError, match="'someone-elses', not of 'mine'") as info:
+            resolve_target(robot, uncalibrated_ok=uncalibrated_ok)
+        assert "theirs.toml" in str(info.value) and "set robot = 'mine'" in str(info.value)
+    # Named directly (``--from``), too: for the built-in emulated robot, and for a robot file.
+    with pytest.raises(CalibrationError, match="not of 'emulated-minitaur'"):
+        resolve_target(None, calibration=theirs)
+    with pytest.raises(CalibrationError, match="not of 'mine'"):
+        resolve_target(robot, calibration=theirs)
+
+
+def test_every_shipped_robot_file_agrees_with_its_calibration() -> None:
+    examples = sorted(EXAMPLES.glob("*.toml"))
+    assert examples
+    for path in [None, *examples]:
+        target = resolve_target(path)
+        assert target.calibration.robot == target.config.name, path
+    # The built-in emulated robot's own calibration is the shipped file, as it is.
+    assert default_calibration().robot == load_robot_config(None).name
+    assert resolve_target(None).calibration == default_calibration()

@@ -122,6 +122,23 @@ def _check_ids(cal: Calibration, motors: Sequence[MotorConfig], imu: ImuConfig |
         seen[m.can_id] = m.name
 
 
+def check_robot_name(cal: Calibration, robot: str, source: str) -> None:
+    """Refuse a calibration written for another robot: its offsets, directions and IDs are that robot's, and
+    would drive this one's legs to wrong angles.
+
+    :param robot: the robot file's ``name``; :param source: where the calibration came from (for the message).
+    :raises CalibrationError: naming both robots and the two ways on.
+    """
+    if cal.robot == robot:
+        return
+    raise CalibrationError(
+        f"{source} is the calibration of robot {cal.robot!r}, not of {robot!r} (the robot file's name): point "
+        f"the robot file's calibration (or --from) at the one written for {robot!r}, which "
+        "`minitaur-hil calibrate motors --robot ROBOT.toml --output PATH` makes; if this file was measured on "
+        f"{robot!r}, set robot = {robot!r} in it"
+    )
+
+
 def raw_motor_configs(motors: Sequence[MotorConfig]) -> list[MotorConfig]:
     """Copies with direction +1 and offset 0, so a bus built on them reports raw motor-side positions."""
     return [m.model_copy(update={"direction": 1, "offset": 0.0}) for m in motors]
