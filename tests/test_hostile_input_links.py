@@ -37,9 +37,9 @@ from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.pose_store import PoseStores
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Inbox, Spool
-from minitaur_hil.system.wire import ALLOWED_DTYPES, PROTOCOL_VERSION, pack
+from minitaur_hil.system.wire import ALLOWED_DTYPES, PROTOCOL_VERSION, pack, unpack
 from minitaur_hil.system.zmq_clients import CollectorClient, PosePublisher
-from minitaur_hil.system.zmq_link import LearnerServer
+from minitaur_hil.system.zmq_link import LearnerServer, LinkRefusedError
 from tests.helpers import SMALL_SAC, hello, ipc_endpoints, make_learner, raw_dealer, synthetic_episode
 
 TRAIN = TrainConfig(seed=3, sac=SMALL_SAC, torch_threads=1)
@@ -141,6 +141,10 @@ def test_the_messages_that_killed_the_learner_are_counted_and_dropped(tmp_path: 
         for seq, fields in enumerate(bad):
             dealer.send(pack({**episode_of("robot-1", seq), **fields}))
         before = malformed(learner.wait("the bad episodes", lambda s: malformed(s) >= 1 + len(bad)))
+        for seq in range(len(bad)):  # each one answered with its refusal (issue 25.11d)
+            assert dealer.poll(10_000)
+            refusal = unpack(dealer.recv())
+            assert (refusal["kind"], refusal["seq"]) == ("refused", seq)
         dealer.send(pack(episode_of("robot-1", 10)))  # and the learner still serves
         assert dealer.poll(10_000)
         reply = dealer.recv()
@@ -185,6 +189,29 @@ def test_garbage_on_all_three_ports_over_real_sockets(tmp_path: Path) -> None:
         for sock in (push, dealer, sub):
             sock.close(0)
     ctx.term()
+
+
+def test_a_malformed_episode_is_refused_with_its_reason_and_the_collector_raises_it(tmp_path: Path) -> None:
+    """Issue 25.11d: a malformed episode was dropped without an answer, so the collector that sent it re-sent
+    it forever, waiting without a reason. `learn` now refuses it saying what was wrong, the collector raises
+    that refusal, and the same connection's next good episode is still stored."""
+    with LearnerThread(tmp_path) as learner:
+        spool = Spool(tmp_path / "spool")
+        with CollectorClient(learner.eps, "robot-1", learner.cfg_hash, spool, resend_s=0.2) as client:
+            broken = episode_of("robot-1", 0)
+            broken["action"] = np.zeros((30, 5))  # a collector bug: 5 actions per step, not 8
+            client.send_episode(0, broken)
+            with pytest.raises(
+                LinkRefusedError, match=r"episode seq 0 refused as malformed: .*action"
+            ) as err:
+                learner.wait("the refusal", lambda s: False, tick=lambda: client.service(0.02))
+            assert "robot-1" in str(err.value)
+            status = learner.wait("the count", lambda s: s.link["refused_messages"] >= 1)
+            assert status.episodes == 0 and status.link["handler_errors"] == 0
+            spool.ack(0)  # the operator fixed the collector and dropped the broken episode
+            client.send_episode(1, episode_of("robot-1", 1))
+            learner.wait("the good episode", lambda s: s.episodes == 1, tick=lambda: client.service(0.02))
+    assert sorted(Inbox(learner.run.replay)._seen) == [("robot-1", 1)]
 
 
 # -- item 14: a full disk ---------------------------------------------------------------------------------------

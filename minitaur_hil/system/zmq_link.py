@@ -12,7 +12,9 @@ so a collector whose learner is away keeps spooling. Any endpoint off loopback n
 
 What arrives at the learner is untrusted: every message is bounded in size (``zmq.MAXMSGSIZE``: a larger one
 disconnects its peer before it is read), checked completely, and counted and dropped when malformed; none can
-stop the learner. A collector's id is bound to its connection (and with CURVE to its public key), so no peer
+stop the learner. A malformed message on the episode link is answered with a refusal that says what was wrong
+(a collector raises it as :class:`LinkRefusedError`), so a collector with a bug stops with the reason instead
+of re-sending an episode that can never be acknowledged. A collector's id is bound to its connection (and with CURVE to its public key), so no peer
 can store episodes, or sequence numbers, under another collector's id.
 """
 
@@ -47,6 +49,7 @@ COLLECTOR_KEYS_FILE = "collector_keys.json"
 MAX_POSE_BYTES = 64 * 1024  # a pose is a few hundred bytes
 MAX_HELLO_PEERS = 1024  # connections remembered after their handshake (the oldest is forgotten first)
 MAX_REFUSALS_KEPT = 100
+MAX_REASON_CHARS = 500  # of a malformed message's refusal: the reason, not an echo of the message
 LOG_EVERY_S = 5.0  # at most one line per kind of bad message this often (the rest are counted)
 
 
@@ -112,6 +115,7 @@ class LearnerLinkStats:
     not_stored: int = 0  # well-formed episodes the learner could not store (not acknowledged)
     spoofed: int = 0  # hellos and episodes naming a collector id that is not the connection's own
     handler_errors: int = 0  # messages whose handling failed unexpectedly (dropped, logged with a traceback)
+    refused_messages: int = 0  # malformed messages on the episode link, each answered with its reason
     refusals: list[str] = field(default_factory=list)
 
 
@@ -162,7 +166,8 @@ class LearnerServer:
     A collector's id is bound to its connection: the hello must come from the connection named by that id
     (the DEALER's routing id), every episode on it must carry that id, and with CURVE the id belongs to the
     first public key that said hello with it (kept in ``bindings_file``), so no other key can store under it.
-    Any malformed message is counted and dropped; none can stop the server.
+    Any malformed message is counted, dropped and, on the episode link, answered with a refusal that names
+    what was wrong (with the episode's seq where it has one); none can stop the server.
 
     :param on_episode: called with (collector_id, seq, envelope) for every episode from a peer that passed
         the handshake; returns True when the episode was stored (then it is acked) or was a duplicate, False
@@ -241,6 +246,7 @@ class LearnerServer:
 
     def handle_router_message(self, identity: bytes, payload: bytes, user_id: str | None = None) -> None:
         """Handle one message from the episode link (``user_id``: the peer's CURVE public key, z85)."""
+        msg: dict[str, Any] = {}
         try:
             msg = unpack(payload)
             kind = msg.get("kind")
@@ -254,6 +260,7 @@ class LearnerServer:
             self.stats.malformed += 1
             self._throttle("malformed", logging.WARNING, "malformed message from %r dropped: %s",
                            identity[:64], exc)  # fmt: skip
+            self._refuse_message(identity, msg, exc)
         except Exception:  # noqa: BLE001 - no message may stop the learner; logged with its traceback
             self.stats.handler_errors += 1
             self._throttle("error", logging.ERROR, "message from %r dropped: its handling failed",
@@ -281,6 +288,32 @@ class LearnerServer:
             self._reply(identity, {"v": PROTOCOL_VERSION, "kind": "ack", "seq": seq})
         else:
             self.stats.not_stored += 1
+
+    def _refuse_message(self, identity: bytes, msg: dict[str, Any], exc: ValueError) -> None:
+        """Answer a malformed message with what was wrong; the connection and its handshake stay."""
+        self.stats.refused_messages += 1
+        kind, seq = msg.get("kind"), msg.get("seq")
+        seq = seq if kind == "episode" and type(seq) is int else None
+        if seq is not None:
+            what = f"episode seq {seq}"
+        elif isinstance(kind, str):
+            what = f"{_shown(kind, 30)} message"
+        else:
+            what = "message"
+        why = str(exc)
+        if len(why) > MAX_REASON_CHARS:
+            why = why[: MAX_REASON_CHARS - 3] + "..."
+        self._reply(
+            identity,
+            {
+                "v": PROTOCOL_VERSION,
+                "kind": "refused",
+                "reason": f"{what} refused as malformed: {why}",
+                "learner_cfg_hash": self.cfg_hash,
+                "peer_cfg_hash": None,
+                "seq": seq,
+            },
+        )
 
     def _refuse(self, identity: bytes, reason: str, peer_hash: object = None) -> None:
         self.stats.refused_peers += 1
