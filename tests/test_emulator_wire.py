@@ -4,11 +4,14 @@ lockstep with sim time, and every fault knob shows up in the frames."""
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Iterator
+from typing import Any
 
 import can
 import pytest
@@ -18,7 +21,7 @@ from minitaur_hil.can.imu import Imu
 from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
 from minitaur_hil.emulator import Emulator, EmulatorConfig
-from minitaur_hil.emulator.control_channel import ControlClient, ControlError
+from minitaur_hil.emulator.control_channel import MAX_CONNECTIONS, ControlClient, ControlError, ControlServer
 from minitaur_hil.mocap.natnet_frame import FrameLayout, FrameOfData, decode_frame
 from minitaur_hil.mocap.natnet_messages import MessageId, packet, split_packet
 from minitaur_hil.mocap.sample import MocapSample
@@ -498,3 +501,95 @@ def test_socketcand_transport_serves_the_motor_bus() -> None:
             motors.disable()
         finally:
             bus.shutdown()
+
+
+# ------------------------------------------------------------------------- hostile requests (issue 25)
+
+
+def _ask(address: tuple[str, int], line: bytes) -> dict[str, Any]:
+    """One raw request line on a fresh connection, and its answer."""
+    with socket.create_connection(address, timeout=10.0) as sock, sock.makefile("rb") as answers:
+        sock.sendall(line + b"\n")
+        answer: dict[str, Any] = json.loads(answers.readline())
+        return answer
+
+
+def test_control_channel_refuses_non_finite_numbers_naming_the_field() -> None:
+    """Issue 25.3: a NaN push direction was accepted and killed the emulator for good."""
+    big = b"1" + b"0" * 400  # an integer beyond any float
+    cases = [
+        (b'{"op": "push", "force_n": NaN, "duration_s": 0.5}', "force_n"),
+        (b'{"op": "push", "force_n": 100, "duration_s": Infinity}', "duration_s"),
+        (b'{"op": "push", "force_n": 100, "duration_s": 0.5, "direction": [0, NaN, 0]}', "direction[1]"),
+        (b'{"op": "push", "force_n": 100, "duration_s": 0.5, "direction": [1e999, 0, 0]}', "direction[0]"),
+        (
+            b'{"op": "push", "force_n": 100, "duration_s": 0.5, "direction": [-Infinity, 0, 0]}',
+            "direction[0]",
+        ),
+        (b'{"op": "fault", "knob": "drop_rate", "value": NaN}', "value"),
+        (b'{"op": "fault", "knob": "drop_replies", "value": ' + big + b"}", "value"),
+        (b'{"op": "status", "extra": {"deep": [1, 2, NaN]}}', "extra.deep[2]"),
+    ]
+    with make(control_port=0, serve_in_thread=False, natnet=False) as emu:
+        assert emu.control_address is not None
+        for line, field in cases:
+            answer = _ask(emu.control_address, line)
+            assert answer["ok"] is False, line
+            assert answer["error"].startswith(f"ValueError: {field} must be a finite number"), answer
+        status = _ask(emu.control_address, b'{"op": "status"}')["result"]
+        assert status["faults"]["motors"]["FL-L"]["drop_rate"] == 0.0
+        assert all(math.isfinite(v) for v in status["base_pos"])
+
+
+def test_control_channel_refuses_a_deep_request_without_a_traceback(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 25.11c: a 30,000-deep JSON array printed a RecursionError traceback."""
+    with make(control_port=0, serve_in_thread=False, natnet=False) as emu:
+        assert emu.control_address is not None
+        for depth in (30_000, 500):  # deeper than json's recursion limit, and within it but absurd
+            line = b'{"op": "status", "x": ' + b"[" * depth + b"]" * depth + b"}"
+            answer = _ask(emu.control_address, line)
+            assert answer["ok"] is False and "at most 8 deep" in answer["error"], answer["error"][:200]
+        assert _ask(emu.control_address, b'{"op": "status"}')["ok"]
+    assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
+
+
+def test_control_channel_caps_its_connections() -> None:
+    """Issue 25.11c: 300 idle connections held 300 threads. The one over the cap is told why and closed."""
+    with make(control_port=0, serve_in_thread=False, natnet=False) as emu:
+        assert emu.control_address is not None
+        held = [socket.create_connection(emu.control_address, timeout=10.0) for _ in range(MAX_CONNECTIONS)]
+        try:
+            for sock in held:  # each one served: its thread is running
+                sock.sendall(b'{"op": "status"}\n')
+                assert json.loads(sock.makefile("rb").readline())["ok"]
+            with socket.create_connection(emu.control_address, timeout=10.0) as extra:
+                refusal = extra.makefile("rb").readline()
+                assert "too many control connections" in json.loads(refusal)["error"]
+                assert extra.recv(1) == b""  # and closed
+            assert emu._control.connections == MAX_CONNECTIONS
+            served = [t for t in threading.enumerate() if t.name == "emulator-control-conn"]
+            assert len(served) <= MAX_CONNECTIONS
+            held.pop().close()  # a freed place is taken by the next one
+            wait_until(lambda: emu._control.connections < MAX_CONNECTIONS, 10.0, what="the freed place")
+            with ControlClient(*emu.control_address) as ctl:
+                assert ctl.status()["control_steps"] == 0
+        finally:
+            for sock in held:
+                sock.close()
+
+
+def test_control_channel_closes_idle_connections() -> None:
+    with make(natnet=False, serve_in_thread=False) as emu:
+        server = ControlServer(emu, idle_timeout_s=0.3).start()
+        try:
+            idle = socket.create_connection(server.address, timeout=10.0)
+            busy = ControlClient(*server.address)
+            wait_until(lambda: server.connections == 2, 10.0, what="both connections served")
+            goodbye = idle.makefile("rb").readline()  # the server speaks first, after the idle time
+            assert "idle" in json.loads(goodbye)["error"] and idle.recv(1) == b""
+            assert server.idle_closed >= 1
+            idle.close()
+            busy.close()
+            wait_until(lambda: server.connections == 0, 10.0, what="the connections to end")
+        finally:
+            server.close()
