@@ -537,7 +537,7 @@ def test_control_channel_refuses_non_finite_numbers_naming_the_field() -> None:
             assert answer["ok"] is False, line
             assert answer["error"].startswith(f"ValueError: {field} must be a finite number"), answer
         status = _ask(emu.control_address, b'{"op": "status"}')["result"]
-        assert status["faults"]["motors"]["FL-L"]["drop_rate"] == 0.0
+        assert status["physics_error"] is None and status["faults"]["motors"]["FL-L"]["drop_rate"] == 0.0
         assert all(math.isfinite(v) for v in status["base_pos"])
 
 
@@ -572,7 +572,7 @@ def test_control_channel_caps_its_connections() -> None:
             held.pop().close()  # a freed place is taken by the next one
             wait_until(lambda: emu._control.connections < MAX_CONNECTIONS, 10.0, what="the freed place")
             with ControlClient(*emu.control_address) as ctl:
-                assert ctl.status()["control_steps"] == 0
+                assert ctl.status()["physics_error"] is None
         finally:
             for sock in held:
                 sock.close()
@@ -593,3 +593,58 @@ def test_control_channel_closes_idle_connections() -> None:
             wait_until(lambda: server.connections == 0, 10.0, what="the connections to end")
         finally:
             server.close()
+
+
+# ------------------------------------------------------------------------- a physics blow-up (issue 25.3)
+
+
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_a_non_finite_physics_state_stops_the_robot_and_reset_recovers_it(
+    clock: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The physics thread died of int(NaN) in the motor model, the CAN thread of int(NaN) in pack_reply, and
+    no motor answered again, not even after a reset, while status still answered as if healthy. A NaN state
+    (here a NaN force applied straight to the pybullet world) now stops the robot like a power failure:
+    status and log say so, no motor answers, no thread dies, and reset brings all 8 back."""
+    died: list[threading.ExceptHookArgs] = []
+    monkeypatch.setattr(threading, "excepthook", died.append)
+    # realtime: its own physics thread; lockstep: physics on the CAN host's thread
+    with make(clock=clock, control_port=0, watchdog_s=0.2, natnet=False) as emu:
+        assert emu.control_address is not None
+        r = Rig(emu, threaded=True, reply_timeout_s=0.05)
+        try:
+            r.motors.enable(timeout_s=0.5)
+            assert sum(s.fresh for s in r.motors.cycle(HOLD)) == 8
+            emu.world.push((math.nan, 0.0, 0.0), 1.0)
+            with ControlClient(*emu.control_address) as ctl:
+                status = wait_until(
+                    lambda: ctl.status() if ctl.status()["physics_error"] else None,
+                    20.0,
+                    what="status to report the blow-up",
+                    tick=lambda: r.motors.cycle(HOLD),
+                )
+                assert "non-finite" in status["physics_error"] and status["base_pos"] is None
+                assert "the physics stopped: non-finite" in caplog.text
+                assert sum(s.fresh for s in r.motors.cycle(HOLD)) == 0  # no motor answers
+                assert emu.motors[0].counters.unpowered > 0
+                ctl.reset()  # the emulator's power cycle
+                assert ctl.status()["physics_error"] is None
+                wait_until(
+                    lambda: sum(s.fresh for s in r.motors.cycle([MotorCommand.limp()] * 8)) == 8,
+                    10.0,
+                    what="8 of 8 motors to answer again",
+                )
+                r.motors.enable(timeout_s=0.5)  # back in rest mode after the power cycle, and enabled again
+                t0 = emu.sim_time
+                wait_until(
+                    lambda: emu.sim_time > t0 + 0.1,
+                    20.0,
+                    what="physics to run again",
+                    tick=lambda: r.motors.cycle(HOLD),
+                )
+                status = ctl.status()
+                assert status["physics_error"] is None
+                assert all(math.isfinite(v) for v in status["base_pos"])
+        finally:
+            r.close()
+    assert died == [], [f"{d.thread.name if d.thread else '?'}: {d.exc_value!r}" for d in died]

@@ -89,6 +89,7 @@ class MotorCounters:
     bad_dlc: int = 0
     ignored_in_silence: int = 0
     watchdog_trips: int = 0
+    unpowered: int = 0  # frames that arrived while the controller had no power
 
 
 class EmulatedMotor:
@@ -130,6 +131,28 @@ class EmulatedMotor:
         self._silent_until = -math.inf
         self._pending_zero = False
         self._watchdog_tripped = False
+        #: False between :meth:`power_off` and :meth:`power_on`: the controller hears and says nothing.
+        self.powered = True
+
+    # -- power --------------------------------------------------------------------------------------------
+
+    def power_off(self) -> None:
+        """Cut the supply: every frame is ignored (counted in ``counters.unpowered``), nothing is sent."""
+        self.powered = False
+
+    def power_on(self) -> None:
+        """Restore the supply: the firmware boots as after a power cycle, in rest mode with zero commands.
+        The STM32 keeps its encoder zero in flash; the mbed copies kept it in RAM, so theirs is lost."""
+        self.powered = True
+        self.enabled = False
+        self._cmd = (0.0, 0.0, 0.0, 0.0, 0.0)
+        self._t_ff_filt = 0.0
+        self._last_command_t = self.clock()
+        self._silent_until = -math.inf
+        self._pending_zero = False
+        self._watchdog_tripped = False
+        if self.firmware == "mbed":
+            self.zero_offset = 0.0
 
     # -- physics hooks ------------------------------------------------------------------------------------
 
@@ -196,6 +219,9 @@ class EmulatedMotor:
 
         The reply is packed before the frame takes effect (reply-before-apply).
         """
+        if not self.powered:
+            self.counters.unpowered += 1
+            return None
         now = self.clock()
         if self._pending_zero and now >= self._silent_until:
             self._pending_zero = False
@@ -262,6 +288,7 @@ class HostCounters:
     error_frames: int = 0
     extended_or_remote: int = 0
     callback_errors: int = 0
+    device_errors: int = 0  # frames a device model failed on (no reply; the host keeps serving)
     imu_frames: int = 0
     recv_errors: int = 0
     by_motor: dict[int, int] = field(default_factory=dict)
@@ -360,8 +387,16 @@ class DeviceHost:
             else:
                 motor = self.motors[index]
                 data = bytes(msg.data)
-                reply = motor.handle(data)
                 kind = "bad" if len(data) != 8 else ("special" if special_kind(data) else "command")
+                try:
+                    reply = motor.handle(data)
+                except Exception:  # a model bug (a NaN to pack): that motor is silent, the bus thread lives
+                    reply = None
+                    c.device_errors += 1
+                    if c.device_errors <= 3 or c.device_errors % 1000 == 0:
+                        log.exception(
+                            "device host: motor %d failed on a frame (%d so far)", index, c.device_errors
+                        )
                 if reply is not None:
                     replied = self._reply(motor, reply)
                 if kind == "command":

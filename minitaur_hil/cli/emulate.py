@@ -206,15 +206,18 @@ def _live_table(emulator: Any, rtf: float) -> Table:
     ):
         table.add_column(column, justify="right")
     clients = len(emulator.natnet.clients) if emulator.natnet is not None else 0
+    stopped = s["physics_error"] is not None
     table.add_row(
         f"{s['sim_time']:.2f}",
         f"{rtf:.2f}x",
         str(s["control_steps"]),
-        f"{s['base_pos'][2]:.3f}",
-        f"{s['roll']:+.2f} {s['pitch']:+.2f}",
+        "-" if stopped else f"{s['base_pos'][2]:.3f}",
+        "-" if stopped else f"{s['roll']:+.2f} {s['pitch']:+.2f}",
         str(clients),
         str(s["realtime_overruns"]),
     )
+    if stopped:
+        table.caption = f"STOPPED until `emulate reset`: {s['physics_error']}"
     return table
 
 
@@ -323,9 +326,12 @@ def status(
     for key in ("sim_time", "clock", "control_steps", "realtime_overruns", "can", "natnet", "terrain"):
         value = result.get(key)
         table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
-    x, y, z = result["base_pos"]
-    table.add_row("base x y z (m)", f"{x:.3f} {y:.3f} {z:.3f}")
-    table.add_row("roll pitch (rad)", f"{result['roll']:.3f} {result['pitch']:.3f}")
+    if result.get("physics_error") is not None:
+        table.add_row("physics", f"STOPPED until `emulate reset`: {result['physics_error']}")
+    else:
+        x, y, z = result["base_pos"]
+        table.add_row("base x y z (m)", f"{x:.3f} {y:.3f} {z:.3f}")
+        table.add_row("roll pitch (rad)", f"{result['roll']:.3f} {result['pitch']:.3f}")
     active = _active_faults(result["faults"])
     table.add_row("faults", ", ".join(active) if active else "none")
     Console().print(table)

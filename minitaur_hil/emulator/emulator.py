@@ -14,6 +14,11 @@ Usage::
         emu.set_fault("drop_replies", 3, motor="FL-L")
         emu.reset()
 
+A physics state that goes NaN or infinite (a solver blow-up; never a request, which is refused first) stops the
+emulated robot as a power failure would: motors, IMU and NatNet fall silent, ``status()["physics_error"]``
+says why, the log says it once, and ``reset()`` brings it back as a power cycle does (motors in rest mode).
+No thread dies of it.
+
 Frames of the motor side: physics works in the direction-corrected joint frame; each emulated controller
 sees ``motor = direction · joint + offset`` of its ``MotorConfig`` (the drivers' convention), so the bus
 with the same configs reads back the physics' joint angles.
@@ -39,7 +44,7 @@ from minitaur_hil.emulator.lockstep import SteppingBus
 from minitaur_hil.emulator.randomization import sample_variation
 from minitaur_hil.emulator.scenarios import Direction, push_vector
 from minitaur_hil.emulator.terrain import TerrainSpec
-from minitaur_hil.emulator.world import MinitaurWorld, WorldConfig
+from minitaur_hil.emulator.world import MinitaurWorld, PhysicsBlowUpError, WorldConfig
 from minitaur_hil.mocap.natnet_server import NatNetServer, RigidBodyPose
 
 log = logging.getLogger(__name__)
@@ -116,6 +121,7 @@ class Emulator:
         self._next_frame_t = 0.0
         self._imu_period = 1.0 / cfg.imu_rate_hz
         self._next_imu_t = 0.0
+        self._physics_error: str | None = None
         self._reset_world()
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -235,6 +241,11 @@ class Emulator:
         return None if self._control is None else self._control.address
 
     @property
+    def physics_error(self) -> str | None:
+        """Why the emulated robot stopped (its physics state went non-finite), or None while it runs."""
+        return self._physics_error
+
+    @property
     def sim_time(self) -> float:
         """Seconds of simulated time since the emulator was built (continues across resets)."""
         return self._time_base + self.world.sim_time
@@ -248,7 +259,16 @@ class Emulator:
         """Put the robot back in the start pose (the operator's job on the real robot), re-randomised."""
         with self._lock:
             self._step_pending = False  # a period commanded for the old episode is not run in the new one
-            self._reset_world()
+            try:
+                self._reset_world()
+            except PhysicsBlowUpError as exc:
+                self._stopped_by(exc)
+                raise
+            if self._physics_error is not None:
+                log.warning("emulator: reset after the physics stopped: back on, the motors in rest mode")
+                self._physics_error = None
+                for m in self.motors:
+                    m.power_on()
             if self._started:
                 self._publish(send_imu=True)
                 self._send_pose()
@@ -285,19 +305,23 @@ class Emulator:
     def status(self) -> dict[str, Any]:
         """A JSON-friendly summary: time, pose, counters, faults."""
         with self._lock:
-            pos, quat = self.world.base_pose()
-            roll, pitch, _, _ = self.world.imu()
-            q = self.world.q.tolist()
+            error = self._physics_error
+            if error is None:
+                pos, quat = self.world.base_pose()
+                roll, pitch, _, _ = self.world.imu()
+                q = self.world.q.tolist()
+        stopped = error is not None  # no pose to give: it is not a number
         return {
             "sim_time": self.sim_time,
             "clock": self.config.clock,
+            "physics_error": error,
             "control_steps": self.control_steps,
             "realtime_overruns": self.realtime_overruns,
-            "base_pos": list(pos),
-            "base_quat": list(quat),
-            "roll": roll,
-            "pitch": pitch,
-            "motor_q": q,
+            "base_pos": None if stopped else list(pos),
+            "base_quat": None if stopped else list(quat),
+            "roll": None if stopped else roll,
+            "pitch": None if stopped else pitch,
+            "motor_q": None if stopped else q,
             "can": self.can_spec,
             "natnet": self.natnet_url,
             "terrain": str(self._terrain),
@@ -322,12 +346,31 @@ class Emulator:
     def _step_period(self) -> None:
         with self._lock:
             self._step_pending = False
-            self._advance(self.config.steps_per_period)
-            self.control_steps += 1
-            self._publish(send_imu=True)
+            try:
+                self._advance(self.config.steps_per_period)
+                self.control_steps += 1
+                self._publish(send_imu=True)
+            except Exception as exc:  # noqa: BLE001 - the CAN host thread runs this: it must not die of it
+                self._stopped_by(exc)
+
+    def _stopped_by(self, exc: BaseException) -> None:
+        """The physics failed: the robot goes dark (silent motors, no IMU, no pose) until :meth:`reset`."""
+        if self._physics_error is not None:
+            return
+        if isinstance(exc, PhysicsBlowUpError):
+            self._physics_error = str(exc)
+            log.error("emulator: the physics stopped: %s", exc)
+        else:
+            self._physics_error = f"physics step failed: {type(exc).__name__}: {exc}"
+            log.error("emulator: the physics stopped: its step failed", exc_info=exc)
+        log.error("emulator: motors, IMU and NatNet are silent until a reset (the emulator's power cycle)")
+        for m in self.motors:
+            m.power_off()
 
     def _advance(self, n: int) -> None:
         """Step physics ``n`` sim steps, re-reading the firmware commands at least every NatNet frame."""
+        if self._physics_error is not None:
+            return
         world, dt = self.world, self.config.sim_dt_s
         # The firmware watchdog can only change a command mid-period when a period outlasts it; otherwise
         # one read per period is exact (and saves eight property calls per NatNet chunk).
@@ -341,6 +384,7 @@ class Emulator:
             until_frame = max(1, math.ceil((self._next_frame_t - self.sim_time) / dt - 1e-9))
             k = min(n, until_frame)
             world.step(k)
+            world.check_finite()  # before the pose goes out on NatNet
             n -= k
             if self.sim_time >= self._next_frame_t - 1e-9:
                 self._send_pose()
@@ -359,6 +403,8 @@ class Emulator:
 
     def _publish(self, send_imu: bool) -> None:
         """Hand the sensed state to the device models (motor side) and, optionally, send an IMU sample."""
+        if self._physics_error is not None:
+            return
         w, d, off = self.world, self._dir, self._off
         q, qd = w.observed_motors()
         q_m = (d * q + off).tolist()
@@ -373,7 +419,7 @@ class Emulator:
             self._host.send_imu()
 
     def _send_pose(self) -> None:
-        if self.natnet is None or self.faults.mocap_loss or not self._started:
+        if self.natnet is None or self.faults.mocap_loss or not self._started or self._physics_error:
             return
         pos, quat = self.world.base_pose()
         if self.config.gui:
@@ -399,11 +445,14 @@ class Emulator:
                 t0 += (due - 1) * dt
                 due = 1
             with self._lock:
-                self._advance(due)
-                send_imu = self.sim_time >= self._next_imu_t - 1e-9
-                if send_imu:
-                    self._next_imu_t += self._imu_period
-                    if self._next_imu_t < self.sim_time:
-                        self._next_imu_t = self.sim_time + self._imu_period
-                self._publish(send_imu=send_imu)
+                try:
+                    self._advance(due)
+                    send_imu = self.sim_time >= self._next_imu_t - 1e-9
+                    if send_imu:
+                        self._next_imu_t += self._imu_period
+                        if self._next_imu_t < self.sim_time:
+                            self._next_imu_t = self.sim_time + self._imu_period
+                    self._publish(send_imu=send_imu)
+                except Exception as exc:  # noqa: BLE001 - the physics thread lives on, to step after a reset
+                    self._stopped_by(exc)
             done += due

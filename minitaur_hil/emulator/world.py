@@ -14,6 +14,9 @@ Conventions (``docs/reference/minitaur_sim.md`` §3–5):
 
 The hot path is :meth:`MinitaurWorld.step`: per sim step one ``getJointStates`` call, a handful of numpy
 operations on length-8 arrays, one ``setJointMotorControlArray`` and ``stepSimulation``.
+
+A state that turns NaN or infinite (a solver blow-up, an absurd force) stops the world: :meth:`step` raises
+:class:`PhysicsBlowUpError` at the sim step it happened and on every call after, until :meth:`reset`.
 """
 
 from __future__ import annotations
@@ -50,6 +53,10 @@ SETTLE_GAINS_PWM = (1.0, 0.015)
 # First-order winding temperature: I²R heating, 2 K/W to ambient, 60 J/K (≈ 2 min time constant).
 _THERMAL_RESISTANCE = 2.0
 _THERMAL_CAPACITY = 60.0
+
+
+class PhysicsBlowUpError(RuntimeError):
+    """The simulated state is no longer finite; nothing steps until :meth:`MinitaurWorld.reset`."""
 
 
 @dataclass
@@ -108,6 +115,8 @@ class MinitaurWorld:
         self._i2_n = 0
         self.overheat = OverheatGuard(self.config.sim_dt_s)
         self.ground_height = 0.0
+        #: Why the world stopped (a :class:`PhysicsBlowUpError` message), or None while its state is finite.
+        self.blown_up: str | None = None
 
     # ---------------------------------------------------------------- building and resetting
 
@@ -117,6 +126,7 @@ class MinitaurWorld:
         """Hard reset: rebuild the world (exactly repeatable), apply ``variation``, then settle."""
         c = self._client
         self.variation = variation or PhysicsVariation()
+        self.blown_up = None
         pb.resetSimulation(physicsClientId=c)
         pb.setPhysicsEngineParameter(
             fixedTimeStep=self.config.sim_dt_s,
@@ -263,6 +273,8 @@ class MinitaurWorld:
 
     def step(self, n: int) -> None:
         """Advance ``n`` sim steps under the current commands."""
+        if self.blown_up is not None:
+            raise PhysicsBlowUpError(self.blown_up)
         if n <= 0:
             return
         c, robot, ids = self._client, self.robot, self._motor_ids
@@ -289,7 +301,7 @@ class MinitaurWorld:
         q, qd = hist_q[i], hist_qd[i]
         tau: list[float] = []
         observed: list[float] = []
-        for _ in range(n):
+        for k in range(n):
             if delayed_pd:
                 q_pd = interpolate(hist_q, i - pd_k, pd_f)
                 qd_pd = interpolate(hist_qd, i - pd_k, pd_f)
@@ -315,6 +327,13 @@ class MinitaurWorld:
             states = get_states(robot, ids, physicsClientId=c)
             q = [s[0] * d for s, d in zip(states, direction, strict=True)]
             qd = [s[1] * d for s, d in zip(states, direction, strict=True)]
+            # One sum per step: NaN or inf anywhere poisons it, and the motor kernel cannot take either.
+            if not math.isfinite(sum(q) + sum(qd)):
+                self.blown_up = (
+                    f"non-finite joint state after sim step {self.steps + k + 1} "
+                    f"(t = {(self.steps + k + 1) * self.config.sim_dt_s:.3f} s): q {q}, qd {qd}"
+                )
+                raise PhysicsBlowUpError(self.blown_up)
             i = (i + 1) % HISTORY
             hist_q[i] = q
             hist_qd[i] = qd
@@ -328,6 +347,21 @@ class MinitaurWorld:
         self.tau_applied = np.array(tau)
         self.tau_observed = np.array(observed)
         self._heat_elapsed_s += n * self.config.sim_dt_s
+
+    def check_finite(self) -> None:
+        """Raise :class:`PhysicsBlowUpError` (and stop the world) if the base pose or velocity is not finite: the
+        base can go first, a step before the joints that :meth:`step` watches."""
+        if self.blown_up is not None:
+            raise PhysicsBlowUpError(self.blown_up)
+        c = self._client
+        pos, orn = pb.getBasePositionAndOrientation(self.robot, physicsClientId=c)
+        lin, ang = pb.getBaseVelocity(self.robot, physicsClientId=c)
+        if not math.isfinite(sum(pos) + sum(orn) + sum(lin) + sum(ang)):
+            self.blown_up = (
+                f"non-finite base state at sim step {self.steps} (t = {self.sim_time:.3f} s): "
+                f"position {pos}, orientation {orn}, velocity {lin}, angular velocity {ang}"
+            )
+            raise PhysicsBlowUpError(self.blown_up)
 
     @property
     def temperature_c(self) -> FloatArray:
