@@ -136,12 +136,14 @@ def test_raising_paths_disable_every_motor(
     assert all_disabled(fresh)
 
 
-def test_sigterm_ends_the_episode_through_safestop(fresh: OpenedRobot) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["sigterm", "sighup"])
+def test_a_stop_signal_ends_the_episode_through_safestop(fresh: OpenedRobot, sig: signal.Signals) -> None:
+    """SIGHUP too: a dropped ssh session must park the robot, not leave it to its watchdog (issue 25.4)."""
     loop = ControlLoop(config(), fresh.io, fresh.clock)
     with loop.operator.signals():
-        result = loop.run_episode(after_calls(3, lambda: os.kill(os.getpid(), signal.SIGTERM)))
+        result = loop.run_episode(after_calls(3, lambda: os.kill(os.getpid(), sig)))
     assert result.reason is ReasonCode.OPERATOR_STOP and result.event is not None
-    assert "sigterm" in result.event.message
+    assert sig.name.lower() in result.event.message
     assert all_disabled(fresh)
 
 

@@ -223,22 +223,31 @@ def stand(
     supervisor. Ends with damping, then disable."""
     from minitaur_hil.control.loop import ControlLoop
     from minitaur_hil.control.preflight import run_preflight
+    from minitaur_hil.safety.operator import OperatorStop
     from minitaur_hil.safety.reasons import ReasonCode
 
     config = _load(robot, clock)
     console = _console()
-    with _open(config) as session:
+    operator = OperatorStop()
+    # From the start: a Ctrl-C, kill or hangup during the opening or the pre-flight must not kill the process
+    # while it holds the bus, and a stop asked for then means the stand never begins.
+    with operator.signals(), _open(config) as session:
         if session.is_emulated:
             session.reset_robot()
         report = run_preflight(session)
         console.print(_preflight_table(report))
         if not report.ok:
             raise typer.Exit(ExitCode.FAILURE)
-        loop = ControlLoop(config, session.io, session.clock)
+        if operator.requested:
+            fail(f"stopped before the stand began ({operator.reason}): the motors were never enabled",
+                 ExitCode.STOPPED)  # fmt: skip
+        loop = ControlLoop(config, session.io, session.clock, operator=operator)
         _priority(rt_priority, session)
         if session.is_emulated:
             session.reset_robot()
-        with loop.operator.signals(), _live(loop):
+        if not console.is_terminal:  # a log file or CI has no live view: say that it began
+            console.print(f"standing: {'until stopped' if duration is None else f'{duration:g} s'}")
+        with _live(loop):
             result = loop.stand(duration_s=duration)
     reason = result.reason
     console.print()
@@ -246,6 +255,8 @@ def stand(
     if result.safe_stop is None or not result.safe_stop.confirmed:
         fail("SafeStop did not confirm every motor disabled: cut motor power.", ExitCode.STOPPED)
     if reason not in (ReasonCode.TIME_LIMIT, ReasonCode.OPERATOR_STOP):
+        raise typer.Exit(ExitCode.STOPPED)
+    if loop.operator.by_signal and loop.operator.reason != "ctrl-c":  # ended from outside: kill, a lost ssh
         raise typer.Exit(ExitCode.STOPPED)
 
 

@@ -12,6 +12,7 @@ import typer
 from rich.console import Console
 
 from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
+from minitaur_hil.rl.config import SEED_MAX
 
 console = Console()
 
@@ -23,7 +24,8 @@ ConfigOpt = Annotated[
 ]  # fmt: skip
 StepsOpt = Annotated[int | None, typer.Option("--steps", help="Control steps to collect [default: 160000].")]
 SeedOpt = Annotated[
-    int | None, typer.Option("--seed", help="Seed of agent, replay and emulator [default: 0].")
+    int | None,
+    typer.Option("--seed", min=0, max=SEED_MAX, help="Seed of agent, replay and emulator [default: 0]."),
 ]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --run-dir where it stopped.")]
 BaseOpt = Annotated[
@@ -89,13 +91,15 @@ def _client_keys(key: Path | None, server_key: Path | None) -> Any:
 
 
 def _stop_on_signals() -> threading.Event:
+    from minitaur_hil.safety.operator import STOP_SIGNALS
+
     stop = threading.Event()
 
     def handler(signum: int, frame: object) -> None:
         stop.set()
 
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, handler)
     return stop
 
 

@@ -120,8 +120,8 @@ def preflight_table(report: PreflightReport) -> Any:
     return table
 
 
-def _ctrl_c(operator: OperatorStop) -> bool:
-    return operator.requested and operator.reason in {"ctrl-c", "sigterm"}
+def _signalled(operator: OperatorStop) -> bool:
+    return operator.requested and operator.by_signal
 
 
 @dataclass
@@ -177,7 +177,7 @@ class OperatorFlow:
         """
         if result.safe_stop is None or not result.safe_stop.confirmed:
             raise RunStopError(UNSAFE_STOP, ExitCode.STOPPED)
-        if _ctrl_c(self.operator):
+        if _signalled(self.operator):
             self.say(reset_prompt(result, None, index))
             return False
         self.operator.clear()  # a key stop ended this episode only; a Ctrl-C at the prompt sets it again
@@ -187,7 +187,7 @@ class OperatorFlow:
             return more
         while True:
             choice = parse_reset_answer(self.ask(reset_prompt(result, next_index, index)))
-            if _ctrl_c(self.operator):
+            if _signalled(self.operator):
                 return False  # a Ctrl-C or SIGTERM at the prompt ends the run
             if choice is ResetChoice.STOP:
                 return False
@@ -257,7 +257,7 @@ def run_episodes(
             return run
         if not go_on:
             run.stopped_by_operator = more or (
-                result.reason is ReasonCode.OPERATOR_STOP and loop.operator.reason in {"ctrl-c", "sigterm"}
+                result.reason is ReasonCode.OPERATOR_STOP and loop.operator.by_signal
             )
             return run
     return run

@@ -85,7 +85,10 @@ def _apply(rec: EpisodeRecorder, item: list[Any]) -> bool:
 
 def main() -> int:
     logging.basicConfig(level=logging.WARNING, format="log writer process: %(levelname)s %(message)s")
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the log ends
+    # The parent decides when the log ends: a Ctrl-C or a hangup (a dropped ssh session) reaches the whole
+    # process group, and the parent first parks the robot and hands over the episode in progress.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # finish the files, then go
     stream = unpacker(max_buffer_bytes=_MAX_BUFFER_BYTES)
     items = iter(stream)

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import signal
 import time
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -34,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from minitaur_hil.config import RobotConfig
+from minitaur_hil.safety.operator import ignore_stop_signals
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.wire import WireError, pack, unpack
 
@@ -84,9 +84,8 @@ def _receive_request(conn: Connection) -> dict[str, Any]:
 def _serve(conn: Connection, run_root: str, robot_json: dict[str, Any], train_json: dict[str, Any],
            resume: bool, cfg_hash: str) -> None:  # fmt: skip
     """The child: build the learner, then answer the parent's requests until it says close (or goes away)."""
-    # The parent owns Ctrl-C and SIGTERM: it stops the episode safely, then tells this process to close.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # The parent owns Ctrl-C, SIGTERM and SIGHUP: it stops the episode safely, then tells this process to close.
+    ignore_stop_signals()
     from minitaur_hil.rl.cpu_tuning import available_cores
     from minitaur_hil.system.learner import Learner
     from minitaur_hil.system.rundir import RunDir
