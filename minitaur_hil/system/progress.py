@@ -1,4 +1,6 @@
-"""The live view of a training run: a rich progress bar with the last episode's figures."""
+"""The view of a training run: in a terminal, a rich progress bar with the last episode's figures; elsewhere (nohup,
+CI, a log file) one plain line per episode, as SB3 and CleanRL print, since a bar there shows nothing until the
+end."""
 
 from __future__ import annotations
 
@@ -12,16 +14,22 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 
 class TrainProgress:
-    """Episode, steps, return, forward speed, alpha, entropy, time per episode and ETA; a no-op without a console."""
+    """Episode, steps, return, forward speed, alpha, entropy, time per episode and ETA; a no-op without a console.
 
-    def __init__(self, console: Console | None, total_steps: int, done_steps: int) -> None:
+    ``lines``: one plain line per episode instead of the bar (default: when the console is not a terminal).
+    """
+
+    def __init__(
+        self, console: Console | None, total_steps: int, done_steps: int, *, lines: bool | None = None
+    ) -> None:
         self.console = console
         self._progress: Progress | None = None
         self._task: Any = None
         self._total = total_steps
         self._done = done_steps
-        self._t_last = time.monotonic()
-        if console is not None:
+        self._t_last = self._t_start = time.monotonic()
+        self._lines = console is not None and (not console.is_terminal if lines is None else lines)
+        if console is not None and not self._lines:
             self._progress = Progress(
                 TextColumn("[bold]train"),
                 BarColumn(),
@@ -68,11 +76,34 @@ class TrainProgress:
         now = time.monotonic()
         per_episode = now - self._t_last
         self._t_last = now
+        if self._lines:
+            steps = counters["env_steps"]
+            line = episode_line(row, per_episode, steps, self._total, self._eta(steps, now))
+            if self.console is not None:  # one line per episode, however long: a log is read with grep
+                self.console.print(line, markup=False, highlight=False, soft_wrap=True)
+            return
         if self._progress is None:
             return
         self._progress.update(
             self._task, completed=min(counters["env_steps"], self._total), info=episode_info(row, per_episode)
         )
+
+    def _eta(self, steps: int, now: float) -> float | None:
+        """Seconds left at this run's own pace (steps collected since it started, or resumed)."""
+        made = steps - self._done
+        if made <= 0 or steps >= self._total:
+            return None if made <= 0 else 0.0
+        return (now - self._t_start) / made * (self._total - steps)
+
+
+def episode_line(
+    row: dict[str, Any], per_episode_s: float, steps: int, total_steps: int, eta_s: float | None
+) -> str:
+    """One plain log line for an episode: steps of the run, the episode's figures, its end and the ETA."""
+    eta = "?" if eta_s is None else time.strftime("%H:%M:%S", time.gmtime(eta_s))
+    if eta_s is not None and eta_s >= 86_400:
+        eta = f"{eta_s / 86_400:.1f} d"
+    return f"{episode_info(row, per_episode_s)} | steps {steps}/{total_steps} | ETA {eta}"
 
 
 def episode_info(row: dict[str, Any], per_episode_s: float) -> str:
