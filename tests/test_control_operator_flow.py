@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,7 @@ from minitaur_hil.control.operator_flow import (
     run_episodes,
 )
 from minitaur_hil.control.preflight import bus_load, run_preflight, worst_case_frame_bits
+from minitaur_hil.control.reset_command import ResetCommand
 from tests.emulated_robot import robot_fixtures
 
 pytest.importorskip("pybullet")
@@ -197,3 +199,77 @@ def test_emulator_records_validate_against_the_log_schemas(fresh: OpenedRobot) -
     last = records[-1].to_messages()
     position = last["/base_pose"]["pose"]["position"]
     assert [position[k] for k in "xyz"] == last["/mocap"]["pos"] and last["/base_pose"]["frame_id"] == "world"
+
+
+# -- a reset command instead of the prompt (issue 24.3) --------------------------------------------------------
+
+
+def _never_asked(text: str) -> str:
+    raise AssertionError(f"the operator was asked: {text}")
+
+
+def test_a_reset_command_replaces_the_prompt_and_the_preflight_checks_its_work(
+    fresh: OpenedRobot, tmp_path: Path
+) -> None:
+    log = tmp_path / "resets"
+    loop = ControlLoop(config(), fresh.io, fresh.clock)
+    said: list[str] = []
+    run = run_episodes(
+        fresh, loop, zeros, 3, ask=_never_asked, say=said.append,
+        reset_command=ResetCommand(f"echo reset >> {log}"),
+    )  # fmt: skip
+    assert len(run.results) == 3 and not run.stopped_by_operator
+    assert log.read_text().splitlines() == ["reset", "reset"]  # between episodes, not before the first
+    assert len(run.preflights) == 3 and all(p.ok for p in run.preflights)  # the first, then one per reset
+    assert sum("reset command done" in s for s in said) == 2
+
+
+def test_a_failing_reset_command_brings_the_prompt_back(fresh: OpenedRobot) -> None:
+    loop = ControlLoop(config(), fresh.io, fresh.clock)
+    said: list[str] = []
+    asked: list[str] = []
+
+    def ask(text: str) -> str:
+        asked.append(text)
+        return "s"
+
+    run = run_episodes(
+        fresh, loop, zeros, 3, ask=ask, say=said.append,
+        reset_command=ResetCommand("echo the gantry is stuck >&2; exit 3"),
+    )  # fmt: skip
+    assert len(run.results) == 1 and len(asked) == 1 and "press Enter for episode 1" in asked[0]
+    failure = next(s for s in said if "reset command failed" in s)
+    assert "(exit 3)" in failure and "the gantry is stuck" in failure
+
+
+def test_a_preflight_that_fails_after_the_reset_command_brings_the_prompt_back(fresh: OpenedRobot) -> None:
+    assert fresh.emulator is not None
+    emulator = fresh.emulator
+    loop = ControlLoop(config(), fresh.io, fresh.clock)
+    said: list[str] = []
+    asked: list[str] = []
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        emulator.set_fault("mocap_occluded", True)  # the markers are covered during episode 0
+        return np.zeros(8)
+
+    def ask(text: str) -> str:
+        asked.append(text)
+        return "s"
+
+    run_episodes(fresh, loop, policy, 3, ask=ask, say=said.append, reset_command=ResetCommand("true"))
+    assert len(asked) == 1
+    assert any("After the reset command the pre-flight failed" in s and "mocap live" in s for s in said), said
+
+
+def test_a_reset_command_that_hangs_times_out_to_the_prompt() -> None:
+    outcome = ResetCommand("sleep 30", timeout_s=0.2).run()
+    assert not outcome.ok and "timed out after 0.2 s" in outcome.message
+    with pytest.raises(ValueError, match="empty"):
+        ResetCommand("  ")
+
+
+def test_a_reset_command_beside_auto_reset_is_refused(fresh: OpenedRobot) -> None:
+    loop = ControlLoop(config(), fresh.io, fresh.clock)
+    with pytest.raises(RunStopError, match="choose one"):
+        run_episodes(fresh, loop, zeros, 1, auto_reset=True, reset_command=ResetCommand("true"))

@@ -24,6 +24,7 @@ from minitaur_hil.target import Emulation
 if TYPE_CHECKING:
     from minitaur_hil.can.stand_rig import StandRig
     from minitaur_hil.config import RobotConfig
+    from minitaur_hil.control.reset_command import ResetCommand
     from minitaur_hil.target import BusConnection, RobotTarget
 
 __all__ = [
@@ -48,6 +49,41 @@ def fail(message: str, code: ExitCode | int = ExitCode.FAILURE) -> NoReturn:
     """Print ``error: message`` on stderr and exit with ``code`` (the message is plain text, not markup)."""
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(int(code))
+
+
+ResetCommandOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--reset-command",
+        help="Between episodes, run this shell command instead of asking: a gantry, a stand-up routine, or "
+        "`minitaur-hil emulate reset --control HOST:PORT` for a separate emulator. Exit 0 means the robot is "
+        "back (the pre-flight then checks it); anything else, or a failed pre-flight, brings the prompt back. "
+        "Refused with --auto-reset.",
+    ),
+]
+ResetTimeoutOpt = Annotated[
+    float,
+    typer.Option(
+        "--reset-timeout",
+        min=0.1,
+        max=3600.0,
+        help="Seconds the reset command may take before the prompt takes over.",
+    ),
+]
+
+
+def reset_command(command: str | None, timeout_s: float, auto_reset: bool | None) -> ResetCommand | None:
+    """The ``--reset-command`` of a command, checked (exit 2 for an empty one, or beside ``--auto-reset``)."""
+    if command is None:
+        return None
+    if auto_reset:
+        fail("--reset-command and --auto-reset: choose one", ExitCode.USAGE)
+    from minitaur_hil.control.reset_command import ResetCommand
+
+    try:
+        return ResetCommand(command, timeout_s)
+    except ValueError as exc:
+        fail(f"--reset-command: {exc}", ExitCode.USAGE)
 
 
 def require_auto_reset_allowed(auto_reset: bool, is_emulated: bool) -> None:

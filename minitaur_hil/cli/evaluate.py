@@ -18,7 +18,16 @@ from rich import box
 from rich.console import Console
 from rich.table import Table
 
-from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
+from minitaur_hil.cli.common import (
+    ExitCode,
+    ResetCommandOpt,
+    ResetTimeoutOpt,
+    RobotOpt,
+    fail,
+    load_robot,
+    require_auto_reset_allowed,
+    reset_command,
+)
 from minitaur_hil.cli.robot import _ask, _preflight_table
 from minitaur_hil.rl.config import SEED_MAX
 
@@ -226,6 +235,8 @@ def evaluate(
             show_default=False,
         ),
     ] = None,
+    reset_cmd: ResetCommandOpt = None,
+    reset_timeout: ResetTimeoutOpt = 120.0,
 ) -> None:
     """Evaluate policies: run each deterministically for N episodes and report its speed, falls, return and gait.
 
@@ -244,9 +255,10 @@ def evaluate(
         fail("give exactly one of --policy FILE or --run-dir RUN", ExitCode.USAGE)
     if checkpoints and run_dir is None:
         fail("--checkpoints goes with --run-dir", ExitCode.USAGE)
+    resets = reset_command(reset_cmd, reset_timeout, auto_reset)
     config = load_robot(robot) if robot is not None or run_dir is None else _run_robot(run_dir)
     if auto_reset is None:
-        auto_reset = config.is_emulated
+        auto_reset = config.is_emulated and resets is None
     require_auto_reset_allowed(auto_reset, config.is_emulated)
     if max_steps is not None:
         config = config.model_copy(
@@ -300,6 +312,7 @@ def evaluate(
                 make_ask=lambda operator: _ask(console, operator),
                 push=None if push is None else PushSpec(push, push_at),
                 emulator_options=options,
+                reset_command=resets,
                 say=lambda text: None if auto_reset else console.print(text, markup=False),
                 show_preflight=None
                 if auto_reset

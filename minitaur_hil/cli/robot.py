@@ -17,7 +17,16 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
+from minitaur_hil.cli.common import (
+    ExitCode,
+    ResetCommandOpt,
+    ResetTimeoutOpt,
+    RobotOpt,
+    fail,
+    load_robot,
+    require_auto_reset_allowed,
+    reset_command,
+)
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
@@ -284,6 +293,8 @@ def walk(
     ] = None,
     clock: ClockOption = None,
     rt_priority: PriorityOption = 0,
+    reset_cmd: ResetCommandOpt = None,
+    reset_timeout: ResetTimeoutOpt = 120.0,
 ) -> None:
     """Walk: run a trained policy for N episodes, with the live view of `stand`.
 
@@ -296,6 +307,7 @@ def walk(
     from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
     from minitaur_hil.safety.reasons import ReasonCode
 
+    resets = reset_command(reset_cmd, reset_timeout, auto_reset)
     config: RobotConfig = _load(robot, clock)
     console = _console()
     require_auto_reset_allowed(auto_reset, config.is_emulated)
@@ -328,6 +340,7 @@ def walk(
                 ask=_ask(console, loop.operator),
                 show_preflight=lambda report: console.print(_preflight_table(report)),
                 episode_context=lambda index: _live(loop),
+                reset_command=resets,
             )
     if run.preflight_failed:
         raise typer.Exit(ExitCode.FAILURE)

@@ -11,7 +11,16 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
-from minitaur_hil.cli.common import ExitCode, RobotOpt, fail, load_robot, require_auto_reset_allowed
+from minitaur_hil.cli.common import (
+    ExitCode,
+    ResetCommandOpt,
+    ResetTimeoutOpt,
+    RobotOpt,
+    fail,
+    load_robot,
+    require_auto_reset_allowed,
+    reset_command,
+)
 from minitaur_hil.rl.config import SEED_MAX
 
 console = Console()
@@ -72,9 +81,9 @@ def _load(robot: Path | None, config: Path | None, **overrides: Any) -> tuple[An
         fail(f"configuration: {exc}", ExitCode.USAGE)
 
 
-def _auto_reset(requested: bool | None, robot: Any) -> bool:
+def _auto_reset(requested: bool | None, robot: Any, by_command: bool = False) -> bool:
     if requested is None:
-        return bool(robot.is_emulated)
+        return bool(robot.is_emulated) and not by_command
     require_auto_reset_allowed(requested, robot.is_emulated)
     return requested
 
@@ -126,6 +135,8 @@ def train(
             "is collected (same updates per step; each episode runs the weights one training behind).",
         ),
     ] = False,
+    reset_cmd: ResetCommandOpt = None,
+    reset_timeout: ResetTimeoutOpt = 120.0,
 ) -> None:
     """Train the robot (or the built-in emulator) to walk with SAC, the paper's Algorithm 1.
 
@@ -141,6 +152,7 @@ def train(
         return
     from minitaur_hil.system.trainer import TrainerError, train_in_process
 
+    resets = reset_command(reset_cmd, reset_timeout, auto_reset)
     robot_cfg, train_cfg = _load(robot, config, total_steps=steps, seed=seed)
     run = _default_run_dir(run_dir)
     try:
@@ -151,9 +163,10 @@ def train(
             train_cfg,
             run,
             resume=resume,
-            auto_reset=_auto_reset(auto_reset, robot_cfg),
+            auto_reset=_auto_reset(auto_reset, robot_cfg, resets is not None),
             console=console,
             schedule="sync" if sync else "overlap",
+            reset_command=resets,
         )
     except TrainerError as exc:
         fail(str(exc), exc.exit_code)
@@ -286,6 +299,8 @@ def collect(
     key: KeyOpt = None,
     server_key: ServerKeyOpt = None,
     auto_reset: AutoResetOpt = None,
+    reset_cmd: ResetCommandOpt = None,
+    reset_timeout: ResetTimeoutOpt = 120.0,
 ) -> None:
     """Run the data-collection job on the robot's computer, for a learner on another host.
 
@@ -296,6 +311,7 @@ def collect(
     from minitaur_hil.system.trainer import TrainerError
     from minitaur_hil.system.zmq_link import LearnerEndpoints, LinkRefusedError
 
+    resets = reset_command(reset_cmd, reset_timeout, auto_reset)
     robot_cfg, _ = _load(robot, None)
     if collector_id is None:
         import socket
@@ -305,8 +321,9 @@ def collect(
         keys = _client_keys(key, server_key)
         run_collector(
             robot_cfg, _default_run_dir(run_dir), collector_id, LearnerEndpoints.on_host(learner, port),
-            keys=keys, max_episodes=episodes, seed=seed or 0, auto_reset=_auto_reset(auto_reset, robot_cfg),
-            stop=_stop_on_signals(), console=console,
+            keys=keys, max_episodes=episodes, seed=seed or 0,
+            auto_reset=_auto_reset(auto_reset, robot_cfg, resets is not None), stop=_stop_on_signals(),
+            console=console, reset_command=resets,
         )  # fmt: skip
     except (LinkRefusedError, CurveKeyError, EndpointError) as exc:
         fail(str(exc), ExitCode.USAGE)

@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from minitaur_hil.control.opened_robot import OpenedRobot
     from minitaur_hil.control.preflight import PreflightReport
     from minitaur_hil.control.records import EpisodeResult, StepRecord
+    from minitaur_hil.control.reset_command import ResetCommand
     from minitaur_hil.safety.operator import OperatorStop
 
 __all__ = [
@@ -286,6 +287,7 @@ def run_policies(
     mass_kg: float | None = None,
     push: PushSpec | None = None,
     emulator_options: dict[str, Any] | None = None,
+    reset_command: ResetCommand | None = None,
 ) -> list[EvaluationReport]:
     """Evaluate each ``(name, env_steps, policy)`` for ``episodes`` episodes on one opened robot (the operator
     workflow: pre-flight, the reset prompt unless ``auto_reset``), past the action-smoothing schedule.
@@ -322,6 +324,7 @@ def run_policies(
                 run = run_episodes(
                     robot, loop, policy, episodes, auto_reset=auto_reset,
                     first_index=config.legs.smoothing_episodes, ask=ask, say=say, show_preflight=show_preflight,
+                    reset_command=reset_command,
                 )  # fmt: skip
                 report = EvaluationReport(
                     policy=name,

@@ -7,7 +7,9 @@
   safe stop; a key stop ends only that episode.
 * Between episodes the prompt says what ended the episode and asks the operator to reset the robot: Enter
   continues, ``s`` stops, ``r`` re-runs the pre-flight (and asks again). ``auto_reset`` (the emulator resets
-  itself, no prompt) exists for the emulator only and is refused on hardware.
+  itself, no prompt) exists for the emulator only and is refused on hardware. A ``reset_command``
+  (``control/reset_command.py``, the operator's own) runs instead of the prompt; when it succeeds and the
+  pre-flight then passes, the next episode starts; otherwise the prompt comes back.
 
 In the emulator the robot is reset (``Emulator.reset``) before every episode and every pre-flight, prompt or not:
 the prompt then only paces the run. The I/O is injected (``ask`` reads one answer, ``say`` prints plain text), so
@@ -24,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 from minitaur_hil.control.preflight import PreflightReport, run_preflight
 from minitaur_hil.control.records import EpisodeResult
+from minitaur_hil.control.reset_command import ResetCommand
 from minitaur_hil.exit_codes import ExitCode
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.safety.reasons import ReasonCode
@@ -141,10 +144,13 @@ class OperatorFlow:
     say: Callable[[str], None] = print
     show_preflight: Callable[[PreflightReport], None] | None = None
     announce: bool = True
+    reset_command: ResetCommand | None = None
     preflights: list[PreflightReport] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         check_auto_reset(self.auto_reset, self.session.is_emulated)
+        if self.auto_reset and self.reset_command is not None:
+            raise RunStopError("--reset-command and --auto-reset: choose one", ExitCode.USAGE)
 
     def preflight(self) -> PreflightReport:
         if self.session.is_emulated:
@@ -185,6 +191,12 @@ class OperatorFlow:
             if self.announce:
                 self.say(reset_prompt(result, None, index))
             return more
+        if self.reset_command is not None:
+            self.say(reset_prompt(result, None, index))
+            if self._reset_by_command():
+                return True
+            if _signalled(self.operator):
+                return False  # a Ctrl-C or SIGTERM during the reset command ends the run
         while True:
             choice = parse_reset_answer(self.ask(reset_prompt(result, next_index, index)))
             if _signalled(self.operator):
@@ -202,6 +214,21 @@ class OperatorFlow:
                 self.say("The last pre-flight failed: r to re-check or s to stop.")
                 continue
             self.say("Press Enter to continue, s to stop, r to re-run the pre-flight check.")
+
+    def _reset_by_command(self) -> bool:
+        """Run the reset command, then the pre-flight; True when both say the robot is back."""
+        assert self.reset_command is not None
+        outcome = self.reset_command.run()
+        self.say(outcome.message)
+        if not outcome.ok or _signalled(self.operator):
+            return False
+        report = self.preflight()
+        if report.ok:
+            self.operator.clear()
+            return True
+        failed = "; ".join(f"{row.name}: {row.detail}" for row in report.failures)
+        self.say(f"After the reset command the pre-flight failed ({failed}): over to you.")
+        return False
 
 
 @dataclass
@@ -227,6 +254,7 @@ def run_episodes(
     say: Callable[[str], None] = print,
     show_preflight: Callable[[PreflightReport], None] | None = None,
     episode_context: Callable[[int], AbstractContextManager[object]] | None = None,
+    reset_command: ResetCommand | None = None,
 ) -> EpisodeRun:
     """Run up to ``episodes`` episodes of one fixed policy through :class:`OperatorFlow` (walk, evaluate).
 
@@ -236,7 +264,9 @@ def run_episodes(
     :param episode_context: entered around each episode (the CLI's live view), given the episode's number.
     :raises RunStopError: (exit code 2) for ``auto_reset`` on hardware.
     """
-    flow = OperatorFlow(session, loop.operator, auto_reset, ask, say, show_preflight)
+    flow = OperatorFlow(
+        session, loop.operator, auto_reset, ask, say, show_preflight, reset_command=reset_command
+    )
     run = EpisodeRun(preflights=flow.preflights)
     try:
         flow.before_first()

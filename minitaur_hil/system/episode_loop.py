@@ -25,6 +25,7 @@ from minitaur_hil.safety.operator import OperatorStop
 
 if TYPE_CHECKING:
     from minitaur_hil.control.preflight import PreflightReport
+    from minitaur_hil.control.reset_command import ResetCommand
     from minitaur_hil.system.collector import CollectedEpisode
     from minitaur_hil.system.timing_split import TimeSplit
 
@@ -145,6 +146,7 @@ def run_collection(
     show_preflight: Callable[[PreflightReport], None] | None = None,
     announce: bool = True,
     split: TimeSplit | None = None,
+    reset_command: ResetCommand | None = None,
 ) -> LoopOutcome:
     """Collect episodes until the sink wants no more or the operator stops; the robot is parked by SafeStop
     after every episode and closed on every exit path.
@@ -171,7 +173,9 @@ def run_collection(
     empty_in_a_row = 0
     try:
         with operator.signals(), open_robot_seeded(robot, emulator_seed) as session:
-            flow = OperatorFlow(session, operator, auto_reset, ask, say, show_preflight, announce)
+            flow = OperatorFlow(
+                session, operator, auto_reset, ask, say, show_preflight, announce, reset_command=reset_command
+            )
             collector = Collector(session, robot, collector_id, recorder, operator=operator)
             try:
                 flow.before_first()

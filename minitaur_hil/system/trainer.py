@@ -35,6 +35,7 @@ from minitaur_hil.system.schedules import LearnerSide, Schedule
 from minitaur_hil.system.timing_split import TimeSplit
 
 if TYPE_CHECKING:
+    from minitaur_hil.control.reset_command import ResetCommand
     from minitaur_hil.system.collector import CollectedEpisode
 
 __all__ = [
@@ -187,6 +188,7 @@ def train_in_process(
     console: Any | None = None,
     max_episodes: int | None = None,
     schedule: Schedule = "sync",
+    reset_command: ResetCommand | None = None,
 ) -> TrainSummary:
     """Train until ``train.total_steps`` control steps were collected (or ``max_episodes`` more episodes).
 
@@ -235,7 +237,7 @@ def train_in_process(
                     outcome = run_collection(
                         robot, collector_id=COLLECTOR_ID, seed=train.seed, emulator_seed=train.seed,
                         recorder=recorder, operator=operator, source=learner, sink=learner, auto_reset=auto_reset,
-                        ask=progress.ask, say=progress.say, announce=False, split=split,
+                        ask=progress.ask, say=progress.say, announce=False, split=split, reset_command=reset_command,
                         show_preflight=None if console is None else lambda report: console.print(preflight_table(report)),
                     )  # fmt: skip
                 with split.measure(LEARNER_SPLIT):
