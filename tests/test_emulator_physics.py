@@ -261,3 +261,34 @@ def test_latency_in_whole_and_fractional_sim_steps() -> None:
         delay_in_steps(1.0, 0.001)
     ring = [[float(i)] * 8 for i in range(128)]
     assert interpolate(ring, 10, 0.5) == [9.5] * 8  # halfway to the older entry
+
+
+def test_held_until_enabled_stays_in_the_start_pose_then_lets_go() -> None:
+    """The separate emulator on the bench (issue 24.1): switched off, it is held where the reset put it (as an
+    operator holds a robot), so pre-flight sees the start pose; enabled, it is let go; disabled again it falls
+    as a real one would, until the next reset holds it again."""
+    with MinitaurWorld(WorldConfig(held_until_enabled=True)) as w:
+        w.reset()
+        assert w.held
+        start_pos, start_q = w.base_pose()[0], w.q.copy()
+        w.command(start_q, ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)  # limp and disabled, as before an enable
+        w.step(2000)  # 2 s: unheld, it sags onto its legs (the issue's z 0.049 m)
+        assert w.held and w.sim_time == pytest.approx(2.0)
+        assert w.base_pose()[0] == pytest.approx(start_pos, abs=1e-9) and w.q == pytest.approx(start_q)
+        assert w.imu()[:2] == pytest.approx((0.0, 0.0), abs=0.02)
+        hold(w, start_q, PAPER_KP, PAPER_KD)  # enabled: let go, standing on its own
+        w.step(500)
+        assert not w.held and 0.10 < w.base_pose()[0][2] < 0.2
+        w.command(w.q, ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)  # disabled again: nobody holds it now
+        w.step(2000)
+        assert not w.held and w.base_pose()[0][2] < start_pos[2] - 0.05
+        w.reset()
+        assert w.held and w.base_pose()[0] == pytest.approx(start_pos, abs=1e-6)
+
+
+def test_not_held_by_default_a_limp_robot_sags() -> None:
+    with MinitaurWorld(WorldConfig()) as w:
+        w.reset()
+        z0 = w.base_pose()[0][2]
+        w.step(2000)
+        assert not w.held and w.base_pose()[0][2] < z0 - 0.05

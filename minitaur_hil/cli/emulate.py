@@ -90,6 +90,24 @@ def emulate(
     control_port: Annotated[
         int, typer.Option(help="Port of the emulator-only control channel on 127.0.0.1 (0 = free).")
     ] = DEFAULT_CONTROL_PORT,
+    held: Annotated[
+        bool,
+        typer.Option(
+            "--held/--not-held",
+            help="After start and every `emulate reset`, hold the robot still in its start pose (standing, as "
+            "an operator holds a robot that is switched off) until a motor is enabled, then let go; disabled "
+            "again, it falls as a real one would, until the next reset. --not-held: it collapses at once.",
+        ),
+    ] = True,
+    write_robot: Annotated[
+        Path | None,
+        typer.Option(
+            "--write-robot",
+            help="Write a robot file (mode hardware) for this emulator's addresses and exit with it serving: "
+            "`--robot FILE` then runs any command against it over the real protocols.",
+            dir_okay=False,
+        ),
+    ] = None,
     duration: Annotated[
         float, typer.Option(help="Stop after this many wall-clock seconds (0 = run until Ctrl-C).")
     ] = 0.0,
@@ -97,13 +115,24 @@ def emulate(
         bool, typer.Option("--json", help="Print the addresses as one JSON line (for scripts).")
     ] = False,
 ) -> None:
-    """Run the emulated robot until Ctrl-C, printing where to connect (CAN, NatNet, control)."""
+    """Run the emulated robot until Ctrl-C, printing where to connect (CAN, NatNet, control).
+
+    The robot on the bench: real time (the clock a robot file's loop runs on), held in its start pose while its
+    motors are off (--held), put back there by `emulate reset`. --clock lockstep advances the physics per full
+    set of motor commands instead: for scripts that drive the bus themselves, not for a robot file's real-time
+    loop (refused over a socket transport for that reason)."""
     if ctx.invoked_subcommand is not None:
         return
     from minitaur_hil.emulator import Emulator, EmulatorConfig
     from minitaur_hil.emulator.randomization import RandomizationRanges
 
     spec = _auto_can() if can == "auto" else can
+    if clock is ClockChoice.lockstep and write_robot is not None:
+        fail(
+            "--write-robot needs --clock realtime: a robot file runs the real-time loop (a command every "
+            "5 ms), and lockstep steps the physics on the bus thread per command set, slower than that",
+            ExitCode.USAGE,
+        )
     try:
         config = EmulatorConfig(
             can=spec,
@@ -117,6 +146,7 @@ def emulate(
             control_period_s=control_period,
             control_port=control_port,
             randomization=RandomizationRanges.minitaur_v0() if randomize else RandomizationRanges(),
+            held_until_enabled=held,
         )
         emulator = Emulator(config)
     except ValueError as exc:
@@ -130,23 +160,60 @@ def emulate(
     except OSError as exc:
         emulator.close()
         fail(f"cannot serve the emulator: {exc}", ExitCode.FAILURE)
-    try:
-        previous = signal.signal(signal.SIGTERM, _stop_on_sigterm)  # `kill` stops it as cleanly as Ctrl-C
+    previous: dict[int, Any] = {}
+    try:  # `kill` or a hangup stops it as cleanly as Ctrl-C
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, _stop_on_signal)
     except ValueError:  # not the main thread: leave signals alone
-        previous = None
+        pass
     try:
+        if write_robot is not None:
+            write_robot.write_text(robot_file_for(emulator), encoding="utf-8")
         _announce(emulator, json_out)
+        if write_robot is not None and not json_out:
+            typer.echo(f"robot file: {write_robot} (try: minitaur-hil stand --robot {write_robot})")
         _run(emulator, duration, live=not json_out and sys.stdout.isatty())
     except KeyboardInterrupt:
         pass
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for signum, old in previous.items():
+            signal.signal(signum, old)
         emulator.close()
 
 
-def _stop_on_sigterm(signum: int, frame: object) -> None:
+def _stop_on_signal(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
+
+
+def robot_file_for(emulator: Any) -> str:
+    """A robot file (mode hardware) that reaches this running emulator over its CAN transport and NatNet server,
+    with the emulated robot's calibration: the bench recipe, same code path as the real robot."""
+    from minitaur_hil.resources import data_dir
+
+    calibration = data_dir("calibration").joinpath("emulated.toml")
+    natnet = emulator.natnet_url
+    lines = [
+        "# Written by `minitaur-hil emulate --write-robot`: the emulator running as its own process.",
+        'name = "emulated-minitaur"  # the name the emulated calibration was written for',
+        'mode = "hardware"  # the real-robot code path: real time, prompts between episodes',
+        f"calibration = {json.dumps(str(calibration))}",
+        "",
+        "[bus]",
+        f"spec = {json.dumps(emulator.can_spec)}",
+        "",
+        "[mocap]",
+        *([f"url = {json.dumps(natnet)}"] if natnet is not None else ["required = false"]),
+        "",
+        "[rates]",
+        "bus_multiple = 4  # 200 Hz bus under the 50 Hz policy: well inside the motors' 25 ms watchdog",
+    ]
+    control = emulator.control_address
+    if control is not None:
+        lines += [
+            "",
+            f"# Between episodes: --reset-command 'minitaur-hil emulate reset --control {control[0]}:{control[1]}'",
+        ]
+    return "\n".join(lines) + "\n"
 
 
 def _announce(emulator: Any, json_out: bool) -> None:

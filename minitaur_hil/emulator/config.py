@@ -76,6 +76,10 @@ class EmulatorConfig(BaseModel):
     #: The settle pose (joint frame, rad) held after each reset, and for how long.
     settle_angles: tuple[float, ...] = Field(default=(math.pi / 2.0,) * 8, min_length=8, max_length=8)
     settle_s: float = 0.5
+    #: After each reset, hold the robot still in its settled start pose until a motor is enabled, as an operator
+    #: holds a robot that is switched off (a separate emulator: pre-flight and the stand-up ramp then start from
+    #: the pose a person would set). Off in-process, where the enable follows the reset at once.
+    held_until_enabled: bool = False
     overheat_protection: bool = False
     #: Serve CAN from a thread of the emulator's own (default). False: the caller pumps ``Emulator.poll``,
     #: e.g. ``MotorBus(..., after_send=emu.poll)`` for a single-thread lockstep (no thread hand-offs).

@@ -79,6 +79,7 @@ class Emulator:
                 settle_s=cfg.settle_s,
                 overheat_protection=cfg.overheat_protection,
                 gui=cfg.gui,
+                held_until_enabled=cfg.held_until_enabled,
             )
         )
         lockstep = cfg.clock == "lockstep"
@@ -317,6 +318,7 @@ class Emulator:
             "physics_error": error,
             "control_steps": self.control_steps,
             "realtime_overruns": self.realtime_overruns,
+            "held": self.world.held,
             "base_pos": None if stopped else list(pos),
             "base_quat": None if stopped else list(quat),
             "roll": None if stopped else roll,

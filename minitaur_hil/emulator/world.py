@@ -73,6 +73,8 @@ class WorldConfig:
     overheat_protection: bool = False
     ambient_temperature_c: float = 25.0
     gui: bool = False
+    #: After each reset, hold the robot still in its start pose until a motor is enabled (see :attr:`held`).
+    held_until_enabled: bool = False
 
 
 class MinitaurWorld:
@@ -117,6 +119,10 @@ class MinitaurWorld:
         self.ground_height = 0.0
         #: Why the world stopped (a :class:`PhysicsBlowUpError` message), or None while its state is finite.
         self.blown_up: str | None = None
+        #: Held in the start pose, as an operator holds a robot that is switched off: time runs, nothing moves.
+        #: Set by a reset (with ``held_until_enabled``), let go when any motor is enabled; a robot that is then
+        #: disabled again falls as it would, until the next reset puts it back.
+        self.held = False
 
     # ---------------------------------------------------------------- building and resetting
 
@@ -202,6 +208,24 @@ class MinitaurWorld:
         self._hist_qd = [self.qd.tolist()] * HISTORY
         self._hist_imu = [self.imu()] * HISTORY
         self._settle()
+        if self.config.held_until_enabled:
+            self._take_hold()
+
+    def _take_hold(self) -> None:
+        """Stop the robot where the settle left it (zero velocities), so the hold starts from rest."""
+        c = self._client
+        pb.resetBaseVelocity(self.robot, [0.0] * 3, [0.0] * 3, physicsClientId=c)
+        for m, k in zip(self._motor_ids, self._knee_ids, strict=True):
+            for joint in (m, k):
+                angle = pb.getJointState(self.robot, joint, physicsClientId=c)[0]
+                pb.resetJointState(self.robot, joint, angle, 0.0, physicsClientId=c)
+        self._read_state()
+        self._hist_q = [self.q.tolist()] * HISTORY
+        self._hist_qd = [self.qd.tolist()] * HISTORY
+        self._hist_imu = [self.imu()] * HISTORY
+        self.tau_applied = np.zeros(8)
+        self.tau_observed = np.zeros(8)
+        self.held = True
 
     def _filter_mounted_contacts(self) -> None:
         """Drop self-collision pairs that touch by construction: each motor housing on the chassis, and the
@@ -277,6 +301,15 @@ class MinitaurWorld:
             raise PhysicsBlowUpError(self.blown_up)
         if n <= 0:
             return
+        if self.held:
+            if not self.enabled.any():
+                self._push_left = 0  # a push on a robot held in someone's hands moves nothing
+                self.steps += n
+                self.sim_time = self.steps * self.config.sim_dt_s
+                self._i2_n += n  # no current flows: the windings cool toward ambient
+                self._heat_elapsed_s += n * self.config.sim_dt_s
+                return
+            self.held = False  # switched on: the operator lets go
         c, robot, ids = self._client, self.robot, self._motor_ids
         direction = _DIRECTION_LIST
         hist_q, hist_qd, hist_imu = self._hist_q, self._hist_qd, self._hist_imu
