@@ -319,6 +319,7 @@ class Emulator:
             "control_steps": self.control_steps,
             "realtime_overruns": self.realtime_overruns,
             "held": self.world.held,
+            "motors_enabled": [m.enabled for m in self.motors],
             "base_pos": None if stopped else list(pos),
             "base_quat": None if stopped else list(quat),
             "roll": None if stopped else roll,
