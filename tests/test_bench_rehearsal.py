@@ -13,6 +13,7 @@ import sys
 import time
 import tomllib
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -181,3 +182,14 @@ def test_learn_and_collect_against_the_separate_emulator(bench: dict[str, Any]) 
         learner.send_signal(signal.SIGTERM)
         out = learner.communicate(timeout=60)[0].decode()
     assert learner.returncode in (0, 3), out
+
+
+def test_the_shipped_bench_file_names_emulates_default_addresses() -> None:
+    from minitaur_hil.cli.emulate import DEFAULT_CONTROL_PORT, DEFAULT_NATNET_PORT, DEFAULT_SOCKETCAND_PORT
+    from minitaur_hil.config import load_robot_config
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "emulated_bench.toml"
+    config = load_robot_config(path)
+    assert config.mode == "hardware" and config.bus.spec == f"socketcand:127.0.0.1:{DEFAULT_SOCKETCAND_PORT}"
+    assert config.mocap.url == f"natnet://127.0.0.1:{DEFAULT_NATNET_PORT}"
+    assert f"127.0.0.1:{DEFAULT_CONTROL_PORT}" in (path.parent.parent / "README.md").read_text()

@@ -206,6 +206,15 @@ def robot_file_for(emulator: Any) -> str:
         "",
         "[rates]",
         "bus_multiple = 4  # 200 Hz bus under the 50 Hz policy: well inside the motors' 25 ms watchdog",
+        "",
+        "[safety]",
+        "# The emulator shares this computer's cores with the command (a robot's computer does not run the",
+        "# physics): replies and poses come later than from a robot, so the timing watchdogs get a wider margin",
+        "# here. On the robot, keep the defaults (3 cycles, 50 ms, 100 ms, 5 overruns).",
+        "can_timeout_cycles = 10",
+        "imu_timeout_s = 0.1",
+        "mocap_max_age_s = 0.2",
+        "overrun_streak = 50",
     ]
     control = emulator.control_address
     if control is not None:
