@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import random
 import socket
+import threading
 import time
+import uuid
 from collections.abc import Iterator
 from typing import Any
 
@@ -268,3 +270,128 @@ def test_a_client_that_never_reads_is_dropped_and_never_stalls_the_relay(
     finally:
         flood.shutdown()
         robot.close()
+
+
+def _rawmode_client(port: int) -> socket.socket:
+    raw = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+    raw.sendall(b"< open can0 >< rawmode >")
+    greeting = b""
+    while greeting.count(b">") < 3:  # < hi >< ok >< ok >
+        greeting += raw.recv(64)
+    return raw
+
+
+def test_socketcand_server_refuses_ids_outside_socketcands_grammar() -> None:
+    """Issue 25.9: `< send -5 1 00 >` was relayed to the other clients (and put on the bus) as 0x7FB, and
+    `0x123` or `1_2_3` were read as extended ids. Only 3 hex digits (≤ 0x7FF) or 8 (≤ 0x1FFFFFFF) are ids."""
+    name = f"virtual:{uuid.uuid4().hex}"
+    local = open_bus(name)
+    try:
+        with SocketcandServer(name) as server:
+            sender, listener = _rawmode_client(server.port), _rawmode_client(server.port)
+            hostile = [
+                b"-5",
+                b"-05",
+                b"0x123",
+                b"1_2_3",
+                b"+12",
+                b"12",
+                b"800",
+                b"20000000",
+                b"0001234",
+                b" 12 3",
+            ]
+            for ident in hostile:
+                sender.sendall(b"< send " + ident + b" 1 00 >")
+            sender.sendall(b"< send 123 1 1_0 >< send 123 1 0x1 >< send 123 -1 >")  # bytes and DLC too
+            sender.sendall(b"< send 123 1 AA >< send 1ABCDEF0 0 >")  # the two valid ones, last
+            wait_until(
+                lambda: server.counters.malformed >= len(hostile) + 3 and server.counters.from_clients >= 2,
+                what="the server to read all of it",
+            )
+            assert (server.counters.malformed, server.counters.from_clients) == (len(hostile) + 3, 2)
+            listener.settimeout(5.0)
+            relayed = b""
+            while relayed.count(b">") < 2:
+                relayed += listener.recv(4096)
+            bodies = [part.split("<", 1)[1].split() for part in relayed.decode().split(">") if part.strip()]
+            assert [body[:2] + body[3:] for body in bodies] == [["frame", "123", "AA"], ["frame", "1ABCDEF0"]]
+            on_bus = [local.recv(timeout=5.0) for _ in range(2)]
+            assert [(m.arbitration_id, m.is_extended_id) for m in on_bus if m] == [
+                (0x123, False),
+                (0x1ABCDEF0, True),
+            ]
+            assert local.recv(timeout=0.1) is None
+            sender.close()
+            listener.close()
+    finally:
+        local.shutdown()
+
+
+class HostileSocketcandServer:
+    """A socketcand server that completes the handshake, then sends whatever the test gives it."""
+
+    def __init__(self) -> None:
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.conn: socket.socket | None = None
+        self._greeted = threading.Event()
+        self._thread = threading.Thread(target=self._handshake, daemon=True)
+        self._thread.start()
+
+    def _handshake(self) -> None:
+        self.listener.settimeout(10.0)
+        while self.conn is None:  # a client may probe with a connection it closes at once: take the next
+            conn, _ = self.listener.accept()
+            conn.settimeout(10.0)
+            conn.sendall(b"< hi >")
+            seen = b""
+            for command in (b"< open can0 >", b"< rawmode >"):
+                while command not in seen and (chunk := conn.recv(256)):
+                    seen += chunk
+                if command not in seen:
+                    break
+                conn.sendall(b"< ok >")
+            else:
+                self.conn = conn
+        self._greeted.set()
+
+    def send(self, text: bytes) -> None:
+        assert self._greeted.wait(10.0) and self.conn is not None
+        self.conn.sendall(text)
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+        self.listener.close()
+
+
+def test_socketcand_client_refuses_ids_outside_socketcands_grammar_and_keeps_reading() -> None:
+    """Issue 25.9, the client side: python-can's client read `< frame -05 .. >` as id -5 and `0x123` as an
+    extended id, and one unparsable frame failed every receive after it. Ours counts and skips them."""
+    server = HostileSocketcandServer()
+    try:
+        bus = open_bus(f"socketcand:127.0.0.1:{server.port}")
+        try:
+            hostile = [b"-05", b"0x123", b"1_2_3", b"+12", b"12", b"zz", b"800", b"20000000", b"0001234"]
+            server.send(b"".join(b"< frame " + ident + b" 1.000000 00 >" for ident in hostile))
+            server.send(b"< frame 123 1.0 0 >< frame 123 x.5 00 >< frame 123 1.0 001122334455667788 >")
+            server.send(b"< frame 123 1.000000 0102 >")
+            got = bus.recv(timeout=5.0)
+            assert got is not None
+            assert (got.arbitration_id, got.is_extended_id, bytes(got.data)) == (0x123, False, b"\x01\x02")
+            assert getattr(bus, "malformed", None) == len(hostile) + 3
+            server.send(b"< frame 1ABCDEF0 2.500000  >")  # and it goes on reading
+            got = bus.recv(timeout=5.0)
+            assert got is not None and (got.arbitration_id, got.is_extended_id, got.timestamp) == (
+                0x1ABCDEF0,
+                True,
+                2.5,
+            )
+            assert bus.recv(timeout=0.05) is None
+            with pytest.raises(ValueError, match="does not fit"):  # never masked into another id
+                bus.send(can.Message(arbitration_id=-5, data=b"\x00", is_extended_id=False))
+        finally:
+            bus.shutdown()
+    finally:
+        server.close()

@@ -11,7 +11,9 @@ module                 what it is
 ``devices``            firmware side: ``EmulatedMotor``, ``EmulatedImu``, ``DeviceHost`` (+ fault knobs)
 ``stand_rig``          ``StandRig``: the light rig, device models + joints on a stand (CLI without a robot)
 ``probe``              ``scan_ids`` (who answers on which CAN ID), ``hold_pose`` (enable, hold, disable)
-``socketcand``         ``SocketcandServer``: a bus for other processes, on 127.0.0.1
+``socketcand``         the socketcand grammar (strict, both ways) and ``SocketcandServer``: a bus for other
+                       processes, on 127.0.0.1
+``socketcand_client``  ``SocketcandBus``: the client ``open_bus("socketcand:H:P")`` returns
 ``inproc``             ``InProcessBus``: python-can virtual semantics without per-frame deep copies
 ``dbc``                DBC text for the configuration in use; the shipped ``drivers/*.dbc``
 ``backend``            ``MotorBackend``: what control and ``probe`` drive (``MotorBus``; a moteus or ODrive

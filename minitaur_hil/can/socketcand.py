@@ -1,4 +1,5 @@
-"""A socketcand-protocol server (rawmode) that bridges TCP clients to a local python-can bus.
+"""The socketcand protocol (rawmode): its grammar, both ways, and a server that bridges TCP clients to a local
+python-can bus (the client is :mod:`minitaur_hil.can.socketcand_client`).
 
 python-can ships only the socketcand *client*; this server lets a second process reach an in-process bus
 (the emulator's virtual bus) with no kernel CAN support. Frames from a client go onto the local bus and to
@@ -12,6 +13,10 @@ Usage::
 Protocol subset (as the python-can 4.6 client speaks it, ``docs/reference/can_transports.md`` §4): ``< hi >`` alone in its
 own packet, ``< open CH >`` → ``< ok >``, ``< rawmode >`` → ``< ok >``, ``< send ID DLC b0 .. >`` from the
 client, ``< frame ID SEC.USEC HEX >`` to it. Malformed client input is counted and dropped, never raised.
+
+The grammar is socketcand's own, and nothing looser: an ID is hex digits only, 3 of them for a standard
+identifier (≤ 0x7FF) or 8 for an extended one (≤ 0x1FFFFFFF); no sign, no ``0x``, no ``_`` (Python's ``int(x,
+16)`` takes all three, which once relayed ``< send -5 1 00 >`` to the other clients as 0x7FB).
 """
 
 from __future__ import annotations
@@ -66,21 +71,84 @@ def format_frame(msg: can.Message) -> str:
     return f"< frame {ident} {sec}.{usec:06d} {bytes(msg.data).hex().upper()} >"
 
 
+_HEX_DIGITS = frozenset("0123456789abcdefABCDEF")
+
+
+def _hex(text: str, max_digits: int) -> int | None:
+    """``text`` as an unsigned hex number of 1..``max_digits`` digits; None for anything else."""
+    if not 0 < len(text) <= max_digits or not _HEX_DIGITS.issuperset(text):
+        return None
+    return int(text, 16)
+
+
+def parse_id(text: str) -> tuple[int, bool] | None:
+    """An identifier field: (id, is_extended) for 3 hex digits (≤ 0x7FF) or 8 (≤ 0x1FFFFFFF); else None."""
+    if len(text) not in (3, 8):
+        return None
+    ident = _hex(text, 8)
+    extended = len(text) == 8
+    if ident is None or ident > (0x1FFFFFFF if extended else 0x7FF):
+        return None
+    return ident, extended
+
+
+def format_send(msg: can.Message) -> str:
+    """``< send ID DLC b0 .. >`` for a data frame; ValueError for what rawmode cannot carry or a CAN bus
+    cannot hold (an id out of range is refused, never masked into another id)."""
+    if msg.is_error_frame or msg.is_remote_frame or msg.is_fd or len(msg.data) > 8:
+        raise ValueError("socketcand rawmode sends classic data frames of at most 8 bytes")
+    limit = 0x1FFFFFFF if msg.is_extended_id else 0x7FF
+    if not 0 <= msg.arbitration_id <= limit:
+        raise ValueError(
+            f"CAN id {msg.arbitration_id:#x} does not fit a {29 if msg.is_extended_id else 11}-bit id"
+        )
+    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    data = "".join(f" {b:02X}" for b in msg.data)
+    return f"< send {ident} {len(msg.data)}{data} >"
+
+
 def parse_send(body: str) -> can.Message | None:
     """Parse the inside of ``< send ID DLC b0 b1 .. >``; None for anything malformed."""
     parts = body.split()
     if len(parts) < 3 or parts[0] != "send":
         return None
-    try:
-        ident = int(parts[1], 16)
-        dlc = int(parts[2], 16)
-        data = bytes(int(b, 16) for b in parts[3:])
-    except ValueError:
+    ident = parse_id(parts[1])
+    dlc = _hex(parts[2], 2)
+    data = [byte for b in parts[3:] if (byte := _hex(b, 2)) is not None]
+    if ident is None or dlc is None or dlc > 8 or len(data) != dlc or len(parts) != 3 + dlc:
         return None
-    extended = len(parts[1]) > 3
-    if dlc != len(data) or dlc > 8 or ident > (0x1FFFFFFF if extended else 0x7FF):
+    return can.Message(arbitration_id=ident[0], data=bytes(data), is_extended_id=ident[1])
+
+
+def parse_frame(body: str) -> can.Message | None:
+    """Parse the inside of ``< frame ID SEC.USEC HEX >`` or ``< error ID SEC.USEC .. >`` (server to client);
+    None for anything malformed."""
+    parts = body.split()
+    if len(parts) < 3 or parts[0] not in ("frame", "error"):
         return None
-    return can.Message(arbitration_id=ident, data=data, is_extended_id=extended)
+    ident = parse_id(parts[1])
+    sec, dot, usec = parts[2].partition(".")
+    if (
+        ident is None
+        or dot != "."
+        or not (sec.isdigit() and usec.isdigit() and sec.isascii() and usec.isascii())
+    ):
+        return None
+    timestamp = float(parts[2])
+    if parts[0] == "error":  # socketcand sends no detail: one zero byte, as python-can's client makes it
+        return can.Message(
+            timestamp=timestamp, arbitration_id=ident[0], is_extended_id=True, is_error_frame=True,
+            data=b"\x00", is_rx=True,
+        )  # fmt: skip
+    if len(parts) > 4:
+        return None
+    hexdata = parts[3] if len(parts) == 4 else ""
+    if len(hexdata) % 2 or len(hexdata) > 16 or not _HEX_DIGITS.issuperset(hexdata):
+        return None
+    return can.Message(
+        timestamp=timestamp, arbitration_id=ident[0], is_extended_id=ident[1], data=bytes.fromhex(hexdata),
+        is_rx=True,
+    )  # fmt: skip
 
 
 class _Client:

@@ -17,7 +17,6 @@ Every bus is created with ``ignore_config=True``: nothing is read from ``~/.canr
 from __future__ import annotations
 
 import errno
-import logging
 from dataclasses import dataclass
 from typing import Literal
 
@@ -28,19 +27,6 @@ from minitaur_hil.can.socketcand import SocketcandServer
 __all__ = ["BusSpec", "BusSpecError", "SocketcandServer", "kernel_has_can", "open_bus", "parse_bus_spec"]
 
 DEFAULT_SOCKETCAND_CHANNEL = "can0"
-
-
-class _QuietPartialReads(logging.Filter):
-    """python-can's socketcand client warns whenever a TCP read ends inside a frame: normal on a stream,
-    and at 500 Hz a flood. Keep its other warnings."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith("Got incomplete message")
-
-
-_SOCKETCAND_LOG = logging.getLogger("can.interfaces.socketcand.socketcand")
-if not any(isinstance(f, _QuietPartialReads) for f in _SOCKETCAND_LOG.filters):
-    _SOCKETCAND_LOG.addFilter(_QuietPartialReads())
 
 
 class BusSpecError(ValueError):
@@ -134,20 +120,11 @@ def open_bus(spec: str, *, receive_own_messages: bool = False) -> can.BusABC:
                     f"ip link add dev {s.channel} type vcan; ip link set up {s.channel}"
                 ) from exc
             raise
-    import socket
+    # Our own client, not python-can's: it parses the server's frames with the strict grammar of
+    # socketcand.py and survives a malformed one (socketcand_client.py says why).
+    from minitaur_hil.can.socketcand_client import SocketcandBus
 
-    try:  # fail fast: python-can's client retries a refused connection for 10 s
-        socket.create_connection((s.host, s.port), timeout=2.0).close()
-    except OSError as exc:
-        raise BusSpecError(f"{spec}: cannot reach a socketcand server at {s.host}:{s.port}: {exc}") from exc
     try:
-        return can.Bus(
-            interface="socketcand",
-            channel=s.channel,
-            host=s.host,
-            port=s.port,
-            tcp_tune=True,
-            ignore_config=True,
-        )
-    except (TimeoutError, ConnectionError, can.CanError) as exc:
+        return SocketcandBus(s.host, s.port, s.channel)
+    except (OSError, can.CanError) as exc:
         raise BusSpecError(f"{spec}: cannot reach a socketcand server at {s.host}:{s.port}: {exc}") from exc
