@@ -31,6 +31,7 @@ WORKER = textwrap.dedent(
     from minitaur_hil.rl.sac import SACAgent
 
     mode, replay_dir, ckpt, out, n = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
+    precision = sys.argv[6]
     OBS, ACT = 10, 3
     cfg = SACConfig(hidden_sizes=(64, 64), batch_size=64, critic_dropout=0.01, critic_layer_norm=True)
 
@@ -51,7 +52,7 @@ WORKER = textwrap.dedent(
     if mode in ("full", "first"):
         np.random.seed(0); random.seed(0); torch.manual_seed(0)
         buf = ReplayBuffer(200, OBS, ACT, seed=1)  # 200 < 2N/5*25: the ring wraps
-        agent = SACAgent(OBS, ACT, cfg, seed=2)
+        agent = SACAgent(OBS, ACT, cfg, seed=2, precision=precision)
         counters = {"episodes": 0, "env_steps": 0, "updates": 0}
         for _ in range(4):
             add_episode(buf)
@@ -62,7 +63,7 @@ WORKER = textwrap.dedent(
     else:  # "second": a fresh process, different seeds everywhere, then restore
         np.random.seed(123); random.seed(123); torch.manual_seed(123)
         buf = ReplayBuffer(200, OBS, ACT, seed=99)  # refilled from the checkpoint
-        agent = SACAgent(OBS, ACT, cfg, seed=77)
+        agent = SACAgent(OBS, ACT, cfg, seed=77, precision=precision)
         counters = load_checkpoint(ckpt, agent, replay=buf).counters
         run(agent, buf, n, counters)
     state = agent.state_dict()
@@ -89,13 +90,15 @@ def flatten(obj: object, prefix: str = "") -> dict[str, object]:
     return {prefix: obj}
 
 
-def test_exact_resume_in_fresh_process(tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_exact_resume_in_fresh_process(tmp_path: Path, precision: str) -> None:
+    """bf16 too: its matmuls round their inputs, but every tensor of the state is fp32, so a resume is exact."""
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     n = 30
 
     def run(*args: str) -> None:
-        subprocess.run([sys.executable, str(script), *args, str(n)], check=True, timeout=240)
+        subprocess.run([sys.executable, str(script), *args, str(n), precision], check=True, timeout=240)
 
     ckpt = tmp_path / "ckpt" / "latest.pt"
     run("full", str(tmp_path / "replay_a"), "-", str(tmp_path / "full.pt"))
@@ -112,6 +115,9 @@ def test_exact_resume_in_fresh_process(tmp_path: Path) -> None:
         else:
             assert value == other, key
     assert full["/counters/updates"] == 2 * n
+    agent_state = ("/actor/", "/critic/", "/critic_target/", "/log_alpha", "/optimizer/")
+    floats = [v for k, v in full.items() if k.startswith(agent_state) and isinstance(v, torch.Tensor)]
+    assert floats and all(v.dtype == torch.float32 for v in floats if v.is_floating_point())
 
 
 def test_checkpoint_is_complete_and_weights_only(tmp_path: Path) -> None:

@@ -92,15 +92,18 @@ def one_intra_op_thread() -> Iterator[None]:
     torch.set_num_threads(before)
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("dropout", [0.0, 0.1], ids=["sac", "droq"])
 @pytest.mark.parametrize("interval", [1, 2])
 @pytest.mark.usefixtures("one_intra_op_thread")
-def test_split_update_is_bit_identical_to_the_serial_one(interval: int, dropout: float) -> None:
+def test_split_update_is_bit_identical_to_the_serial_one(
+    interval: int, dropout: float, precision: str
+) -> None:
     cfg = small_cfg(
         actor_update_interval=interval, alpha_lr=1e-2, critic_dropout=dropout, critic_layer_norm=dropout > 0
     )
-    serial = SACAgent(OBS, ACT, cfg, seed=4)
-    split = SACAgent(OBS, ACT, cfg, seed=4, split_update=True)
+    serial = SACAgent(OBS, ACT, cfg, seed=4, precision=precision)  # type: ignore[arg-type]
+    split = SACAgent(OBS, ACT, cfg, seed=4, split_update=True, precision=precision)  # type: ignore[arg-type]
     try:
         for i in range(6):
             m_serial, m_split = serial.update(make_batch(i)), split.update(make_batch(i))
@@ -266,3 +269,65 @@ def test_config_validation_and_hash() -> None:
     assert cfg.resolved_target_entropy(8) == -8.0
     with pytest.raises(ValueError, match="unknown"):
         SACConfig.from_dict({"gama": 0.9})
+
+
+# -- bf16 matmuls (issue 23.1) ---------------------------------------------------------------------------------
+
+
+def test_bf16_gradients_are_the_fp32_ones_to_bf16_rounding_and_the_state_stays_fp32() -> None:
+    """Only the GEMMs' inputs are rounded (8 bits of mantissa): each gradient is within a few per cent of the
+    fp32 one, far from it with the wrong sign or a wrong term, and every parameter, moment and target is fp32."""
+    cfg = SACConfig(hidden_sizes=(64, 64), batch_size=B)
+    fp32 = SACAgent(OBS, ACT, cfg, seed=0, precision="fp32")
+    bf16 = SACAgent(OBS, ACT, cfg, seed=0, precision="bf16")
+    assert bf16.precision == "bf16" and fp32.precision == "fp32"
+    for i in range(3):
+        fp32.update(make_batch(i))
+    bf16.load_state_dict(fp32.state_dict())
+    batch = make_batch(10)
+    fp32.update(batch)
+    metrics = bf16.update(batch)
+    for name, a, b in (("critic", fp32.critic, bf16.critic), ("actor", fp32.actor, bf16.actor)):
+        ga = torch.cat([p.grad.flatten() for p in a.parameters() if p.grad is not None])
+        gb = torch.cat([p.grad.flatten() for p in b.parameters() if p.grad is not None])
+        assert torch.linalg.vector_norm(ga - gb) < 0.05 * torch.linalg.vector_norm(ga), name
+        assert float(torch.nn.functional.cosine_similarity(ga, gb, dim=0)) > 0.995, name
+    assert all(math.isfinite(v) for k, v in metrics.items() if k != "update_time_s")
+    state = bf16.state_dict()
+    tensors = [*state["actor"].values(), *state["critic"].values(), *state["critic_target"].values()]
+    tensors += [t for t in _tensors_in(state["optimizer"]) if t.is_floating_point()]
+    assert (
+        tensors and all(t.dtype == torch.float32 for t in tensors) and bf16.log_alpha.dtype == torch.float32
+    )
+
+
+def _tensors_in(obj: Any) -> Iterator[torch.Tensor]:
+    if isinstance(obj, torch.Tensor):
+        yield obj
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from _tensors_in(v)
+    elif isinstance(obj, list | tuple):
+        for v in obj:
+            yield from _tensors_in(v)
+
+
+def test_acting_is_fp32_whatever_the_update_runs_in() -> None:
+    cfg = small_cfg()
+    fp32, bf16 = SACAgent(OBS, ACT, cfg, seed=3), SACAgent(OBS, ACT, cfg, seed=3, precision="bf16")
+    obs = make_batch(0).obs
+    assert np.array_equal(fp32.act(obs, deterministic=True), bf16.act(obs, deterministic=True))
+
+
+def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_it_natively() -> None:
+    from minitaur_hil.rl.cpu_tuning import cpu_has_native_bf16
+    from minitaur_hil.rl.sac import resolve_precision
+
+    zen4 = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512_bf16 avx512_vnni\n"
+    skylake = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512bw avx512_vnni\n"
+    graviton = "processor\t: 0\nFeatures\t: fp asimd bf16\n"
+    assert cpu_has_native_bf16(zen4) and not cpu_has_native_bf16(skylake) and not cpu_has_native_bf16("")
+    assert not cpu_has_native_bf16(graviton)  # Arm's bf16 is not what oneDNN's x86 kernels use
+    cpu = torch.device("cpu")
+    assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_precision("auto", cpu) == ("bf16" if cpu_has_native_bf16() else "fp32")

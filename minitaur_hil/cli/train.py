@@ -235,7 +235,8 @@ def _train_gymnasium(
 
         result = train_gymnasium(
             env.removeprefix("gymnasium:"), total_steps=cfg.total_steps, seed=cfg.seed, cfg=cfg.sac_config(),
-            eval_every=max(cfg.total_steps // 10, 1000), device=cfg.device, torch_threads=cfg.torch_threads,
+            eval_every=max(cfg.total_steps // 10, 1000), device=cfg.device, precision=cfg.precision,
+            torch_threads=cfg.torch_threads,
             run_dir=run_dir, on_metrics=on_metrics,
         )  # fmt: skip
     for ev in result.evals:

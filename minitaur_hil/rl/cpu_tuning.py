@@ -1,4 +1,4 @@
-"""Process-wide CPU settings that make the learner's update ~20 % faster on Linux.
+"""Process-wide CPU settings that make the learner's update ~20 % faster on Linux, and what the CPU can do.
 
 An update allocates and frees activation buffers of 0.1-1 MB. glibc serves blocks above its mmap threshold
 (128 KiB, raised dynamically only in some patterns) with fresh mmaps, so each update took ~900 minor page
@@ -13,6 +13,7 @@ import ctypes
 import ctypes.util
 import os
 import sys
+from pathlib import Path
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -42,6 +43,30 @@ def default_malloc() -> bool:
     """glibc's default thresholds again (for benchmarks that compare against untuned libraries)."""
     ok = _mallopt(_M_MMAP_THRESHOLD, _GLIBC_DEFAULT_THRESHOLD)
     return _mallopt(_M_TRIM_THRESHOLD, 2 * _GLIBC_DEFAULT_THRESHOLD) and ok
+
+
+#: CPU flags (as /proc/cpuinfo names them) of native bf16 dot products: AVX-512 BF16 (Zen 4, Cooper Lake and
+#: later) and AMX-BF16 (Sapphire Rapids). Without them oneDNN emulates bf16, slower than fp32.
+BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+
+
+def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none: not Linux)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return frozenset()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            return frozenset(value.split())
+    return frozenset()
+
+
+def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
+    """Whether the CPU multiplies bf16 natively (see :data:`BF16_FLAGS`)."""
+    return bool(BF16_FLAGS & cpu_flags(cpuinfo))
 
 
 def available_cores() -> int:

@@ -23,7 +23,7 @@ from minitaur_hil.rl.checkpoint import load_checkpoint, save_checkpoint
 from minitaur_hil.rl.config import SACConfig
 from minitaur_hil.rl.cpu_tuning import learner_threads
 from minitaur_hil.rl.replay import ReplayBuffer
-from minitaur_hil.rl.sac import METRIC_KEYS, SACAgent
+from minitaur_hil.rl.sac import METRIC_KEYS, Precision, SACAgent
 
 Schedule = Literal["step", "episode"]
 MetricsSink = Callable[[str, Mapping[str, float]], None]
@@ -99,6 +99,7 @@ def train_gymnasium(
     eval_episodes: int = 5,
     stop_at_return: float | None = None,
     device: str = "cpu",
+    precision: Precision = "fp32",
     torch_threads: int | None = None,
     run_dir: str | Path | None = None,
     checkpoint_every_episodes: int = 10,
@@ -135,7 +136,7 @@ def train_gymnasium(
     obs_dim = int(np.prod(obs_space.shape))
     act_dim = int(np.prod(act_space.shape))
     scale = _ActionScaler(act_space.low.reshape(-1), act_space.high.reshape(-1))
-    agent = SACAgent(obs_dim, act_dim, cfg, device=device, seed=seed, split_update=split)
+    agent = SACAgent(obs_dim, act_dim, cfg, device=device, seed=seed, split_update=split, precision=precision)
     root = Path(run_dir) if run_dir is not None else None
     replay = ReplayBuffer(
         cfg.replay_capacity,

@@ -45,8 +45,10 @@ class GaussianActor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and clamped log std of the pre-squash Gaussian."""
         h = self.trunk(obs)
-        log_std = self.log_std(h).clamp(self.log_std_min, self.log_std_max)
-        return self.mean(h), log_std
+        # fp32 from here on: under bf16 autocast the matmuls run in bf16, the distribution's math (log std,
+        # log-probabilities, the tanh correction) does not.
+        log_std = self.log_std(h).float().clamp(self.log_std_min, self.log_std_max)
+        return self.mean(h).float(), log_std
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """tanh(mean): the action used for evaluation and on the robot."""
@@ -169,7 +171,7 @@ class TwinCritic(nn.Module):
             h = torch.baddbmm(b, h, w)
             if k < last:
                 h = self._activate(h, k + 1, detach_weights, masks)
-        return h.squeeze(-1)
+        return h.squeeze(-1).float()  # Q in fp32 whatever the matmuls ran in: targets and losses stay fp32
 
     def _activate(
         self, h: torch.Tensor, layer: int, detach_weights: bool, masks: list[torch.Tensor] | None

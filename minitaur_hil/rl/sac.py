@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Future, ThreadPoolExecutor, wait
-from typing import Any, NamedTuple
+from contextlib import AbstractContextManager, nullcontext
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
 
 from minitaur_hil.rl.config import SACConfig
-from minitaur_hil.rl.cpu_tuning import tune_malloc
+from minitaur_hil.rl.cpu_tuning import cpu_has_native_bf16, tune_malloc
 from minitaur_hil.rl.flat_adam import FlatAdam, bind_to_flat, flatten_parameters
 from minitaur_hil.rl.networks import GaussianActor, TwinCritic
 from minitaur_hil.rl.replay import Batch
@@ -61,6 +62,19 @@ class _PolicyHalf(NamedTuple):
     q_pi: torch.Tensor
 
 
+Precision = Literal["auto", "fp32", "bf16"]
+
+
+def resolve_precision(precision: Precision, device: torch.device) -> Literal["fp32", "bf16"]:
+    """``"auto"``: bf16 matmuls where they are native (a CPU with bf16 dot-product instructions, a GPU with bf16),
+    fp32 elsewhere (a CPU that would emulate bf16 runs it slower than fp32)."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if cpu_has_native_bf16() else "fp32"
+
+
 def resolve_device(device: str | torch.device) -> torch.device:
     """``"auto"`` picks cuda when present; anything else is passed to torch.device."""
     if isinstance(device, str) and device == "auto":
@@ -80,6 +94,10 @@ class SACAgent:
         ~20 % faster updates).
     :param split_update: run the critic half and the policy half of each update on two threads (CPU).
         Results are bit-identical to the serial update at the same intra-op thread count.
+    :param precision: the update's matmuls in ``"bf16"`` (autocast) or ``"fp32"``; ``"auto"`` as
+        :func:`resolve_precision`. Weights, optimiser state, targets, Q values, log-probabilities, losses and
+        the temperature stay fp32 either way (only the GEMMs' inputs are rounded to bf16), so checkpoints and
+        the numpy export are the same fp32 tensors. Acting (:meth:`act`) is always fp32, as on the robot.
     """
 
     def __init__(
@@ -91,11 +109,13 @@ class SACAgent:
         seed: int | None = None,
         tune_allocator: bool = True,
         split_update: bool = False,
+        precision: Precision = "fp32",
     ) -> None:
         self.cfg = cfg if cfg is not None else SACConfig()
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.device = resolve_device(device)
+        self.precision = resolve_precision(precision, self.device)
         self.target_entropy = self.cfg.resolved_target_entropy(act_dim)
         if tune_allocator and self.device.type == "cpu":
             tune_malloc()
@@ -158,6 +178,13 @@ class SACAgent:
                 a, _ = self.actor.sample(x, self.generator)
         out: np.ndarray = a.cpu().numpy()
         return out
+
+    def _matmul_precision(self) -> AbstractContextManager[Any]:
+        """The update's forward passes under bf16 autocast, or as they are. Autocast is per thread: each half
+        of a split update enters it on its own thread."""
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return nullcontext()
 
     def _tensors(self, batch: Batch) -> tuple[torch.Tensor, ...]:
         dev = self.device
@@ -244,12 +271,13 @@ class SACAgent:
         masks: _Masks,
     ) -> _CriticHalf:
         """J_Q and its backward pass (gradients reach the critics only)."""
-        with torch.no_grad():
+        with torch.no_grad(), self._matmul_precision():
             next_a, next_logp = self.actor.sample_from_noise(next_obs, noise_next)
             q_next = self.critic_target(next_obs, next_a, masks=masks.target).min(dim=0).values
-            target_q = rew + self.cfg.gamma * (1.0 - term) * (q_next - alpha * next_logp)
-        proj = self.critic.project_obs(obs)  # shared by Q(s, a) and, in a serial update, Q(s, pi(s))
-        q = self.critic.from_projection(proj, act, masks=masks.critic)
+        target_q = rew + self.cfg.gamma * (1.0 - term) * (q_next - alpha * next_logp)  # fp32
+        with self._matmul_precision():
+            proj = self.critic.project_obs(obs)  # shared by Q(s, a) and, in a serial update, Q(s, pi(s))
+            q = self.critic.from_projection(proj, act, masks=masks.critic)
         # 0.5 * sum over both critics of the MSE (the paper's J_Q per critic; SB3's scaling).
         loss = 0.5 * (q - target_q).square().mean(dim=1).sum()
         loss.backward()
@@ -268,10 +296,11 @@ class SACAgent:
         ``proj`` is the critic half's observation projection; without it (the halves run side by side) it is
         computed again here, from the same weights, so the result is the same.
         """
-        a_pi, logp = self.actor.sample_from_noise(obs, noise)
-        if proj is None:
-            proj = self.critic.project_obs(obs, detach_weights=True)
-        q_pi = self.critic.from_projection(proj, a_pi, detach_weights=True, masks=masks).min(dim=0).values
+        with self._matmul_precision():
+            a_pi, logp = self.actor.sample_from_noise(obs, noise)
+            if proj is None:
+                proj = self.critic.project_obs(obs, detach_weights=True)
+            q_pi = self.critic.from_projection(proj, a_pi, detach_weights=True, masks=masks).min(dim=0).values
         actor_loss = (alpha * logp - q_pi).mean()
         gap = logp.detach() + self.target_entropy
         if self.cfg.alpha_loss == "log_alpha":

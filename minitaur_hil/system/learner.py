@@ -183,8 +183,9 @@ class Learner:
         # one sets torch_threads to leave the collector a core: learner_process.py).
         split = learner_threads(train.torch_threads or available_cores())
         self.agent = SACAgent(
-            INPUT_DIM, ACT_DIM, self.sac_cfg, device=train.device, seed=train.seed, split_update=split
-        )
+            INPUT_DIM, ACT_DIM, self.sac_cfg, device=train.device, seed=train.seed, split_update=split,
+            precision=train.precision,
+        )  # fmt: skip
         self.inbox = Inbox(run.replay)
         self.replay = ReplayBuffer(self.sac_cfg.replay_capacity, INPUT_DIM, ACT_DIM, seed=train.seed + 1)
         self.counters: dict[str, int] = {
