@@ -49,6 +49,12 @@ class TrainConfig(BaseModel):
         "pass a multiple of this (the learning curve of `evaluate --checkpoints`); 0 = never",
     )
     device: Literal["cpu", "cuda", "auto"] = "cpu"
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        default="fp32",
+        description="the learner's matmuls: bf16 (autocast; weights, optimiser, targets, log-probabilities, "
+        "losses and alpha stay fp32), fp32, or auto (bf16 where native: a CPU with avx512_bf16 or amx_bf16, a "
+        "GPU with bf16; fp32 elsewhere). README 'Training speed' has the measured speed and learning figures",
+    )
     torch_threads: int | None = Field(
         default=None,
         ge=1,
@@ -90,7 +96,7 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 
 
 # Settings that may change between a run and its resume without changing what is learned.
-NOT_HASHED = frozenset({"total_steps", "torch_threads", "device", "policy_snapshot_steps"})
+NOT_HASHED = frozenset({"total_steps", "torch_threads", "device", "precision", "policy_snapshot_steps"})
 
 
 def run_config_hash(robot: RobotConfig, train: TrainConfig) -> str:
