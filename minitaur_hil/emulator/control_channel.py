@@ -176,7 +176,7 @@ class ControlServer:
                     except OSError:
                         return
                 if len(buf) > _MAX_LINE:
-                    conn.sendall(b'{"ok": false, "error": "request too long"}\n')
+                    self._say_and_close(conn, f"request too long (a line holds at most {_MAX_LINE} bytes)")
                     return
 
     def handle_line(self, line: bytes) -> dict[str, Any]:
@@ -233,10 +233,12 @@ def _check_numbers(request: dict[str, Any]) -> None:
             except OverflowError:  # an int beyond any float
                 finite = False
             if not finite:
-                raise ValueError(f"{path} must be a finite number, got {value!r}"[:200])
+                raise ValueError(f"{path[:100]} must be a finite number, got {repr(value)[:40]}")
             continue
         if depth >= MAX_DEPTH:
-            raise ValueError(f"a request nests arrays or objects at most {MAX_DEPTH} deep ({path} is deeper)")
+            raise ValueError(
+                f"a request nests arrays or objects at most {MAX_DEPTH} deep ({path[:100]} is deeper)"
+            )
         if isinstance(value, list):
             stack.extend((f"{path}[{i}]", v, depth + 1) for i, v in enumerate(value))
         elif isinstance(value, dict):
