@@ -9,6 +9,9 @@ ratios, which is less sensitive to a noisy neighbour).
     .venv/bin/python scripts/bench_learner.py                  # 1 and 2 threads, cuda too when present
     .venv/bin/python scripts/bench_learner.py --reps 7 --updates 300 --threads 2
     .venv/bin/python scripts/bench_learner.py --droq     # adds our learner with DroQ critics (no SB3 twin)
+    .venv/bin/python scripts/bench_learner.py --bf16     # adds our learner with bf16 matmuls (and DroQ's)
+
+With ``--bf16`` the table adds ``ours-bf16`` (the same update, precision = "bf16") and its ratio to SB3.
 """
 
 from __future__ import annotations
@@ -26,7 +29,9 @@ import torch
 OBS, ACT, BATCH, FILL = 112, 8, 256, 100_000
 
 
-def make_ours(device: str, split_update: bool, droq: bool = False) -> Callable[[int], None]:
+def make_ours(
+    device: str, split_update: bool, droq: bool = False, precision: str = "fp32"
+) -> Callable[[int], None]:
     from minitaur_hil.rl.config import SACConfig
     from minitaur_hil.rl.replay import ReplayBuffer
     from minitaur_hil.rl.sac import SACAgent
@@ -44,7 +49,8 @@ def make_ours(device: str, split_update: bool, droq: bool = False) -> Callable[[
     )
     cfg = SACConfig.droq(utd_ratio=1, batch_size=BATCH) if droq else SACConfig(batch_size=BATCH)
     agent = SACAgent(
-        OBS, ACT, cfg, device=device, seed=0, tune_allocator=False, split_update=split_update
+        OBS, ACT, cfg, device=device, seed=0, tune_allocator=False, split_update=split_update,
+        precision=precision,  # type: ignore[arg-type]
     )  # fmt: skip
 
     def run(n: int) -> None:
@@ -149,6 +155,9 @@ def main() -> None:
         action="store_true",
         help="also time our learner with DroQ critics (dropout 0.01 + layer norm)",
     )
+    parser.add_argument(
+        "--bf16", action="store_true", help="also time our learner with bf16 matmuls (precision = bf16)"
+    )
     parser.add_argument("--serve-sb3", metavar="DEVICE", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.serve_sb3:
@@ -159,8 +168,11 @@ def main() -> None:
     settings = [("cpu", int(t)) for t in args.threads.split(",")]
     if torch.cuda.is_available() and not args.no_cuda:
         settings.append(("cuda", 1))
-    names: tuple[str, ...] = ("ours", "ours-1pool", "sb3", "sb3+malloc") + (
-        ("ours-droq",) if args.droq else ()
+    names: tuple[str, ...] = (
+        ("ours", "ours-1pool", "sb3", "sb3+malloc")
+        + (("ours-droq",) if args.droq else ())
+        + (("ours-bf16",) if args.bf16 else ())
+        + (("ours-droq-bf16",) if args.bf16 and args.droq else ())
     )
     rows = []
     for device, threads in settings:
@@ -171,6 +183,10 @@ def main() -> None:
         impl_fns = {"ours": make_ours(device, split), "ours-1pool": make_ours(device, False)}
         if args.droq:
             impl_fns["ours-droq"] = make_ours(device, split, droq=True)
+        if args.bf16:
+            impl_fns["ours-bf16"] = make_ours(device, split, precision="bf16")
+            if args.droq:
+                impl_fns["ours-droq-bf16"] = make_ours(device, split, droq=True, precision="bf16")
         torch.set_num_threads(threads)
         sb3_tuned = make_sb3(device)
         child = ChildSB3(device, threads, args.warmup)
@@ -194,8 +210,9 @@ def main() -> None:
             "sb3": child,
             "sb3+malloc": timed(sb3_tuned, False),
         }
-        if args.droq:
-            impls["ours-droq"] = timed(impl_fns["ours-droq"], split)
+        for extra in ("ours-droq", "ours-bf16", "ours-droq-bf16"):
+            if extra in impl_fns:
+                impls[extra] = timed(impl_fns[extra], split)
         for name in names:
             if name != "sb3":  # the child warmed up on start
                 impls[name](args.warmup)
@@ -211,6 +228,10 @@ def main() -> None:
             base: statistics.median(o / s for o, s in zip(rates["ours"], rates[base], strict=True))
             for base in ("sb3", "sb3+malloc", "ours-1pool")
         }
+        if args.bf16:
+            per_rep["bf16/sb3"] = statistics.median(
+                o / s for o, s in zip(rates["ours-bf16"], rates["sb3"], strict=True)
+            )
         rows.append((device, threads, med, per_rep, rates))
         print(f"{device}/{threads} threads done: medians {med}, per-rep ratios {per_rep}", flush=True)
     print(f"SAC update throughput: obs {OBS}, act {ACT}, batch {BATCH}, 2x256, torch {torch.__version__}")
@@ -224,6 +245,9 @@ def main() -> None:
     if args.droq:
         print("ours-droq = ours with DroQ critics (dropout 0.01 + layer norm), threads used the same way")
         header += f" {'ours-droq':>9}"
+    if args.bf16:
+        print("ours-bf16 = ours with bf16 matmuls (autocast; master weights and optimiser fp32)")
+        header += f" {'ours-bf16':>9} {'bf16/sb3':>8}" + (f" {'droq-bf16':>9}" if args.droq else "")
     print(header + "   (updates/s, medians; ratios = median of per-repetition ratios)")
     print("-" * len(header))
     for device, threads, med, per_rep, _ in rows:
@@ -232,7 +256,11 @@ def main() -> None:
             f"{med['sb3+malloc']:>10.1f} {per_rep['sb3']:>9.2f} {per_rep['sb3+malloc']:>15.2f} "
             f"{per_rep['ours-1pool']:>10.2f}"
         )
-        print(line + (f" {med['ours-droq']:>9.1f}" if args.droq else ""))
+        line += f" {med['ours-droq']:>9.1f}" if args.droq else ""
+        if args.bf16:
+            line += f" {med['ours-bf16']:>9.1f} {per_rep['bf16/sb3']:>8.2f}"
+            line += f" {med['ours-droq-bf16']:>9.1f}" if args.droq else ""
+        print(line)
     for device, threads, *_, rates in rows:
         raw = {k: [round(x) for x in v] for k, v in rates.items()}
         print(f"raw {device}/{threads}: {raw}")
