@@ -55,8 +55,8 @@ def instrument() -> None:
     Learner.checkpoint = timed("checkpoint", Learner.checkpoint)  # type: ignore[method-assign]
 
 
-def run_mode(mode: str, args: argparse.Namespace, root: Path) -> dict[str, Any]:
-    """One training in ``mode`` ("overlap" or "sync"); its figures."""
+def run_mode(mode: str, args: argparse.Namespace, root: Path, precision: str = "fp32") -> dict[str, Any]:
+    """One training in ``mode`` ("overlap" or "sync") with the learner's ``precision``; its figures."""
     from minitaur_hil.config import load_robot_config
     from minitaur_hil.system.config import TrainConfig
     from minitaur_hil.system.metrics import read_csv
@@ -65,19 +65,20 @@ def run_mode(mode: str, args: argparse.Namespace, root: Path) -> dict[str, Any]:
     sac: dict[str, Any] = {"learning_starts": 500, "hidden_sizes": [64, 64]} if args.quick else {}
     train = TrainConfig(
         seed=args.seed, total_steps=args.steps, reward_scale=args.reward_scale, torch_threads=args.torch_threads,
-        sac=sac,
+        sac=sac, precision=precision,
     )  # fmt: skip
     TOTALS.clear()
     CALLS.clear()
     t0 = time.perf_counter()
-    summary = train_in_process(load_robot_config(None), train, root / mode, console=None, schedule=mode)  # type: ignore[arg-type]
+    run_dir = root / (mode if precision == "fp32" else f"{mode}-{precision}")
+    summary = train_in_process(load_robot_config(None), train, run_dir, console=None, schedule=mode)  # type: ignore[arg-type]
     wall = time.perf_counter() - t0
-    rows = read_csv(root / mode / "metrics.csv")
+    rows = read_csv(run_dir / "metrics.csv")
     collect_s = sum(float(r["collect_s"] or 0.0) for r in rows)
     update_s = sum(float(r["update_s"] or 0.0) for r in rows)
     steps = max(summary.env_steps, 1)
     return {
-        "mode": mode, "summary": summary, "rows": rows, "wall": wall, "steps": summary.env_steps,
+        "mode": mode if precision == "fp32" else f"{mode}/{precision}", "summary": summary, "rows": rows, "wall": wall, "steps": summary.env_steps,
         "updates": summary.updates, "collect_s": collect_s, "update_s": update_s,
         "per_10k_s": wall / steps * 10_000, "projected_160k_min": wall / steps * 160_000 / 60,
         "collect_steps_s": summary.env_steps / max(collect_s, 1e-9),
@@ -97,6 +98,9 @@ def main() -> None:
     parser.add_argument(
         "--modes", default="overlap,sync", help="schedules to run, in this order (same settings)"
     )
+    parser.add_argument(
+        "--precisions", default="fp32", help="learner precisions to run each schedule with, e.g. fp32,bf16"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--reward-scale", type=float, default=1.0)
     parser.add_argument("--torch-threads", type=int, default=None)
@@ -106,19 +110,25 @@ def main() -> None:
 
     instrument()
     root = args.run_dir or Path("runs") / f"bench-train-{time.strftime('%Y%m%d-%H%M%S')}"
-    results = [run_mode(mode.strip(), args, root) for mode in args.modes.split(",") if mode.strip()]
+    results = [
+        run_mode(mode.strip(), args, root, precision.strip())
+        for mode in args.modes.split(",")
+        if mode.strip()
+        for precision in args.precisions.split(",")
+        if precision.strip()
+    ]
 
     print(
         f"\n{args.steps} steps per mode, paper's SAC settings{' (quick)' if args.quick else ''}; runs in {root}"
     )
     header = (
-        f"{'mode':<8} {'wall s':>8} {'s/10k':>7} {'160k min':>9} {'collect steps/s':>16} {'updates/s':>10} "
+        f"{'mode':<13} {'wall s':>8} {'s/10k':>7} {'160k min':>9} {'collect steps/s':>16} {'updates/s':>10} "
         f"{'collector waited s':>19} {'learner waited s':>17}"
     )
     print(header)
     for r in results:
         print(
-            f"{r['mode']:<8} {r['wall']:>8.0f} {r['per_10k_s']:>7.0f} {r['projected_160k_min']:>9.1f} "
+            f"{r['mode']:<13} {r['wall']:>8.0f} {r['per_10k_s']:>7.0f} {r['projected_160k_min']:>9.1f} "
             f"{r['collect_steps_s']:>16.1f} {r['updates_s']:>10.1f} {r['collector_waited_s']:>19.0f} "
             f"{r['learner_waited_s']:>17.0f}"
         )
