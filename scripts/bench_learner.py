@@ -264,6 +264,27 @@ def main() -> None:
     for device, threads, *_, rates in rows:
         raw = {k: [round(x) for x in v] for k, v in rates.items()}
         print(f"raw {device}/{threads}: {raw}")
+    print_utd_table(rows)
+
+
+#: A 500-step episode at the paper's 50 Hz, s: what the overlapped learner has to train on the previous one.
+EPISODE_S = 500 / 50.0
+
+
+def print_utd_table(rows: list[tuple[str, int, dict[str, float], dict[str, float], object]]) -> None:
+    """What each measured update rate means for a robot at UTD 1, 5, 10, 20: updates per second needed to keep up
+    (50 Hz x UTD), and the robot's wait per 500-step episode in the overlapped schedule, where the learner
+    trains on one episode while the next is collected: max(0, 500 x UTD / rate - 10 s), reset time not counted
+    (an operator's reset only shortens it)."""
+    print(
+        "\nUTD | needed updates/s | robot's wait per 500-step episode, s (overlapped), per learner and device"
+    )
+    for device, threads, med, *_ in rows:
+        learners = [k for k in ("ours", "ours-bf16", "ours-droq", "ours-droq-bf16") if k in med]
+        print(f"  {device}/{threads} threads: " + ", ".join(f"{k} {med[k]:.0f}/s" for k in learners))
+        for utd in (1, 5, 10, 20):
+            waits = ", ".join(f"{k} {max(0.0, 500 * utd / med[k] - EPISODE_S):.0f}" for k in learners)
+            print(f"  {utd:>3} | {50 * utd:>16} | {waits}")
 
 
 if __name__ == "__main__":
