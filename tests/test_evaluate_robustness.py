@@ -69,6 +69,12 @@ def test_the_sweep_finds_the_force_that_topples_a_standing_robot(short: RobotCon
     # At the paper's soft walking gains a 20 N, 0.5 s push tips the standing robot past the 0.5 rad fall limit.
     assert trial.withstood_n == 10 and trial.fell_at_n == 20 and not trial.fell_before_push
     assert [f["fell"] for f in trial.forces] == [False, True]
+    # In the paper's terms (issue 22.5): 10 N held 0.5 s at every 1 ms physics step is 5 N·s, and a push
+    # applied once per 20 ms control step (cleared by pybullet after each physics step) must say 200 N for that.
+    w = trial.withstood
+    assert w is not None and (w.sim_dt_s, w.control_dt_s) == (0.001, 0.02)
+    assert w.impulse_n_s == pytest.approx(5.0) and w.paper_equivalent_n == pytest.approx(200.0)
+    assert trial.to_dict()["withstood"]["paper_equivalent_n"] == pytest.approx(200.0)
     with pytest.raises(ValueError, match="emulator"):
         push_sweep(load_robot_config(REPO / "examples" / "bench_robot.toml"), Stand())
 
@@ -103,4 +109,18 @@ def test_push_sweep_through_the_cli(policy_file: Path) -> None:
     assert result.exit_code == 0, result.output
     (doc,) = json.loads(result.stdout)
     (trial,) = doc["trials"]
-    assert trial["forces"][0]["force_n"] == 30 and "withstood N" in result.stderr
+    assert trial["forces"][0]["force_n"] == 30 and "held N" in result.stderr
+    words = " ".join(result.stderr.split())
+    assert "paper N" in words and "(sim dt 1 ms, control dt 20 ms)" in words
+
+
+def test_a_single_push_is_reported_in_the_papers_terms(policy_file: Path) -> None:
+    """Issue 22.5: the force, its impulse, the physics and control steps, and the paper-style equivalent."""
+    args = ["evaluate", "--policy", str(policy_file), "--episodes", "1", "--max-steps", "150", "--push", "30"]
+    result = runner.invoke(app, [*args, "--json"])
+    assert result.exit_code in (0, 3), result.output
+    (doc,) = json.loads(result.stdout)
+    assert doc["push"] == {"force_n": 30.0, "duration_s": 0.5, "sim_dt_s": 0.001, "control_dt_s": 0.02,
+                           "impulse_n_s": 15.0, "paper_equivalent_n": pytest.approx(600.0)}  # fmt: skip
+    words = " ".join(result.stderr.split())
+    assert "30 N for 0.5 s at every 1 ms physics step = 15 N·s; paper-style 600 N" in words

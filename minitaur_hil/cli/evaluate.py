@@ -329,8 +329,19 @@ def evaluate(
     console.print(report_table(reports))
     console.print(terms_table(reports))
     console.print(gait_table(reports))
+    terms = None
+    if push is not None:
+        from minitaur_hil.control.robustness import PushTerms
+        from minitaur_hil.emulator.config import EmulatorConfig
+
+        terms = PushTerms(push, 0.5, EmulatorConfig().sim_dt_s, 1.0 / config.rates.policy_hz)
+        console.print(
+            f"push: {push:g} N for 0.5 s at every {terms.sim_dt_s * 1e3:g} ms physics step = "
+            f"{terms.impulse_n_s:g} N·s; paper-style {terms.paper_equivalent_n:.0f} N (the force a push applied "
+            f"once per {terms.control_dt_s * 1e3:g} ms control step must name to deliver as much)"
+        )
     if as_json:
-        doc = finite_only([r.to_dict() for r in reports])
+        doc = finite_only([{**r.to_dict(), **({"push": terms.to_dict()} if terms else {})} for r in reports])
         sys.stdout.write(json.dumps(doc, indent=2, allow_nan=False) + "\n")
     if any(r.preflight_failed for r in reports):
         raise typer.Exit(ExitCode.FAILURE)
@@ -404,18 +415,31 @@ def _sweep(
 
 def sweep_table(sweeps: "list[tuple[str, list[PushTrial]]]") -> Table:
     table = Table(title="push sweep: lateral pushes of 0.5 s, growing force", title_justify="left", **COMPACT)
-    for column in ("policy", "trial", "push at s", "withstood N", "fell at N", "recovery s", "drift m"):
-        table.add_column(column, justify="left" if column == "policy" else "right")
+    columns = ("policy", "trial", "at s", "held N", "N·s", "paper N", "fell N", "recover s", "drift m")
+    for column in columns:  # the figures keep their headers on one line; the policy name folds
+        table.add_column(
+            column, justify="left" if column == "policy" else "right", no_wrap=column != "policy"
+        )
+    dts: set[tuple[float, float]] = set()
     for name, trials in sweeps:
         for t in trials:
+            w = t.withstood
+            if math.isfinite(t.sim_dt_s) and math.isfinite(t.control_dt_s):
+                dts.add((t.sim_dt_s, t.control_dt_s))
             table.add_row(
                 Path(name).stem, str(t.trial), f"{t.at_s:.2f}",
                 "fell first" if t.fell_before_push else f"{t.withstood_n:.0f}",
+                "-" if w is None else f"{w.impulse_n_s:.1f}", "-" if w is None else f"{w.paper_equivalent_n:.0f}",
                 "-" if t.fell_at_n is None else f"{t.fell_at_n:.0f}",
                 _fmt(t.recovery_s, ".2f"), _fmt(t.lateral_drift_m, "+.2f"),
             )  # fmt: skip
+    steps = "; ".join(f"sim dt {s * 1e3:g} ms, control dt {c * 1e3:g} ms" for s, c in sorted(dts))
     table.caption = (
-        "recovery: until |roll| and |pitch| are back within the pre-push tilt + 0.05 rad; drift: y change"
+        "at: push time; held: the largest force withstood, applied at every physics step for 0.5 s; N·s: its "
+        "impulse; paper N = F × control dt / sim dt, "
+        "the force a push applied once per control step (pybullet clears it after each step) must name to "
+        f"deliver the same{f' ({steps})' if steps else ''}. Recovery: until |roll| and |pitch| are back within "
+        "the pre-push tilt + 0.05 rad; drift: y change"
     )
     return table
 

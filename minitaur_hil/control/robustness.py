@@ -23,10 +23,50 @@ from minitaur_hil.control.evaluation import PushSpec, run_policies
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
+    from minitaur_hil.control.opened_robot import OpenedRobot
 
-__all__ = ["PushTrial", "push_sweep"]
+__all__ = ["PushTerms", "PushTrial", "push_sweep", "push_terms"]
 
 TRIAL_OFFSET_S = 0.13  # about a third of a 2.5 Hz stride
+
+
+@dataclass(frozen=True)
+class PushTerms:
+    """A push in the terms its number needs to be compared with another: the force, held ``duration_s``
+    (applied at every physics step here), its impulse, and the paper-style equivalent.
+
+    pybullet clears an external force after every ``stepSimulation``; a push randomiser that applies it once
+    per control step (as pybullet's own Minitaur envs do) delivers on average ``F x sim_dt / control_dt``. The
+    force such a push must name to deliver our continuous ``F`` is ``F x control_dt / sim_dt``: the
+    ``paper_equivalent_n`` to set beside the paper's "220 N for 0.5 s" (which, as a continuous force, would be
+    110 N s on a 6 kg robot: more than friction holds).
+    """
+
+    force_n: float
+    duration_s: float
+    sim_dt_s: float
+    control_dt_s: float
+
+    @property
+    def impulse_n_s(self) -> float:
+        return self.force_n * self.duration_s
+
+    @property
+    def paper_equivalent_n(self) -> float:
+        return self.force_n * self.control_dt_s / self.sim_dt_s
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            **asdict(self),
+            "impulse_n_s": self.impulse_n_s,
+            "paper_equivalent_n": self.paper_equivalent_n,
+        }
+
+
+def push_terms(robot: OpenedRobot, force_n: float, duration_s: float = 0.5) -> PushTerms:
+    """:class:`PushTerms` of a push on an opened emulated robot (its physics step, its policy step)."""
+    assert robot.emulator is not None
+    return PushTerms(force_n, duration_s, robot.emulator.config.sim_dt_s, 1.0 / robot.config.rates.policy_hz)
 
 
 @dataclass
@@ -42,11 +82,18 @@ class PushTrial:
         None  # an episode ended neither by the time limit nor a fall: the reason, no verdict
     )
     forces: list[dict[str, float | bool | str]] = field(default_factory=list)
+    #: The largest force withstood in the terms of :class:`PushTerms` (impulse, dt's, paper-style equivalent).
+    withstood: PushTerms | None = None
+    #: The emulator's physics step and the policy step of the trial, s (what a paper-style force depends on).
+    sim_dt_s: float = math.nan
+    control_dt_s: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         from minitaur_hil.logs.codec import finite_only
 
-        return dict(finite_only(asdict(self)))
+        doc = asdict(self)
+        doc["withstood"] = None if self.withstood is None else self.withstood.to_dict()
+        return dict(finite_only(doc))
 
 
 def push_sweep(
@@ -86,7 +133,9 @@ def push_sweep(
         )
         with open_robot(seeded, emulator_options=emulator_options) as robot:
             when = at_s + trial * TRIAL_OFFSET_S
-            outcome = PushTrial(trial, when, 0.0, None, math.nan, math.nan)
+            terms = push_terms(robot, 0.0, duration_s)
+            outcome = PushTrial(trial, when, 0.0, None, math.nan, math.nan, sim_dt_s=terms.sim_dt_s,
+                                control_dt_s=terms.control_dt_s)  # fmt: skip
             force = start_n
             while force <= max_n + 1e-9:
                 push = PushSpec(force, when, duration_s)
@@ -115,6 +164,7 @@ def push_sweep(
                     outcome.fell_at_n = force
                     break
                 outcome.withstood_n = force
+                outcome.withstood = push_terms(robot, force, duration_s)
                 outcome.recovery_s = episode.push_recovery_s
                 outcome.lateral_drift_m = episode.push_lateral_drift_m
                 force += step_n
