@@ -17,6 +17,7 @@ import collections
 import logging
 import select
 import socket
+import struct
 import time
 from typing import Any
 
@@ -58,6 +59,7 @@ class SocketcandBus(can.BusABC):  # type: ignore[misc]
         self._received: collections.deque[can.Message] = collections.deque()
         self.malformed = 0
         self._channel = channel
+        self._send_timeout_s = send_timeout_s
         self.channel_info = f"socketcand {channel} at {host}:{port}"
         try:
             self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -67,7 +69,15 @@ class SocketcandBus(can.BusABC):  # type: ignore[misc]
             self._expect("ok", deadline)
             self._sock.sendall(b"< rawmode >")
             self._expect("ok", deadline)
-            self._sock.settimeout(send_timeout_s)  # recv waits in select; only sendall uses it
+            # Blocking from here on, the send bounded by the kernel (SO_SNDTIMEO): a Python-level timeout
+            # would poll before every send and recv, and each poll hands the GIL to another thread.
+            self._sock.settimeout(None)
+            whole = int(send_timeout_s)
+            self._sock.setsockopt(
+                socket.SOL_SOCKET,
+                socket.SO_SNDTIMEO,
+                struct.pack("ll", whole, int((send_timeout_s - whole) * 1e6)),
+            )
         except BaseException:
             self._sock.close()
             raise
@@ -143,10 +153,15 @@ class SocketcandBus(can.BusABC):  # type: ignore[misc]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one data frame. :raises ValueError: a frame rawmode cannot carry or an id out of range;
-        :raises can.CanError: the connection failed or the server took nothing for ``send_timeout_s``."""
+        :raises can.CanError: the connection failed or the server took nothing for ``send_timeout_s`` (a frame
+            cut short by it reaches the server as one malformed message, which the server drops)."""
         text = format_send(msg)
         try:
             self._sock.sendall(text.encode("ascii"))
+        except BlockingIOError as exc:  # SO_SNDTIMEO ran out
+            raise can.CanError(
+                f"{self.channel_info}: send failed: the server took nothing for {self._send_timeout_s:g} s"
+            ) from exc
         except OSError as exc:
             raise can.CanError(f"{self.channel_info}: send failed: {exc}") from exc
 
