@@ -136,3 +136,36 @@ def test_help_states_units_and_defaults() -> None:
     assert result.exit_code == 0
     for needle in ("m/s", "0.3 rad", "Hz", "--checkpoints", "--json"):
         assert needle in result.output
+
+
+# -- an evaluation that measures (issue 22.2) ------------------------------------------------------------------
+
+
+def test_the_default_episodes_differ_reproducibly_and_deterministic_start_repeats_one(
+    policy_file: Path,
+) -> None:
+    args = ["evaluate", "--policy", str(policy_file), "--episodes", "3", "--max-steps", "40", "--json"]
+    first, again = (_json(runner.invoke(app, args).stdout)[0] for _ in range(2))
+    energy = [e["mechanical_energy_j"] for e in first["per_episode"]]
+    assert len(set(energy)) == 3  # three samples, not one episode thrice
+    assert energy == [e["mechanical_energy_j"] for e in again["per_episode"]]  # the same three: seeded
+    other_seed = _json(runner.invoke(app, [*args, "--seed", "5"]).stdout)[0]
+    assert [e["mechanical_energy_j"] for e in other_seed["per_episode"]] != energy
+    same = _json(runner.invoke(app, [*args, "--deterministic-start"]).stdout)[0]
+    assert len({e["mechanical_energy_j"] for e in same["per_episode"]}) == 1
+    mean, half = first["ci95"]["upright_speed_m_s"]
+    speeds = [e["upright_speed_m_s"] for e in first["per_episode"]]
+    assert mean == pytest.approx(sum(speeds) / 3) and half > 0
+    assert first["end_reason_rates"] == {"time_limit": 1.0} and first["trip_rate"] == 0.0
+
+
+def test_the_interval_is_students_t() -> None:
+    from minitaur_hil.control.evaluation import interval95
+
+    # n = 4, sd 1.2910 (ddof 1), t(0.975, 3) = 3.182: half-width 3.182 * 1.2910 / 2
+    mean, half = interval95([1.0, 2.0, 3.0, 4.0])
+    assert mean == 2.5 and half == pytest.approx(3.182 * 1.2909944 / 2, rel=1e-4)
+    assert interval95([0.3])[1] != interval95([0.3])[1]  # one sample: no interval (NaN)
+    assert interval95([0.2] * 5) == (0.2, 0.0)
+    big = interval95(list(range(100)))
+    assert big[1] == pytest.approx(1.96 * 29.0115 / 10, rel=1e-3)  # past 30 degrees of freedom: the normal's

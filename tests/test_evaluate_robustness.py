@@ -80,7 +80,8 @@ def test_the_sweep_finds_the_force_that_topples_a_standing_robot(short: RobotCon
 
 
 def test_randomised_physics_differs_per_episode_and_a_terrain_runs(policy_file: Path) -> None:
-    args = ["evaluate", "--policy", str(policy_file), "--episodes", "2", "--max-steps", "60", "--json"]
+    args = ["evaluate", "--policy", str(policy_file), "--episodes", "2", "--max-steps", "60", "--json",
+            "--deterministic-start"]  # fmt: skip
     plain = json.loads(runner.invoke(app, args).stdout)[0]["per_episode"]
     assert plain[0]["mechanical_energy_j"] == plain[1]["mechanical_energy_j"]  # lockstep: identical repeats
     randomized = runner.invoke(app, [*args, "--randomize", "--seed", "3"])

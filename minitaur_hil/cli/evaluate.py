@@ -45,22 +45,29 @@ def _fmt(value: float, spec: str) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
 
 
+#: The default start-pose variation of an evaluation in the emulator, rad per motor (see --deterministic-start):
+#: a tenth of the legs' sag under the paper's gains, enough that a gait's phase and the contacts differ.
+START_JITTER_RAD = 0.05
+
+
 def report_table(reports: "list[EvaluationReport]") -> Table:
     """One row per policy: the means over its episodes."""
     table = Table(
-        title="evaluation: deterministic policy, means over episodes",
+        title="evaluation: deterministic policy, means over episodes (± the 95 % interval)",
         title_justify="left",
         **COMPACT,
     )
-    for column in ("policy", "steps", "speed m/s", "dist m", "falls", "ends", "return", "gait"):
+    for column in ("policy", "steps", "speed m/s", "dist m", "falls", "trips", "ends", "return", "gait"):
         table.add_column(column, justify="left" if column in ("policy", "ends") else "right")
     for r in reports:
+        speed, half = r.interval("upright_speed_m_s")
         table.add_row(
             Path(r.policy).stem,
             "-" if r.env_steps is None else f"{r.env_steps:,}",
-            _fmt(r.mean("upright_speed_m_s"), ".3f"),
+            _fmt(speed, ".3f") + ("" if math.isnan(half) else f" ± {half:.3f}"),
             _fmt(r.mean("distance_m"), ".2f"),
             f"{sum(e.fell for e in r.episodes)}/{len(r.episodes)}",
+            f"{sum(not e.fell and e.end_reason != 'time_limit' for e in r.episodes)}/{len(r.episodes)}",
             _ends(r),
             _fmt(r.mean("episode_return"), "+.1f"),
             _gait_name(r),
@@ -235,6 +242,15 @@ def evaluate(
             show_default=False,
         ),
     ] = None,
+    deterministic_start: Annotated[
+        bool,
+        typer.Option(
+            "--deterministic-start",
+            help="Emulator: start every episode from the same settled pose, so the lockstep emulator repeats one "
+            f"episode exactly. Default: each reset settles at the start pose ± {START_JITTER_RAD} rad per motor, "
+            "drawn from the emulator seed, so the episodes are samples (and the interval means something).",
+        ),
+    ] = False,
     reset_cmd: ResetCommandOpt = None,
     reset_timeout: ResetTimeoutOpt = 120.0,
 ) -> None:
@@ -244,8 +260,9 @@ def evaluate(
     the upright steps (|roll|, |pitch| < 0.3 rad) in m/s, distance in m, falls and end reasons, the return and
     its terms, mean |roll| and |pitch| in rad, and the gait: stride frequency in Hz, duty factor per leg, phase
     offsets, its name (trot, pace, bound, pronk, walk), swing amplitude in rad and the cost of transport.
-    Without --robot it runs the built-in emulator (lockstep, where repeated episodes of one policy are
-    identical)."""
+    Means come with their 95 % interval (Student's t over the episodes), and the end reasons with their rates.
+    Without --robot it runs the built-in emulator (lockstep); its episodes start from slightly different poses
+    (reproducibly, from --seed) unless --deterministic-start."""
     from minitaur_hil.control.evaluation import PushSpec, evaluate_policies
     from minitaur_hil.logs.codec import finite_only
     from minitaur_hil.system.rundir import run_policy_files
@@ -282,6 +299,7 @@ def evaluate(
     options = None
     if config.is_emulated:
         options = _emulator_options(terrain, randomize)
+        options["start_jitter_rad"] = 0.0 if deterministic_start else START_JITTER_RAD
         if seed is not None:
             config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
     try:

@@ -219,6 +219,25 @@ def episode_metrics(
     )
 
 
+#: Two-sided 95 % quantiles of Student's t for 1..30 degrees of freedom (beyond: the normal's 1.96 is within 4 %).
+_T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+        2.045, 2.042)  # fmt: skip
+
+
+def interval95(values: Sequence[float]) -> tuple[float, float]:
+    """The mean and the half-width of its 95 % confidence interval (Student's t, n - 1 degrees of freedom);
+    NaN half-width for fewer than two values, 0 for values that are all equal."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan
+    mean = float(x.mean())
+    if x.size < 2:
+        return mean, math.nan
+    t = _T95[x.size - 2] if x.size - 1 <= len(_T95) else 1.96
+    return mean, float(t * x.std(ddof=1) / math.sqrt(x.size))
+
+
 @dataclass
 class EvaluationReport:
     """The evaluation of one policy: its episodes and their means."""
@@ -235,6 +254,23 @@ class EvaluationReport:
     def mean(self, name: str) -> float:
         values = [float(getattr(e, name)) for e in self.episodes]
         return float(np.mean(values)) if values else math.nan
+
+    def interval(self, name: str) -> tuple[float, float]:
+        """The mean of ``name`` over the episodes and the half-width of its 95 % interval (:func:`interval95`)."""
+        return interval95([float(getattr(e, name)) for e in self.episodes])
+
+    @property
+    def end_reason_rates(self) -> dict[str, float]:
+        """The fraction of episodes that ended for each reason (falls, trips and the time limit apart)."""
+        n = len(self.episodes)
+        return {reason: count / n for reason, count in sorted(self.end_reasons.items())} if n else {}
+
+    @property
+    def trip_rate(self) -> float:
+        """The fraction of episodes a watchdog ended that was not a fall (a joint limit, a lost pose, ...)."""
+        if not self.episodes:
+            return math.nan
+        return float(np.mean([not e.fell and e.end_reason != "time_limit" for e in self.episodes]))
 
     @property
     def fall_rate(self) -> float:
@@ -263,8 +299,13 @@ class EvaluationReport:
             "env_steps": self.env_steps,
             "episodes": len(self.episodes),
             "mean": {name: self.mean(name) for name in names} | {"reward_terms": self.mean_terms()},
+            "ci95": {
+                name: self.interval(name) for name in ("upright_speed_m_s", "distance_m", "episode_return")
+            },
             "fall_rate": self.fall_rate,
+            "trip_rate": self.trip_rate,
             "end_reasons": self.end_reasons,
+            "end_reason_rates": self.end_reason_rates,
             "gaits": dict(Counter(e.gait for e in self.episodes)),
             "per_episode": [asdict(e) for e in self.episodes],
             "stopped_by_operator": self.stopped_by_operator,

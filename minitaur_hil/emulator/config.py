@@ -76,6 +76,10 @@ class EmulatorConfig(BaseModel):
     #: The settle pose (joint frame, rad) held after each reset, and for how long.
     settle_angles: tuple[float, ...] = Field(default=(math.pi / 2.0,) * 8, min_length=8, max_length=8)
     settle_s: float = 0.5
+    #: Each reset settles at ``settle_angles`` plus a uniform draw of ±this per motor (rad) from the emulator's
+    #: seeded generator: starts that differ, reproducibly (an evaluation's episodes are then samples, not one
+    #: episode repeated). 0: every reset is the same.
+    start_jitter_rad: float = Field(default=0.0, ge=0.0, le=0.3)
     #: After each reset, hold the robot still in its settled start pose until a motor is enabled, as an operator
     #: holds a robot that is switched off (a separate emulator: pre-flight and the stand-up ramp then start from
     #: the pose a person would set). Off in-process, where the enable follows the reset at once.

@@ -277,8 +277,15 @@ class Emulator:
     def _reset_world(self) -> None:
         self._time_base += self.world.sim_time
         variation = sample_variation(self.config.randomization, self._rng)
+        jitter = self.config.start_jitter_rad
+        angles = None
+        if jitter > 0.0:
+            angles = tuple(
+                float(a)
+                for a in np.asarray(self.config.settle_angles) + self._rng.uniform(-jitter, jitter, 8)
+            )
         # The terrain layout depends on the seed only, not on how many resets came before.
-        self.world.reset(variation, np.random.default_rng(self.config.seed))
+        self.world.reset(variation, np.random.default_rng(self.config.seed), settle_angles=angles)
         self._next_frame_t = self.sim_time
         self._next_imu_t = self.sim_time
 

@@ -119,6 +119,7 @@ class MinitaurWorld:
         self.ground_height = 0.0
         #: Why the world stopped (a :class:`PhysicsBlowUpError` message), or None while its state is finite.
         self.blown_up: str | None = None
+        self._settle_angles = self.config.settle_angles
         #: Held in the start pose, as an operator holds a robot that is switched off: time runs, nothing moves.
         #: Set by a reset (with ``held_until_enabled``), let go when any motor is enabled; a robot that is then
         #: disabled again falls as it would, until the next reset puts it back.
@@ -127,9 +128,14 @@ class MinitaurWorld:
     # ---------------------------------------------------------------- building and resetting
 
     def reset(
-        self, variation: PhysicsVariation | None = None, rng: np.random.Generator | None = None
+        self,
+        variation: PhysicsVariation | None = None,
+        rng: np.random.Generator | None = None,
+        settle_angles: tuple[float, ...] | None = None,
     ) -> None:
-        """Hard reset: rebuild the world (exactly repeatable), apply ``variation``, then settle."""
+        """Hard reset: rebuild the world (exactly repeatable), apply ``variation``, then settle (at
+        ``settle_angles``, default the config's: a start pose that differs is a start that differs)."""
+        self._settle_angles = settle_angles if settle_angles is not None else self.config.settle_angles
         c = self._client
         self.variation = variation or PhysicsVariation()
         self.blown_up = None
@@ -265,7 +271,7 @@ class MinitaurWorld:
         )
         self.step(100)
         if self.config.settle_s > 0.0:
-            self.q_des[:] = self.config.settle_angles
+            self.q_des[:] = self._settle_angles
             self.step(round(self.config.settle_s / self.config.sim_dt_s))
         self.command(self.q, np.zeros(8), np.zeros(8), np.zeros(8), np.zeros(8), np.zeros(8))
         self.sim_time = 0.0
