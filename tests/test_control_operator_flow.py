@@ -70,6 +70,19 @@ def test_preflight_names_a_silent_motor(fresh: OpenedRobot) -> None:
     assert not row.ok and "FR-L" in row.detail
 
 
+def test_preflight_forgives_one_late_cycle_but_not_a_silent_motor(fresh: OpenedRobot) -> None:
+    """One cycle whose replies a loaded computer made late (here: each motor's next reply is lost) is not a
+    silent motor: each motor must answer 3 times within a few more cycles. A silent one still fails."""
+    assert fresh.emulator is not None
+    fresh.emulator.set_fault("drop_replies", 1)
+    row = next(r for r in run_preflight(fresh).rows if r.name == "motors reply")
+    assert row.ok and "8/8" in row.detail, row.detail
+    fresh.emulator.set_fault("drop_replies", 2, "BL-R")
+    fresh.emulator.set_fault("silent", True, "FR-L")
+    row = next(r for r in run_preflight(fresh).rows if r.name == "motors reply")
+    assert not row.ok and "FR-L" in row.detail and "BL-R" not in row.detail, row.detail
+
+
 def test_preflight_bus_load_limit(fresh: OpenedRobot) -> None:
     tight = dataclasses.replace(fresh, config=config(bus={"max_load": 0.05}))
     row = next(r for r in run_preflight(tight).rows if r.name == "bus load")

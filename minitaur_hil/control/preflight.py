@@ -74,7 +74,7 @@ def bus_load(session: OpenedRobot, imu_rate_hz: float | None = None, bus: BusCon
 
 
 def _poll(session: OpenedRobot, cycles: int) -> tuple[list[str], np.ndarray, MotorReadings]:
-    """Limp cycles on every bus; (names, replied in every cycle, last readings), in the buses' order."""
+    """Limp cycles on every bus; (names, replied ``cycles`` times, last readings), in the buses' order."""
     names: list[str] = []
     replied_parts: list[np.ndarray] = []
     states: list[MotorState] = []
@@ -82,10 +82,16 @@ def _poll(session: OpenedRobot, cycles: int) -> tuple[list[str], np.ndarray, Mot
         if bus.enabled:
             raise RuntimeError("pre-flight runs with the motors disabled")
         limp = [MotorCommand.limp()] * len(bus.configs)
-        replied = np.ones(len(bus.configs), dtype=bool)
-        for _ in range(max(cycles, 1)):
+        # Each motor must answer ``cycles`` times, within a few more cycles than that: one cycle that a loaded
+        # computer (or a bus error frame) made late is not a silent motor; a motor that never answers still is.
+        need = max(cycles, 1)
+        counts = np.zeros(len(bus.configs), dtype=int)
+        for _ in range(2 * need + 2):
             last = bus.cycle(limp)
-            replied &= np.array([s.fresh for s in last], dtype=bool)
+            counts += np.array([s.fresh for s in last], dtype=int)
+            if (counts >= need).all():
+                break
+        replied = counts >= need
         names.extend(bus.names)
         replied_parts.append(replied)
         states.extend(last)
@@ -105,7 +111,7 @@ def run_preflight(session: OpenedRobot, cycles: int = 3) -> PreflightReport:
         CheckRow(
             "motors reply",
             not missing,
-            f"{int(replied.sum())}/{len(replied)} over {cycles} cycles"
+            f"{int(replied.sum())}/{len(replied)} answered {cycles} limp commands"
             + (f"; silent: {missing}" if missing else ""),
         )
     )
