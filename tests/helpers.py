@@ -8,11 +8,12 @@ root on ``sys.path`` and this import works from a clean clone with a plain ``pyt
 from __future__ import annotations
 
 import socket
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -250,3 +251,61 @@ def run_until_the_reader_leaves(args: list[str], timeout_s: float = 60.0) -> tup
         line = reader.readline()
     _, stderr = proc.communicate(timeout=timeout_s)
     return proc.returncode, line, stderr
+
+
+# -- small runs in the built-in emulator ---------------------------------------------------------------------
+
+
+def emulated_robot_toml(name: str, max_steps: int) -> str:
+    """A robot file for the built-in emulator with short episodes and a quick stand-up and safe stop."""
+    return f"""
+name = "{name}"
+mode = "emulator"
+[episode]
+max_steps = {max_steps}
+[gains]
+stand_ramp_s = 0.2
+[safestop]
+damping_s = 0.1
+"""
+
+
+def small_train_toml(learning_starts: int, hidden: int = 16, batch: int = 16, replay: int = 5000) -> str:
+    """A training file with a small learner (one thread) that starts learning after ``learning_starts`` steps."""
+    return f"""
+torch_threads = 1
+[sac]
+hidden_sizes = [{hidden}, {hidden}]
+batch_size = {batch}
+learning_starts = {learning_starts}
+replay_capacity = {replay}
+"""
+
+
+# -- the emulator as a process of its own ----------------------------------------------------------------------
+
+
+def start_emulator_process(
+    *args: str, timeout_s: float = 60.0
+) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+    """``python -m minitaur_hil emulate --json ARGS`` and the addresses it printed; fails the test if none."""
+    import json
+    import os
+    import sys
+
+    import pytest
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "minitaur_hil", "emulate", *args, "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if line.startswith("{"):
+            return proc, json.loads(line)
+    proc.kill()
+    pytest.fail(f"the emulator process printed no addresses: {proc.communicate()[1]}")

@@ -5,12 +5,9 @@ on a robot: `stand`, `train` with a reset command between episodes, and the dist
 
 from __future__ import annotations
 
-import json
-import os
 import signal
 import subprocess
 import sys
-import time
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +19,7 @@ import tomli_w
 from minitaur_hil.emulator.control_channel import ControlClient
 from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.spool import Inbox
-from tests.helpers import free_port_base, wait_until
+from tests.helpers import free_port_base, start_emulator_process, wait_until
 
 pytest.importorskip("pybullet")
 pytestmark = pytest.mark.slow
@@ -49,23 +46,16 @@ def bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     control channel."""
     tmp = tmp_path_factory.mktemp("bench")
     written = tmp / "written.toml"
-    proc = subprocess.Popen(
-        cli("emulate", "--can", "socketcand:127.0.0.1:0", "--natnet-port", "0", "--control-port", "0",
-            "--write-robot", str(written), "--json"),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-    assert proc.stdout is not None
-    info: dict[str, Any] | None = None
-    deadline = time.monotonic() + 60.0
-    while info is None and time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        if line.startswith("{"):
-            info = json.loads(line)
-    if info is None:
-        proc.kill()
-        pytest.fail(f"the emulator printed no addresses: {proc.communicate()[1]}")
+    proc, info = start_emulator_process(
+        "--can",
+        "socketcand:127.0.0.1:0",
+        "--natnet-port",
+        "0",
+        "--control-port",
+        "0",
+        "--write-robot",
+        str(written),
+    )
     doc = tomllib.loads(written.read_text())
     assert (
         doc["mode"] == "hardware"

@@ -5,11 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
-import subprocess
-import sys
-import time
 import uuid
 from collections.abc import Iterator
 from typing import Any
@@ -22,7 +18,7 @@ from minitaur_hil.can.motor_bus import MotorBus, MotorCommand
 from minitaur_hil.can.spec import open_bus
 from minitaur_hil.cli.main import app
 from minitaur_hil.mocap.urls import open_source
-from tests.helpers import wait_until
+from tests.helpers import start_emulator_process, wait_until
 
 runner = CliRunner()
 HOLD = [MotorCommand.hold(math.pi / 2, 8.6, 0.13)] * 8
@@ -82,39 +78,9 @@ def test_control_commands_fail_cleanly_without_an_emulator() -> None:
 @pytest.fixture(scope="module")
 def emulator_process() -> Iterator[dict[str, Any]]:
     """``python -m minitaur_hil emulate`` in its own process: socketcand + NatNet + control, lockstep."""
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "minitaur_hil",
-            "emulate",
-            "--can",
-            "socketcand:127.0.0.1:0",
-            "--clock",
-            "lockstep",
-            "--natnet-port",
-            "0",
-            "--control-port",
-            "0",
-            "--json",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    proc, info = start_emulator_process(
+        "--can", "socketcand:127.0.0.1:0", "--clock", "lockstep", "--natnet-port", "0", "--control-port", "0"
     )
-    info: dict[str, Any] | None = None
-    deadline = time.monotonic() + 60.0
-    assert proc.stdout is not None
-    while info is None and time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        if line.startswith("{"):
-            info = json.loads(line)
-    if info is None:
-        proc.kill()
-        pytest.fail(f"the emulator process printed no addresses: {proc.communicate()[1]}")
     yield {**info, "proc": proc}
     if proc.poll() is None:
         proc.kill()

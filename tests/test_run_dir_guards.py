@@ -17,26 +17,10 @@ from minitaur_hil.cli.main import app
 from minitaur_hil.system.learner import EPISODE_COLUMNS
 from minitaur_hil.system.metrics import CsvLog, drop_partial_line, read_csv
 from minitaur_hil.system.run_lock import RunLock, RunLockedError
-from tests.helpers import wait_until
+from tests.helpers import emulated_robot_toml, small_train_toml, wait_until
 
-ROBOT_TOML = """
-name = "guards-emulated"
-mode = "emulator"
-[episode]
-max_steps = 30
-[gains]
-stand_ramp_s = 0.2
-[safestop]
-damping_s = 0.1
-"""
-TRAIN_TOML = """
-torch_threads = 1
-[sac]
-hidden_sizes = [16, 16]
-batch_size = 16
-learning_starts = 30
-replay_capacity = 5000
-"""
+ROBOT_TOML = emulated_robot_toml("guards-emulated", 30)
+TRAIN_TOML = small_train_toml(30)
 
 runner = CliRunner()
 

@@ -16,26 +16,10 @@ import pytest
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.spool import Inbox
-from tests.helpers import wait_until
+from tests.helpers import emulated_robot_toml, small_train_toml, wait_until
 
-ROBOT_TOML = """
-name = "hangup-emulated"
-mode = "emulator"
-[episode]
-max_steps = 150
-[gains]
-stand_ramp_s = 0.2
-[safestop]
-damping_s = 0.1
-"""
-TRAIN_TOML = """
-torch_threads = 1
-[sac]
-hidden_sizes = [16, 16]
-batch_size = 16
-learning_starts = 30
-replay_capacity = 5000
-"""
+ROBOT_TOML = emulated_robot_toml("hangup-emulated", 150)
+TRAIN_TOML = small_train_toml(30)
 
 
 @pytest.fixture
