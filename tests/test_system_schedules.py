@@ -7,6 +7,10 @@ updates run on which replay contents, in which order.
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +18,7 @@ import pytest
 
 from minitaur_hil.config import load_robot_config
 from minitaur_hil.system.config import TrainConfig
+from minitaur_hil.system.learner_process import LearnerHungError, LearnerProcess
 from minitaur_hil.system.metrics import read_csv
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.schedules import OverlapSide, SyncSide
@@ -202,3 +207,128 @@ def test_a_training_that_ends_during_collection_does_not_deadlock_the_next_store
         if not done.is_set():
             side.process._process.kill()
         side.close()
+
+
+# A hung learner is found out within this: generous for a learner that steps every few milliseconds here.
+DEADLINE_S = 3.0
+
+
+def overlap_with_deadline(root: Path, train: TrainConfig = TRAIN) -> OverlapSide:
+    train = train.model_copy(update={"learner_timeout_s": DEADLINE_S})
+    return OverlapSide(RunDir(root).create(), ROBOT, train, False, "h")
+
+
+def hang(side: OverlapSide) -> None:
+    """A real hang, with no code of ours involved: the learner process is stopped where it is."""
+    os.kill(side.process._process.pid, signal.SIGSTOP)
+
+
+def close_for_sure(side: OverlapSide) -> None:
+    # The test's own cleanup: should the code under test wait on the stopped child (as it did before it had
+    # deadlines, until the test's timeout), the child goes before close, which would wait on it again.
+    if side.process._process.is_alive():
+        side.process._process.kill()
+    side.close()
+
+
+@pytest.mark.timeout(180)
+def test_a_learner_that_hangs_while_training_is_killed_at_the_next_store_and_the_parent_stores_the_episode(
+    tmp_path: Path, straight_overlap: tuple[Path, dict[str, np.ndarray]]
+) -> None:
+    root = tmp_path / "run"
+    side = overlap_with_deadline(root)
+    try:
+        for seq in range(2):
+            side.submit("emu", seq, envelope(seq), 0.0)
+        hang(side)  # during the training on episode 1 (600 updates), which has just begun
+        with pytest.raises(LearnerHungError) as hung:
+            side.submit("emu", 2, envelope(2), 0.0)
+    finally:
+        close_for_sure(side)
+    assert hung.value.request == "store request (episode 2)" and hung.value.exit_code == 1
+    message = str(hung.value)
+    assert f"no progress for {DEADLINE_S:.0f} s" in message and "it was killed" in message, message
+    assert "episode 2 is stored" in message and "--resume" in message and "\n" not in message, message
+    assert side.process._process.exitcode == -signal.SIGKILL
+    # Episode 2 existed only in the parent (the child never read it): the parent stored it.
+    assert len(stored_files(root)) == 3
+
+    back = overlap(root, resume=True)
+    assert back.process.stored_at_start == 1
+    finish_and_compare(back, root, straight_overlap, more=(3,))
+
+
+@pytest.mark.timeout(180)
+def test_a_learner_that_hangs_in_a_training_is_killed_at_its_deadline_and_the_run_resumes_exactly(
+    tmp_path: Path, straight_overlap: tuple[Path, dict[str, np.ndarray]]
+) -> None:
+    root = tmp_path / "run"
+    side = overlap_with_deadline(root)
+    try:
+        for seq in range(3):
+            side.submit("emu", seq, envelope(seq), 0.0)
+        hang(side)  # during the training on episode 2, which has just begun
+        with pytest.raises(LearnerHungError) as hung:
+            side.end(complete=False, cfg_hash="h")
+    finally:
+        close_for_sure(side)
+    assert hung.value.request == "train request"
+    assert "every episode collected is stored: continue the run with --resume" in str(hung.value)
+    assert hung.value.waited_s >= DEADLINE_S
+    assert len(stored_files(root)) == 3
+
+    back = overlap(root, resume=True)
+    assert (back.process.owed_at_start, back.process.stored_at_start) == (20 * 30, 0)
+    finish_and_compare(back, root, straight_overlap, more=(3,))
+
+
+def test_a_wait_that_sees_progress_outlasts_the_deadline() -> None:
+    """The deadline counts from the child's last sign of progress, not from the request: a training of any
+    length that keeps stepping is waited for."""
+
+    class Progress:
+        value = 0
+
+    process = LearnerProcess.__new__(LearnerProcess)
+    process._progress = progress = Progress()
+    process._timeout_s = 1.0
+    stop = threading.Event()
+
+    def steps() -> None:  # a child that steps ten times per deadline
+        while not stop.wait(0.1):
+            progress.value += 1
+
+    stepper = threading.Thread(target=steps, daemon=True)
+    stepper.start()
+    try:
+        started = time.monotonic()
+        assert process._watched("train", "train request", lambda: stop.wait(3.0) or "done") == "done"
+        assert time.monotonic() - started >= 3.0  # three deadlines long, and not taken for hung
+    finally:
+        stop.set()
+        stepper.join()
+
+
+@pytest.mark.timeout(180)
+def test_a_store_bigger_than_the_pipe_holds_to_a_hung_learner_is_bounded_too(tmp_path: Path) -> None:
+    """A paper-sized episode (500 steps, ~0.3 MB) does not fit the pipe's buffer: sending it to a learner that
+    no longer reads blocks the parent in the send, before any reply could be waited for."""
+    root = tmp_path / "run"
+    train = TrainConfig(seed=3, sac=SMALL_SAC, torch_threads=1)  # UTD 1: a short training on resume
+    side = overlap_with_deadline(root, train)
+    try:
+        hang(side)
+        with pytest.raises(LearnerHungError) as hung:
+            side.process.store("emu", 0, synthetic_episode(0, steps=500).to_envelope("h"))
+    finally:
+        close_for_sure(side)
+    assert hung.value.request == "store request (episode 0)" and "episode 0 is stored" in str(hung.value)
+    assert len(stored_files(root)) == 1
+
+    back = OverlapSide(RunDir(root), ROBOT, train, True, "h")
+    try:
+        assert back.process.stored_at_start == 1
+        back.end(complete=False, cfg_hash="h")
+    finally:
+        back.close()
+    assert [row[:4] for row in table(root)] == [("0", "0", "500", str(500 - SMALL_SAC["learning_starts"]))]

@@ -61,6 +61,14 @@ class TrainConfig(BaseModel):
         le=256,
         description="CPU threads of the learner (2 or more: the update's two halves run side by side, rl.cpu_tuning.learner_threads)",
     )
+    learner_timeout_s: float = Field(
+        default=120.0,
+        gt=0.0,
+        le=86_400.0,
+        description="the longest the overlapped learner process may show no progress (a gradient step, a "
+        "stored episode, an answer) while train waits on it, s; past it the learner is taken for hung, killed, "
+        "and train exits 1, resumable. Its start (importing torch, rebuilding the replay) gets at least 300 s",
+    )
     sac: SACConfig = Field(
         default_factory=SACConfig,
         description="the [sac] table: overrides of minitaur_hil.rl.config.SACConfig's paper defaults",
@@ -96,7 +104,9 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 
 
 # Settings that may change between a run and its resume without changing what is learned.
-NOT_HASHED = frozenset({"total_steps", "torch_threads", "device", "precision", "policy_snapshot_steps"})
+NOT_HASHED = frozenset(
+    {"total_steps", "torch_threads", "device", "precision", "policy_snapshot_steps", "learner_timeout_s"}
+)
 
 
 def run_config_hash(robot: RobotConfig, train: TrainConfig) -> str:
