@@ -1,5 +1,6 @@
 """Benchmark: does the emulated Minitaur learn to walk? Trains several seeds with the paper's SAC settings and
-evaluates every kept policy snapshot deterministically with `minitaur-hil evaluate`.
+evaluates every kept policy snapshot with `minitaur-hil evaluate` (5 episodes each, from start poses of their
+own: the mean, its 95 % interval, the fall and trip rates).
 
     python scripts/bench_walk.py --seeds 0 1 2 --steps 160000 --runs runs/walk      # train (or resume), evaluate
     python scripts/bench_walk.py --seeds 0 1 2 --steps 160000 --runs runs/walk --no-train   # evaluate only
@@ -101,6 +102,20 @@ def snapshot_speeds(reports: list[dict[str, Any]]) -> list[tuple[int, float]]:
     return sorted(points.items())
 
 
+def snapshot_intervals(reports: list[dict[str, Any]]) -> dict[int, tuple[float, float, float]]:
+    """Per snapshot's training steps: the 95 % half-width of its speed (NaN for one episode or an evaluation
+    from before the interval was reported), its fall rate and its trip rate."""
+    out = {}
+    for r in reports:
+        if r["env_steps"]:
+            half = (r.get("ci95", {}).get("upright_speed_m_s") or [math.nan, math.nan])[1]
+            out[int(r["env_steps"])] = (
+                math.nan if half is None else float(half), float(r.get("fall_rate") or 0.0),
+                float(r.get("trip_rate") or 0.0),
+            )  # fmt: skip
+    return out
+
+
 def at_milestone(points: list[tuple[int, float]], milestone: int) -> float:
     """The speed of the first snapshot at or past ``milestone`` (NaN when the run has not got there)."""
     for steps, speed in points:
@@ -127,6 +142,7 @@ def summarise(runs: Path, seeds: list[int], target: float, milestones: tuple[int
         falls = sum(int(r["terminated"]) for r in rows)
         per_seed[seed] = {
             "points": points,
+            "intervals": snapshot_intervals(reports),
             "first_steps": first,
             "first_episodes": episodes_at.get(first) if first is not None else None,
             "first_half": first_half,
@@ -144,7 +160,13 @@ def summarise(runs: Path, seeds: list[int], target: float, milestones: tuple[int
         speeds = [at_milestone(per_seed[s]["points"], m) for s in seeds]
         known = [v for v in speeds if not math.isnan(v)]
         mean = sum(known) / len(known) if len(known) == len(seeds) else math.nan
-        lines.append(f"| {m // 1000}k | {fmt(mean)} | " + " | ".join(fmt(v) for v in speeds) + " |")
+        cells = []
+        for s, v in zip(seeds, speeds, strict=True):
+            step = next((steps for steps, _ in per_seed[s]["points"] if steps >= m), None)
+            half, fall, trip = per_seed[s]["intervals"].get(step, (math.nan, 0.0, 0.0))
+            cells.append(fmt(v) + ("" if math.isnan(half) else f" ± {half:.3f}")
+                         + (f" (falls {fall:.0%}, trips {trip:.0%})" if fall or trip else ""))  # fmt: skip
+        lines.append(f"| {m // 1000}k | {fmt(mean)} | " + " | ".join(cells) + " |")
     lines += [
         "",
         (
@@ -217,8 +239,9 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=None, help="TOML with a [sac] table of overrides")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per training run")
     parser.add_argument("--jobs", type=int, default=None, help="runs at once (default: every seed)")
-    parser.add_argument("--eval-episodes", type=int, default=1,
-                        help="episodes per snapshot (the lockstep emulator is deterministic: repeats are identical)")  # fmt: skip
+    parser.add_argument("--eval-episodes", type=int, default=5,
+                        help="episodes per snapshot, each from a start pose of its own (evaluate's default), "
+                             "so a snapshot's speed comes with its 95 %% interval")  # fmt: skip
     parser.add_argument("--target", type=float, default=0.32, help="speed to reach, m/s (the paper's 0.32)")
     parser.add_argument("--schedule", choices=("sync", "overlap"), default="sync",
                         help="train's schedule: the paper's alternating one (default) or overlapped")  # fmt: skip
