@@ -353,6 +353,11 @@ class LearnerProcess:
         try:
             self._send({"op": "store", "collector": collector_id, "seq": seq, "envelope": envelope}, label)
             return bool(self._receive("store", label)["stored"])
+        except LearnerHungError as exc:
+            if self._process.is_alive():  # not even SIGKILL ends it (stuck in the kernel): it may still write
+                unsure = f"episode {seq} may not be stored; its log in {self._run.episodes} has it"
+                raise LearnerHungError(exc.hung, exc.request, exc.waited_s, unsure) from None
+            raise self._store_here(exc, collector_id, seq, envelope) from None
         except LearnerProcessError as exc:
             if self._process.is_alive():
                 raise  # it refused the episode (and said why): nothing was stored
