@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -116,6 +117,26 @@ def _receive_request(conn: Connection) -> dict[str, Any]:
         raise _ParentGoneError from None
 
 
+#: The learner's niceness beside a real-time robot loop on the same computer.
+LEARNER_NICE = 10
+
+
+def robot_runs_in_real_time(robot: RobotConfig) -> bool:
+    """A real robot, or an emulator paced by the wall clock: a loop with deadlines (lockstep has none)."""
+    return not robot.is_emulated or robot.emulator.clock == "realtime"
+
+
+def yield_to_the_control_loop() -> None:
+    """Lower this process's CPU priority. The control loop beside it has a 5 ms bus cycle and watchdogs of a few
+    cycles; a learner that takes a core the loop (or a separate emulator) needs starves them into timeouts, as
+    measured with the emulator on 2 cores (can_timeout and imu_timeout in every episode once learning began).
+    When the loop waits, the learner still gets the whole CPU: niceness only decides who yields."""
+    try:
+        os.nice(LEARNER_NICE)
+    except OSError:  # not allowed here: the priority stays as it was
+        log.warning("could not lower the learner's priority")
+
+
 def _serve(conn: Connection, progress: _Progress, run_root: str, robot_json: dict[str, Any],
            train_json: dict[str, Any], resume: bool, cfg_hash: str) -> None:  # fmt: skip
     """The child: build the learner, then answer the parent's requests until it says close (or goes away)."""
@@ -127,10 +148,13 @@ def _serve(conn: Connection, progress: _Progress, run_root: str, robot_json: dic
     if train_json.get("torch_threads") is None:
         # The collector (physics) keeps one core busy: the learner takes the rest, at least one.
         train_json = {**train_json, "torch_threads": max(1, available_cores() - 1)}
+    robot = RobotConfig.model_validate(robot_json)
+    if robot_runs_in_real_time(robot):
+        yield_to_the_control_loop()
     try:
         learner = Learner(
             RunDir(Path(run_root)),
-            RobotConfig.model_validate(robot_json),
+            robot,
             TrainConfig.model_validate(train_json),
             resume=resume,
             catch_up=False,  # episodes stored after the checkpoint: ingested after its owed training
