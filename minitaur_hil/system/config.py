@@ -69,6 +69,11 @@ class TrainConfig(BaseModel):
         "stored episode, an answer) while train waits on it, s; past it the learner is taken for hung, killed, "
         "and train exits 1, resumable. Its start (importing torch, rebuilding the replay) gets at least 300 s",
     )
+    tensorboard: bool = Field(
+        default=True,
+        description="also write TensorBoard event files to RUN/tensorboard/ when the tensorboard package is "
+        "installed (pip install 'minitaur-hil[tensorboard]'); metrics.csv is written either way",
+    )
     sac: SACConfig = Field(
         default_factory=SACConfig,
         description="the [sac] table: overrides of minitaur_hil.rl.config.SACConfig's paper defaults",
@@ -105,7 +110,10 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 
 # Settings that may change between a run and its resume without changing what is learned.
 NOT_HASHED = frozenset(
-    {"total_steps", "torch_threads", "device", "precision", "policy_snapshot_steps", "learner_timeout_s"}
+    {
+        "total_steps", "torch_threads", "device", "precision", "policy_snapshot_steps", "learner_timeout_s",
+        "tensorboard",
+    }
 )
 
 

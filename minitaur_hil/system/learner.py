@@ -29,6 +29,7 @@ from minitaur_hil.system.join import interpolate_poses
 from minitaur_hil.system.metrics import CsvLog
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Inbox
+from minitaur_hil.system.tensorboard_log import open_tensorboard
 from minitaur_hil.system.wire import PROTOCOL_VERSION, WireError
 
 log = logging.getLogger(__name__)
@@ -204,6 +205,7 @@ class Learner:
         self.updates_log = CsvLog(run.updates, UPDATE_COLUMNS)
         self._rows_done = _episodes_written(run.metrics)
         self._updates_done = _last_int(run.updates, "update")
+        self.tensorboard = open_tensorboard(run.root, train.tensorboard)
         self.resume_extra: dict[str, Any] = {}
         if resume:
             self._resume()
@@ -356,6 +358,8 @@ class Learner:
             self.last_update = metrics
             if self.counters["updates"] > self._updates_done:
                 self.updates_log.write({"update": self.counters["updates"], **metrics})
+                if self.tensorboard is not None:
+                    self.tensorboard.update(self.counters["updates"], metrics)
             if between is not None:
                 between()
         return n
@@ -376,6 +380,8 @@ class Learner:
         if int(row["episode"]) >= self._rows_done:
             self.episodes_log.write(row)
             self._rows_done = int(row["episode"]) + 1
+            if self.tensorboard is not None:
+                self.tensorboard.episode(row)
 
     def _fill_row(self, row: dict[str, Any], wall_s: float, update_s: float) -> None:
         u = self.last_update
@@ -474,6 +480,8 @@ class Learner:
 
     def close(self) -> None:
         self.agent.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
         for csv_log in (self.episodes_log, self.updates_log):
             try:
                 csv_log.close()
