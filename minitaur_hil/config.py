@@ -179,7 +179,8 @@ class LegConfig(_Section):
 
 
 class RewardConfig(_Section):
-    """The paper's reward r = w1 v − w2 |ä| − w3 |roll| − w4 Σ_front max(q̄ − q_i, 0), terms as in robot.mdp.
+    """The paper's reward r = w1 v − w2 |ä| − w3 |roll| − w4 Σ_front max(q̄ − q_i, 0), terms as in robot.mdp,
+    and a joint-limit cost − w5 Σ_m (e_m / margin)² (e_m: motor m's measured angle past the joint limits).
 
     ``forward = "velocity"`` (the default) makes the forward term w1 · Δx/Δt in m/s (Δt = 1/policy_hz): at
     the paper's weights a 0.5 m/s upright trot then earns about 0.5 per step, far above its roll and
@@ -203,6 +204,13 @@ class RewardConfig(_Section):
     w_roll: float = Field(default=0.5, ge=0.0, le=100.0)
     w_front: float = Field(default=1.0, ge=0.0, le=100.0)
     front_threshold_rad: float = Field(default=-0.3, ge=-3.2, le=3.2, description="q̄, rad")
+    w_joint_limit: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=100.0,
+        description="joint-limit cost per motor where the joint_limit watchdog trips; it grows as the square "
+        "of the distance past legs.joint_min_rad/joint_max_rad (0 inside them, not in the paper); 0 = off",
+    )
     accel_norm: Literal["mean_abs", "sum_abs", "l2"] = Field(
         default="mean_abs", description="norm of ä (not in the paper)"
     )

@@ -142,7 +142,8 @@ def train_figures(
             overruns += bool(d["overrun"])
             n += 1
         for m in log.messages.get("/mocap", []):
-            ages.append(m.log_time_ns * 1e-9 - m.data["t_receive"])
+            if m.data.get("age_s") is not None:  # the loop's own figure (t_receive is on its monotonic clock)
+                ages.append(m.data["age_s"])
     rows = read_csv(run_dir / "metrics.csv")
     return {
         "episodes": len(rows),

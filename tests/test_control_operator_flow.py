@@ -212,6 +212,10 @@ def test_emulator_records_validate_against_the_log_schemas(fresh: OpenedRobot) -
     last = records[-1].to_messages()
     position = last["/base_pose"]["pose"]["position"]
     assert [position[k] for k in "xyz"] == last["/mocap"]["pos"] and last["/base_pose"]["frame_id"] == "world"
+    # Each step's pose carries the age the loop judged it by (lockstep: in sim time; a 120 Hz stream at 50 Hz
+    # steps is at most one mocap frame old when used).
+    ages = [r.to_messages()["/mocap"]["age_s"] for r in records if r.pose is not None]
+    assert len(ages) == len(records) and all(0.0 <= a <= 1 / 120 + 1e-6 for a in ages)
 
 
 # -- a reset command instead of the prompt (issue 24.3) --------------------------------------------------------

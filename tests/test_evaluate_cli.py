@@ -32,10 +32,10 @@ def test_json_report_of_one_policy(policy_file: Path) -> None:
     assert report["episodes"] == 2 and len(report["per_episode"]) == 2
     episode = report["per_episode"][0]
     assert episode["steps"] == 30 and episode["end_reason"] == "time_limit" and not episode["fell"]
-    assert set(episode["reward_terms"]) == {"forward", "accel", "roll", "front"}
+    assert set(episode["reward_terms"]) == {"forward", "accel", "roll", "front", "joint"}
     terms = episode["reward_terms"]
     assert episode["episode_return"] == pytest.approx(
-        terms["forward"] - terms["accel"] - terms["roll"] - terms["front"]
+        terms["forward"] - terms["accel"] - terms["roll"] - terms["front"] - terms["joint"]
     )
     assert report["fall_rate"] == 0.0 and report["end_reasons"] == {"time_limit": 2}
     assert 0.0 <= report["mean"]["upright_fraction"] <= 1.0
@@ -169,3 +169,14 @@ def test_the_interval_is_students_t() -> None:
     assert interval95([0.2] * 5) == (0.2, 0.0)
     big = interval95(list(range(100)))
     assert big[1] == pytest.approx(1.96 * 29.0115 / 10, rel=1e-3)  # past 30 degrees of freedom: the normal's
+
+
+def test_a_joint_limit_is_a_trip_and_a_tip_over_a_fall() -> None:
+    from types import SimpleNamespace
+
+    from minitaur_hil.control.evaluation import EvaluationReport
+
+    ends = ["time_limit", "joint_limit", "fall_tilt", "roll_limit", "mocap_stale"]
+    report = EvaluationReport("p", episodes=[SimpleNamespace(end_reason=e) for e in ends])  # type: ignore[misc]
+    assert report.fall_rate == pytest.approx(2 / 5) and report.trip_rate == pytest.approx(2 / 5)
+    assert report.end_reason_rates["joint_limit"] == pytest.approx(1 / 5)

@@ -5,14 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from minitaur_hil.config import RewardConfig, SafetyConfig
+from minitaur_hil.config import RewardConfig, RobotConfig, SafetyConfig
 from minitaur_hil.robot.legs import LegModel
 from minitaur_hil.robot.mdp import (
+    JointBand,
     accel_penalty,
     episode_outcome,
     episode_rewards,
     fall_reason,
     front_leg_penalty,
+    joint_limit_penalty,
     step_reward,
 )
 from minitaur_hil.safety.reasons import ReasonCode
@@ -86,9 +88,11 @@ def test_episode_rewards_match_step_rewards(forward: str) -> None:
     x = np.cumsum(rng.normal(0.01, 0.005, steps + 1))
     actions = rng.uniform(-1, 1, (steps, 8))
     roll = rng.normal(0, 0.1, steps)
-    motors = 2.0 + rng.normal(0, 0.4, (steps, 8))
+    motors = 2.0 + rng.normal(0, 0.6, (steps, 8))  # some past the joint limits [0.5, 3.2]
     cfg = RewardConfig(forward=forward)
-    batch = episode_rewards(cfg, x, actions, roll, motors, policy_dt_s=DT)
+    band = JointBand.for_robot(RobotConfig())
+    batch = episode_rewards(cfg, x, actions, roll, motors, policy_dt_s=DT, joint_band=band)
+    assert np.any(joint_limit_penalty(motors, band) > 0)
     padded = np.vstack([np.zeros((2, 8)), actions])
     for t in range(steps):
         terms = step_reward(
@@ -99,8 +103,40 @@ def test_episode_rewards_match_step_rewards(forward: str) -> None:
             actions=(padded[t + 2], padded[t + 1], padded[t]),
             roll=roll[t],
             motor_angles=motors[t],
+            joint_band=band,
         )
         assert np.isclose(batch[t], terms.total)
+
+
+def test_joint_limit_cost_is_zero_inside_the_limits_and_w_per_motor_at_the_trip() -> None:
+    robot = RobotConfig()
+    band = JointBand.for_robot(robot)
+    low, high = robot.legs.joint_min_rad, robot.legs.joint_max_rad
+    trip_high = high + robot.safety.joint_margin_rad
+    z = np.zeros(8)
+
+    def cost(angles: np.ndarray, w: float = 1.0) -> float:
+        return step_reward(
+            RewardConfig(w_joint_limit=w), policy_dt_s=DT, x_next=0, x_prev=0, actions=(z, z, z), roll=0.0,
+            motor_angles=angles, joint_band=band,
+        ).joint  # fmt: skip
+
+    assert cost(np.linspace(low, high, 8)) == 0.0  # every angle inside the limits, the edges included
+    at_trip = np.full(8, 2.0)
+    at_trip[3] = trip_high
+    assert np.isclose(cost(at_trip), 1.0) and np.isclose(cost(at_trip, w=2.5), 2.5)
+    halfway = np.full(8, 2.0)
+    halfway[[0, 5]] = [low - robot.safety.joint_margin_rad / 2, high + robot.safety.joint_margin_rad / 2]
+    assert np.isclose(cost(halfway), 2 * 0.25)  # quadratic: half the margin costs a quarter, per motor
+    assert cost(at_trip, w=0.0) == 0.0  # off
+    nan = at_trip.copy()
+    nan[0] = np.nan  # a missed reply costs nothing, and does not hide the motor past its limit
+    assert np.isclose(cost(nan), 1.0)
+    terms = step_reward(
+        RewardConfig(), policy_dt_s=DT, x_next=0, x_prev=0, actions=(z, z, z), roll=0.0, motor_angles=at_trip,
+        joint_band=band,
+    )  # fmt: skip
+    assert np.isclose(terms.total, -1.0)  # the default weight is 1: the reward pays it
 
 
 def test_fall_and_outcome() -> None:

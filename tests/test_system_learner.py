@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from minitaur_hil.config import load_robot_config
-from minitaur_hil.robot.mdp import episode_rewards
+from minitaur_hil.robot.mdp import JointBand, episode_rewards, joint_limit_penalty
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.learner import Learner, episode_to_transitions
 from minitaur_hil.system.metrics import read_csv
@@ -28,9 +28,12 @@ def test_rewards_use_interpolated_progress() -> None:
     x = 0.3 * (ep.t - ep.t[0])
     obs = ep.observation[1:].astype(np.float64)
     expected = episode_rewards(
-        robot.reward, x, ep.action.astype(np.float64), obs[:, 0], obs[:, 4:12], policy_dt_s=0.02
-    )
+        robot.reward, x, ep.action.astype(np.float64), obs[:, 0], obs[:, 4:12], policy_dt_s=0.02,
+        joint_band=JointBand.for_robot(robot),
+    )  # fmt: skip
     np.testing.assert_allclose(tr.rewards, 10.0 * expected, rtol=1e-5, atol=1e-6)
+    # these synthetic motor angles (about 0 rad) lie below the joint limits: the learner charges the cost
+    assert np.all(joint_limit_penalty(obs[:, 4:12], JointBand.for_robot(robot)) > 0)
     assert tr.forward_m == pytest.approx(0.3 * ep.steps * 0.02, rel=1e-6)
     assert tr.truncated[-1] and not tr.terminated.any()
 

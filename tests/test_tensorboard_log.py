@@ -140,3 +140,28 @@ def test_turned_off_in_the_train_config(tmp_path: Path) -> None:
     drive(learner, range(2))
     learner.close()
     assert learner.tensorboard is None and not (tmp_path / "run" / TENSORBOARD_DIR).exists()
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.points: dict[str, list[tuple[int, float]]] = {}
+
+    def add_scalar(self, tag: str, scalar_value: float, global_step: int) -> None:
+        self.points.setdefault(tag, []).append((global_step, scalar_value))
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_rates_count_a_joint_limit_as_a_trip_and_a_tip_over_as_a_fall() -> None:
+    writer = Recorder()
+    view = TensorBoardLog(writer)
+    for i, reason in enumerate(["time_limit", "joint_limit", "fall_tilt", "mocap_stale"]):
+        view.episode({"total_steps": 500 * (i + 1), "return": 1.0, "end_reason": reason})
+    last = {tag: points[-1][1] for tag, points in writer.points.items()}
+    assert last["episode/fall_rate"] == 0.25 and last["episode/trip_rate"] == 0.5
+    assert last["episode/joint_limit_rate"] == 0.25
+    assert [s for s, _ in writer.points["episode/return"]] == [500, 1000, 1500, 2000]

@@ -79,18 +79,20 @@ def report_table(reports: "list[EvaluationReport]") -> Table:
 def terms_table(reports: "list[EvaluationReport]") -> Table:
     """The return's terms per policy (sums over an episode, means over episodes) and the posture."""
     table = Table(
-        title="return = forward − accel − roll − front (sums per episode); posture",
+        title="return = forward − accel − roll − front − joint (sums per episode); posture",
         title_justify="left",
         **COMPACT,
     )
-    for column in ("policy", "return", "forward", "accel", "roll", "front", "upright", "|roll|", "|pitch|"):
+    for column in (
+        "policy", "return", "forward", "accel", "roll", "front", "joint", "upright", "|roll|", "|pitch|",
+    ):  # fmt: skip
         table.add_column(column, justify="left" if column == "policy" else "right")
     for r in reports:
         terms = r.mean_terms()
         table.add_row(
             Path(r.policy).stem,
             _fmt(r.mean("episode_return"), "+.2f"),
-            *(_fmt(terms.get(k, math.nan), ".2f") for k in ("forward", "accel", "roll", "front")),
+            *(_fmt(terms.get(k, math.nan), ".2f") for k in ("forward", "accel", "roll", "front", "joint")),
             _fmt(100 * r.mean("upright_fraction"), ".0f") + "%",
             _fmt(r.mean("mean_abs_roll_rad"), ".3f"),
             _fmt(r.mean("mean_abs_pitch_rad"), ".3f"),

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from minitaur_hil.robot.gait_analysis import analyse_gait, cost_of_transport, leg_poses
-from minitaur_hil.robot.mdp import episode_reward_terms
+from minitaur_hil.robot.mdp import JointBand, episode_reward_terms
 
 if TYPE_CHECKING:
     from minitaur_hil.config import RobotConfig
@@ -48,6 +48,8 @@ __all__ = [
     "evaluate_policies",
 ]
 
+#: The end reasons of a robot that tipped over (fall_rate); every other watchdog end is a trip (trip_rate).
+TIP_OVERS = frozenset({"fall_tilt", "fall_height", "roll_limit"})
 #: A state is upright while |roll| and |pitch| stay below this (rad); the fall limits default to 0.5.
 UPRIGHT_RAD = 0.3
 
@@ -172,7 +174,7 @@ def episode_metrics(
     both_upright = upright[:-1] & upright[1:]
     counted = both_upright & np.isfinite(dx)  # a step without a pose on both sides has no speed to count
     speed = float(dx[counted].sum() / (counted.sum() * dt)) if counted.any() else 0.0
-    terms: dict[str, float] = dict.fromkeys(("forward", "accel", "roll", "front"), 0.0)
+    terms: dict[str, float] = dict.fromkeys(("forward", "accel", "roll", "front", "joint"), 0.0)
     total = 0.0
     if steps:
         arrays = episode_reward_terms(
@@ -182,11 +184,12 @@ def episode_metrics(
             obs[1:, ROLL],
             obs[1:, MOTORS],
             policy_dt_s=dt,
+            joint_band=JointBand.for_robot(config),
         )
         known = np.isfinite(dx)  # no pose on either side: the forward term is unknown, not zero
         arrays["forward"] = np.where(known, arrays["forward"], 0.0)
         terms = {name: float(values.sum()) for name, values in arrays.items()}
-        total = terms["forward"] - terms["accel"] - terms["roll"] - terms["front"]
+        total = terms["forward"] - terms["accel"] - terms["roll"] - terms["front"] - terms["joint"]
     swing, extension = leg_poses(obs[:, MOTORS])
     gait = analyse_gait(swing, extension, dt)
     recovery, drift = math.nan, math.nan
@@ -267,14 +270,22 @@ class EvaluationReport:
 
     @property
     def trip_rate(self) -> float:
-        """The fraction of episodes a watchdog ended that was not a fall (a joint limit, a lost pose, ...)."""
+        """The fraction of episodes a watchdog ended that was not a tip-over (a joint limit, a lost pose, ...)."""
         if not self.episodes:
             return math.nan
-        return float(np.mean([not e.fell and e.end_reason != "time_limit" for e in self.episodes]))
+        return float(
+            np.mean([e.end_reason not in TIP_OVERS and e.end_reason != "time_limit" for e in self.episodes])
+        )
 
     @property
     def fall_rate(self) -> float:
-        return float(np.mean([e.fell for e in self.episodes])) if self.episodes else math.nan
+        """The fraction of episodes that ended with the robot tipped over (fall_tilt, fall_height, roll_limit).
+
+        ``joint_limit`` is terminal too (``fell`` holds for it: no bootstrap past it), but it is a watchdog's trip
+        of a robot still on its feet, counted in :attr:`trip_rate`."""
+        if not self.episodes:
+            return math.nan
+        return float(np.mean([e.end_reason in TIP_OVERS for e in self.episodes]))
 
     @property
     def end_reasons(self) -> dict[str, int]:

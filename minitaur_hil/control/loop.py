@@ -45,7 +45,7 @@ from minitaur_hil.control.safestop import SafeStop, SafeStopReport
 from minitaur_hil.control.timing import CycleTiming, TimingStats, TimingSummary
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
 from minitaur_hil.robot.legs import CommandShaper, LegModel
-from minitaur_hil.robot.mdp import RewardTerms, episode_outcome, step_reward
+from minitaur_hil.robot.mdp import JointBand, RewardTerms, episode_outcome, step_reward
 from minitaur_hil.robot.observation import ACT_DIM, ObservationHistory, make_observation
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.safety.reasons import ReasonCode
@@ -95,6 +95,7 @@ class _Cycle:
     scheduled: float
     bus_s: float
     after_bus: float  # perf_counter after the bus call
+    mocap_age_s: float | None = None  # the age of ``pose`` the watchdog judged, s
 
 
 class ControlLoop:
@@ -116,6 +117,7 @@ class ControlLoop:
         self.sink = sink
         self.operator = operator or OperatorStop()
         self.legs = LegModel(config.legs)
+        self._joint_band = JointBand.for_robot(config)
         self.policy_period_s = 1.0 / config.rates.policy_hz
         self.bus_period_s = 1.0 / config.rates.bus_hz
         self.bus_multiple = config.rates.bus_multiple
@@ -206,6 +208,7 @@ class ControlLoop:
         imu = self.io.imu.latest()
         pose = self.io.mocap.latest() if self.io.mocap is not None else None
         t = self.clock.now() if not self.clock.realtime else start
+        mocap_age = self._mocap_age(pose, t)
         self.safestop.last_q = np.where(np.isfinite(motors.q), motors.q, self.safestop.last_q)
         snap = SafetySnapshot(
             t=t,
@@ -220,13 +223,13 @@ class ControlLoop:
             imu_age_s=imu.age_s,
             mocap_pos=pose.pos if pose is not None else None,
             mocap_tracked=pose.tracked if pose is not None else False,
-            mocap_age_s=self._mocap_age(pose, t),
+            mocap_age_s=mocap_age,
             overrun=self._last_overrun,
             link_silent_s=self.io.link_silent_s() if self.io.link_silent_s is not None else None,
             operator_stop=self.operator.reason if self.operator.requested else None,
         )
         event = self.supervisor.check(snap)
-        return _Cycle(motors, imu, pose, event, t, start, scheduled, after - before, after)
+        return _Cycle(motors, imu, pose, event, t, start, scheduled, after - before, after, mocap_age)
 
     def _finish(self, cycle: _Cycle) -> CycleTiming:
         """Close a cycle's timing: compute time runs from the end of the bus call to now."""
@@ -389,10 +392,11 @@ class ControlLoop:
             actions=(action, last_actions[0], last_actions[1]),
             roll=cycle.imu.roll,
             motor_angles=obs[4:],
+            joint_band=self._joint_band,
         )
         if x is None or x_prev is None:
             # No fresh progress measurement: the forward term is unknown (the learner recomputes it).
-            terms = RewardTerms(math.nan, terms.accel, terms.roll, terms.front)
+            terms = RewardTerms(math.nan, terms.accel, terms.roll, terms.front, terms.joint)
         return terms
 
     def _trip(self, reason: ReasonCode, message: str, t: float) -> SafetyEvent:
@@ -437,6 +441,7 @@ class ControlLoop:
                 reward,
                 timing,
                 event,
+                cycle.mocap_age_s,
             )
         )
 

@@ -62,6 +62,7 @@ class StepRecord:
     reward: RewardTerms | None  # online reward of transition k-1 → k (None at step 0 / without mocap)
     timing: CycleTiming
     event: SafetyEvent | None = None
+    mocap_age_s: float | None = None  # how old ``pose`` was when the loop used it (the watchdog's figure), s
 
     def to_messages(self) -> dict[str, dict[str, Any]]:
         """The log channels' messages for this step, keyed by topic."""
@@ -115,6 +116,8 @@ class StepRecord:
                 "t_mocap": self.pose.t_mocap,
                 "t_receive": self.pose.t_receive,
             }
+            if self.mocap_age_s is not None:
+                messages[channels.MOCAP]["age_s"] = self.mocap_age_s
             if self.pose.tracked:
                 (x, y, z), (qx, qy, qz, qw) = _floats(self.pose.pos), _floats(self.pose.quat)
                 messages[channels.BASE_POSE] = {

@@ -176,6 +176,9 @@ _SPECS: tuple[ChannelSpec, ...] = (
                 "t_local": _num("server time mapped to the common clock, s"),
                 "t_receive": _num("receive time on the common clock, s"),
                 "latency": _num("s"),
+                "age_s": _num(
+                    "how old the pose was when the control loop used it (what the mocap_stale watchdog judges), s"
+                ),
             },
             ["pos", "quat", "tracked"],
         ),
@@ -254,8 +257,8 @@ _SPECS: tuple[ChannelSpec, ...] = (
                 "reward": _num("total reward"),
                 "terms": {
                     "type": "object",
-                    "description": "weighted reward terms (reward = forward - accel - roll - front)",
-                    "properties": dict.fromkeys(("forward", "accel", "roll", "front"), _NUM),
+                    "description": "weighted reward terms (reward = forward - accel - roll - front - joint)",
+                    "properties": dict.fromkeys(("forward", "accel", "roll", "front", "joint"), _NUM),
                     "additionalProperties": _NUM,
                 },
                 "terminated": _BOOL,

@@ -3,7 +3,7 @@ poses, actions and motor angles.
 
 Reward of transition t (action a_t taken in s_t, leading to s_{t+1})::
 
-    r_t = w1 v_t − w2 |ä_t| − w3 |roll_{t+1}| − w4 Σ_{i∈front} max(q̄ − q_i, 0)
+    r_t = w1 v_t − w2 |ä_t| − w3 |roll_{t+1}| − w4 Σ_{i∈front} max(q̄ − q_i, 0) − w5 Σ_{m} (e_m / margin)²
 
 * v_t = clip((x_{t+1} − x_t) / Δt, ±forward_clip_m_s): forward speed along the world x axis from mocap, m/s,
   with Δt = 1/policy_hz (the learner interpolates poses to step times). With ``forward = "displacement"`` the
@@ -15,6 +15,11 @@ Reward of transition t (action a_t taken in s_t, leading to s_{t+1})::
 * roll and q_i are measured in s_{t+1}. q_i of the front legs FL, FR is −swing_i by default (in this leg model
   positive swing moves the toe backward, under the body; the paper penalises the front legs folding under) or
   +swing_i with ``front_angle = "swing"``.
+* e_m is how far motor m's measured angle in s_{t+1} lies outside the joint limits ``[joint_min_rad,
+  joint_max_rad]`` (0 inside), and ``margin`` the watchdog's ``joint_margin_rad``: the cost is w5 per motor at the
+  angle where the ``joint_limit`` watchdog ends the episode, and grows smoothly from the limit to there. Not in the
+  paper: with motors this soft (kp 2.58 N·m/rad) a leg swings far past its command, and without it the only
+  signal of a limit is the terminal trip itself (README "The MDP": the joint-limit cost).
 
 Termination: an episode ends with ``terminated`` when a terminal ReasonCode tripped (a fall), with ``truncated``
 at the time limit or on any other trip (see safety.reasons).
@@ -27,11 +32,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from minitaur_hil.config import RewardConfig, SafetyConfig
+from minitaur_hil.config import RewardConfig, RobotConfig, SafetyConfig
 from minitaur_hil.robot.legs import FRONT_LEGS, LegModel
 from minitaur_hil.safety.reasons import ReasonCode
 
 __all__ = [
+    "JointBand",
     "RewardTerms",
     "accel_penalty",
     "episode_outcome",
@@ -40,6 +46,7 @@ __all__ = [
     "fall_reason",
     "forward_term",
     "front_leg_penalty",
+    "joint_limit_penalty",
     "step_reward",
 ]
 
@@ -48,16 +55,41 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True)
 class RewardTerms:
-    """The weighted terms of one step's reward; ``total = forward − accel − roll − front``."""
+    """The weighted terms of one step's reward; ``total = forward − accel − roll − front − joint``."""
 
     forward: float
     accel: float
     roll: float
     front: float
+    joint: float = 0.0
 
     @property
     def total(self) -> float:
-        return self.forward - self.accel - self.roll - self.front
+        return self.forward - self.accel - self.roll - self.front - self.joint
+
+
+@dataclass(frozen=True, slots=True)
+class JointBand:
+    """Where the joint-limit cost starts (the joint limits, rad) and its scale (the watchdog's margin, rad)."""
+
+    low: float
+    high: float
+    margin: float
+
+    @classmethod
+    def for_robot(cls, config: RobotConfig) -> JointBand:
+        return cls(config.legs.joint_min_rad, config.legs.joint_max_rad, config.safety.joint_margin_rad)
+
+
+def joint_limit_penalty(motor_angles: FloatArray, band: JointBand) -> FloatArray:
+    """Σ over motors of (distance outside [low, high] / margin)²: 0 inside the limits, 1 per motor at the trip.
+
+    Works on one step (8,) or an episode (T, 8); a NaN angle (a missed reply) costs nothing.
+    """
+    q = np.asarray(motor_angles, dtype=np.float64)
+    outside = np.maximum(q - band.high, 0.0) + np.maximum(band.low - q, 0.0)
+    outside = np.where(np.isfinite(outside), outside, 0.0)
+    return np.asarray(np.sum((outside / max(band.margin, 1e-6)) ** 2, axis=-1))
 
 
 def _norm(values: FloatArray, norm: str) -> FloatArray:
@@ -104,14 +136,20 @@ def step_reward(
     actions: tuple[FloatArray, FloatArray, FloatArray],
     roll: float,
     motor_angles: FloatArray,
+    joint_band: JointBand | None = None,
 ) -> RewardTerms:
-    """The reward terms of one transition. ``actions`` is (a_t, a_{t−1}, a_{t−2}); ``policy_dt_s`` = 1/policy_hz."""
+    """The reward terms of one transition. ``actions`` is (a_t, a_{t−1}, a_{t−2}); ``policy_dt_s`` = 1/policy_hz;
+    ``joint_band`` (:meth:`JointBand.for_robot`) enables the joint-limit term (without it, it is 0)."""
+    joint = 0.0
+    if joint_band is not None and config.w_joint_limit:
+        joint = config.w_joint_limit * float(joint_limit_penalty(motor_angles, joint_band))
     return RewardTerms(
         forward=float(forward_term(config, x_next - x_prev, policy_dt_s)),
         accel=config.w_accel * accel_penalty(*actions, norm=config.accel_norm),
         roll=config.w_roll * abs(roll),
         front=config.w_front
         * front_leg_penalty(motor_angles, config.front_threshold_rad, config.front_angle),
+        joint=joint,
     )
 
 
@@ -123,9 +161,11 @@ def episode_reward_terms(
     motor_angles: FloatArray,
     *,
     policy_dt_s: float,
+    joint_band: JointBand | None = None,
 ) -> dict[str, FloatArray]:
-    """The weighted terms of every step of one episode of T steps: ``forward``, ``accel``, ``roll``, ``front``
-    (each (T,); the reward is forward − accel − roll − front). ``policy_dt_s`` = 1/policy_hz.
+    """The weighted terms of every step of one episode of T steps: ``forward``, ``accel``, ``roll``, ``front``,
+    ``joint`` (each (T,); the reward is forward − accel − roll − front − joint). ``policy_dt_s`` = 1/policy_hz;
+    ``joint_band`` enables the joint-limit term (without it, it is 0).
 
     :param x: (T+1,) base x at the step times 0..T (x[t+1] − x[t] is step t's progress).
     :param actions: (T, 8) raw actions a_0..a_{T−1}.
@@ -153,6 +193,11 @@ def episode_reward_terms(
         "accel": config.w_accel * _norm(second_difference, config.accel_norm),
         "roll": config.w_roll * np.abs(np.asarray(roll, dtype=np.float64)),
         "front": config.w_front * np.asarray(front, dtype=np.float64),
+        "joint": (
+            config.w_joint_limit * joint_limit_penalty(m, joint_band)
+            if joint_band is not None and config.w_joint_limit
+            else np.zeros(steps)
+        ),
     }
 
 
@@ -164,11 +209,16 @@ def episode_rewards(
     motor_angles: FloatArray,
     *,
     policy_dt_s: float,
+    joint_band: JointBand | None = None,
 ) -> FloatArray:
     """Vectorised rewards of a whole episode of T steps, for the learner (arguments as
     :func:`episode_reward_terms`)."""
-    terms = episode_reward_terms(config, x, actions, roll, motor_angles, policy_dt_s=policy_dt_s)
-    return np.asarray(terms["forward"] - terms["accel"] - terms["roll"] - terms["front"], dtype=np.float64)
+    terms = episode_reward_terms(
+        config, x, actions, roll, motor_angles, policy_dt_s=policy_dt_s, joint_band=joint_band
+    )
+    return np.asarray(
+        terms["forward"] - terms["accel"] - terms["roll"] - terms["front"] - terms["joint"], dtype=np.float64
+    )
 
 
 def fall_reason(roll: float, pitch: float, base_z: float | None, config: SafetyConfig) -> ReasonCode | None:

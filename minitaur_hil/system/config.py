@@ -111,7 +111,12 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 # Settings that may change between a run and its resume without changing what is learned.
 NOT_HASHED = frozenset(
     {
-        "total_steps", "torch_threads", "device", "precision", "policy_snapshot_steps", "learner_timeout_s",
+        "total_steps",
+        "torch_threads",
+        "device",
+        "precision",
+        "policy_snapshot_steps",
+        "learner_timeout_s",
         "tensorboard",
     }
 )

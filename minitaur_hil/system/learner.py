@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from minitaur_hil.config import RobotConfig
-from minitaur_hil.robot.mdp import episode_rewards
+from minitaur_hil.robot.mdp import JointBand, episode_rewards
 from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, MOTOR_COLUMNS, OBS_DIM, ROLL_COLUMN
 from minitaur_hil.system.config import TrainConfig
 from minitaur_hil.system.episode import Episode, EpisodeLimits
@@ -63,6 +63,7 @@ def episode_to_transitions(ep: Episode, robot: RobotConfig, train: TrainConfig) 
         obs_next[:, ROLL_COLUMN],
         obs_next[:, MOTOR_COLUMNS],
         policy_dt_s=1.0 / robot.rates.policy_hz,
+        joint_band=JointBand.for_robot(robot),
     )
     valid = joined.fresh[:-1] & joined.fresh[1:]
     terminated = np.zeros(n, dtype=bool)

@@ -32,9 +32,9 @@ UPDATE_BLOCK = 100
 #: Episodes in the moving window of the fall and trip rates.
 RATE_WINDOW = 20
 
-# As evaluate counts them: a fall is a terminal end (it tipped, or folded a leg: joint_limit included), a trip
-# any other watchdog stop (a lost pose, a timeout); the time limit is neither.
-_FALLS = frozenset(reason.value for reason in ReasonCode if reason.terminal)
+# As evaluate counts them: a fall is a tip-over, a trip any other watchdog stop (joint_limit, a lost pose, a
+# timeout); the time limit is neither.
+_FALLS = frozenset({ReasonCode.FALL_TILT, ReasonCode.FALL_HEIGHT, ReasonCode.ROLL_LIMIT})
 
 # (metrics.csv column, TensorBoard tag) for each episode row, plotted against total_steps.
 _EPISODE_TAGS = (
