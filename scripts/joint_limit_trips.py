@@ -61,7 +61,11 @@ def episode_figures(path: Path, legs: LegConfig) -> dict[str, Any] | None:
         # the watchdog names the motor ("motor 3 at 3.47 rad outside ..."); else the one farthest outside
         words = str(trip.get("message", "")).split()
         outside = np.abs(q[k] - np.clip(q[k], legs.joint_min_rad, legs.joint_max_rad))
-        i = int(words[1]) if len(words) > 1 and words[0] == "motor" and words[1].isdigit() else int(np.nanargmax(outside))
+        i = (
+            int(words[1])
+            if len(words) > 1 and words[0] == "motor" and words[1].isdigit()
+            else int(np.nanargmax(outside))
+        )
         window = slice(max(0, k - 5), k + 1)
         out["trip"] = {
             "motor": i,
@@ -87,7 +91,11 @@ def pct(values: np.ndarray, q: float) -> float:
 
 def run_figures(run: Path, last: int) -> dict[str, Any]:
     legs, safety = LegConfig(), SafetyConfig()
-    files = sorted((run / "episodes").glob("*.mcap"))[-last:] if last else sorted((run / "episodes").glob("*.mcap"))
+    files = (
+        sorted((run / "episodes").glob("*.mcap"))[-last:]
+        if last
+        else sorted((run / "episodes").glob("*.mcap"))
+    )
     episodes = [e for e in (episode_figures(f, legs) for f in files) if e is not None]
     high = np.concatenate([e["overshoot_high"] for e in episodes] or [np.zeros(0)])
     low = np.concatenate([e["overshoot_low"] for e in episodes] or [np.zeros(0)])
@@ -96,15 +104,33 @@ def run_figures(run: Path, last: int) -> dict[str, Any]:
     return {
         "run": str(run),
         "episodes": len(episodes),
-        "end_reasons": {r: sum(e["end_reason"] == r for e in episodes) for r in sorted({e["end_reason"] for e in episodes})},
+        "end_reasons": {
+            r: sum(e["end_reason"] == r for e in episodes)
+            for r in sorted({e["end_reason"] for e in episodes})
+        },
         "command_range_rad": [
             legs.nominal_extension_rad - legs.extension_scale_rad - legs.swing_scale_rad,
             legs.nominal_extension_rad + legs.extension_scale_rad + legs.swing_scale_rad,
         ],
-        "trip_envelope_rad": [legs.joint_min_rad - safety.joint_margin_rad, legs.joint_max_rad + safety.joint_margin_rad],
-        "abs_error_p50_p99_max": [pct(abs_err, 50), pct(abs_err, 99), float(abs_err.max()) if abs_err.size else math.nan],
-        "overshoot_past_high_edge_p50_p99_max": [pct(high, 50), pct(high, 99), float(high.max()) if high.size else math.nan],
-        "overshoot_past_low_edge_p50_p99_max": [pct(low, 50), pct(low, 99), float(low.max()) if low.size else math.nan],
+        "trip_envelope_rad": [
+            legs.joint_min_rad - safety.joint_margin_rad,
+            legs.joint_max_rad + safety.joint_margin_rad,
+        ],
+        "abs_error_p50_p99_max": [
+            pct(abs_err, 50),
+            pct(abs_err, 99),
+            float(abs_err.max()) if abs_err.size else math.nan,
+        ],
+        "overshoot_past_high_edge_p50_p99_max": [
+            pct(high, 50),
+            pct(high, 99),
+            float(high.max()) if high.size else math.nan,
+        ],
+        "overshoot_past_low_edge_p50_p99_max": [
+            pct(low, 50),
+            pct(low, 99),
+            float(low.max()) if low.size else math.nan,
+        ],
         "steps_commanding_an_edge": int(high.size + low.size),
         "max_measured_q": max((e["max_q"] for e in episodes), default=math.nan),
         "min_measured_q": min((e["min_q"] for e in episodes), default=math.nan),
@@ -113,7 +139,9 @@ def run_figures(run: Path, last: int) -> dict[str, Any]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("runs", type=Path, nargs="+")
     parser.add_argument("--last", type=int, default=0, help="only the last N episodes of each run (0: all)")
     parser.add_argument("--json", type=Path, default=None)
@@ -124,9 +152,17 @@ def main() -> None:
         print(f"  command range {r['command_range_rad']} rad, trip envelope {r['trip_envelope_rad']} rad")
         print(f"  measured q in [{r['min_measured_q']:.3f}, {r['max_measured_q']:.3f}] rad")
         print("  |q - q_des| p50 / p99 / max: " + " / ".join(f"{v:.3f}" for v in r["abs_error_p50_p99_max"]))
-        print(f"  overshoot past the command where it is within 0.1 rad of an edge ({r['steps_commanding_an_edge']} motor-steps):")
-        print("    high edge p50 / p99 / max: " + " / ".join(f"{v:+.3f}" for v in r["overshoot_past_high_edge_p50_p99_max"]))
-        print("    low edge  p50 / p99 / max: " + " / ".join(f"{v:+.3f}" for v in r["overshoot_past_low_edge_p50_p99_max"]))
+        print(
+            f"  overshoot past the command where it is within 0.1 rad of an edge ({r['steps_commanding_an_edge']} motor-steps):"
+        )
+        print(
+            "    high edge p50 / p99 / max: "
+            + " / ".join(f"{v:+.3f}" for v in r["overshoot_past_high_edge_p50_p99_max"])
+        )
+        print(
+            "    low edge  p50 / p99 / max: "
+            + " / ".join(f"{v:+.3f}" for v in r["overshoot_past_low_edge_p50_p99_max"])
+        )
         for t in r["joint_limit_trips"]:
             print(
                 f"  trip {t['file']} step {t['step']}: motor {t['motor']} q {t['q']:.3f} q_des {t['q_des']:.3f} "
