@@ -115,6 +115,9 @@ class ControlLoop:
         self.io = io
         self.clock = clock
         self.sink = sink
+        #: The online reward of the transition into the state the policy is now asked about (None at step 0):
+        #: for callers that step the loop from the policy, such as the Gymnasium env.
+        self.last_reward: RewardTerms | None = None
         self.operator = operator or OperatorStop()
         self.legs = LegModel(config.legs)
         self._joint_band = JointBand.for_robot(config)
@@ -341,6 +344,7 @@ class ControlLoop:
                 policy_input = self.history.push(arrays.actions[-1], obs)
                 reward = self._reward(x, x_prev, arrays.actions[-1], last_actions, cycle, obs)
                 last_actions = [arrays.actions[-1], last_actions[0]]
+            self.last_reward = reward
             arrays.add_state(cycle.t, time.monotonic(), obs, policy_input, x, reward)
             action: FloatArray | None = None
             q_next: FloatArray | None = None

@@ -256,6 +256,12 @@ class Emulator:
 
     # ------------------------------------------------------------------------------------------ scenarios
 
+    def reseed(self, seed: int) -> None:
+        """Draw the start jitter and dynamics variation of the resets from here on from ``seed`` (a Gymnasium
+        ``reset(seed=...)``); the terrain stays that of the emulator's own seed."""
+        with self._lock:
+            self._rng = np.random.default_rng(seed)
+
     def reset(self) -> None:
         """Put the robot back in the start pose (the operator's job on the real robot), re-randomised."""
         with self._lock:
