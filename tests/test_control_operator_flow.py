@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -185,7 +186,8 @@ def test_emulator_records_validate_against_the_log_schemas(fresh: OpenedRobot) -
     import jsonschema
 
     from minitaur_hil.control.records import BoundedSink, StepRecord
-    from minitaur_hil.logs.channels import CHANNELS, timestamp
+    from minitaur_hil.logs.channels import CHANNELS
+    from minitaur_hil.logs.codec import encode_message
 
     records: list[StepRecord] = []
     sink = BoundedSink(records.append)
@@ -195,13 +197,15 @@ def test_emulator_records_validate_against_the_log_schemas(fresh: OpenedRobot) -
     topics: set[str] = set()
     for record in records:
         for topic, message in record.to_messages().items():
-            jsonschema.validate({**message, "timestamp": timestamp(0)}, CHANNELS[topic].schema)
+            # As the log writes it: the encoder adds the timestamps.
+            jsonschema.validate(json.loads(encode_message(message, 0)), CHANNELS[topic].schema)
             topics.add(topic)
     assert {
         "/motors",
         "/imu",
         "/mocap",
         "/base_pose",
+        "/robot_scene",
         "/observation",
         "/action",
         "/reward",

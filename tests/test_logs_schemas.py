@@ -11,6 +11,7 @@ from mcap.reader import make_reader
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.recorder import EpisodeRecorder
+from minitaur_hil.logs.scene import robot_scene
 
 # One message per channel as the control loop, the supervisor and the drivers produce them: numpy arrays and
 # scalars, booleans, NaN (a mocap dropout), optional fields present.
@@ -62,6 +63,10 @@ SAMPLES: dict[str, dict[str, Any]] = {
             "orientation": {"x": 0, "y": 0, "z": 0, "w": 1.0},
         },
     },
+    # The robot as the loop draws it, from a pose and eight motor angles.
+    channels.ROBOT_SCENE: robot_scene(
+        np.array([1.0, -0.5, 0.2]), np.array([0.0, 0.0, 0.0, 1.0]), np.full(8, np.pi / 2)
+    ),
     channels.OBSERVATION: {
         "episode": 3,
         "step": 4,

@@ -25,18 +25,21 @@ if TYPE_CHECKING:
     from minitaur_hil.can.stand_rig import StandRig
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.reset_command import ResetCommand
+    from minitaur_hil.logs.live import LiveView
     from minitaur_hil.target import BusConnection, RobotTarget
 
 __all__ = [
     "BusOpt",
     "DeviceRobotOpt",
     "ExitCode",
+    "FoxgloveOpt",
     "RobotOpt",
     "YesOpt",
     "connected",
     "fail",
     "finite",
     "info",
+    "live_view",
     "load_robot",
     "reply_timeout_option",
     "require_auto_reset_allowed",
@@ -70,6 +73,41 @@ ResetTimeoutOpt = Annotated[
         help="Seconds the reset command may take before the prompt takes over.",
     ),
 ]
+
+
+FoxgloveOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        help="Serve the live view on a Foxglove WebSocket server (Foxglove: Open connection, ws://HOST:PORT): the "
+        "channels the episode logs carry, as the robot runs. PORT alone listens on 127.0.0.1 only; "
+        "0.0.0.0:PORT on every interface; port 0 picks a free one (printed). Off by default; needs the "
+        "'live' extra (foxglove-sdk). The control loop never waits on a viewer (a slow one loses steps, counted).",
+    ),
+]
+
+
+@contextmanager
+def live_view(address: str | None) -> Iterator[LiveView | None]:
+    """The ``--foxglove`` live view while the command runs (None without the option); exit 2 for a bad
+    address, a port in use or the SDK missing. Says where to connect and, at the end, what it dropped."""
+    if address is None:
+        yield None
+        return
+    from minitaur_hil.logs.live import LiveView, LiveViewError, parse_address
+
+    try:
+        view = LiveView(*parse_address(address))
+    except LiveViewError as exc:
+        fail(str(exc), ExitCode.USAGE)
+    info(f"live view: {view.url} (Foxglove: Open connection)")
+    try:
+        yield view
+    finally:
+        view.close()
+        if view.drops:
+            warn(f"live view: {view.drops} steps dropped (the viewer fell behind; the logs have them all)")
 
 
 def reset_command(command: str | None, timeout_s: float, auto_reset: bool | None) -> ResetCommand | None:

@@ -7,13 +7,16 @@ import sys
 import time
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from minitaur_hil.cli.common import ExitCode, fail
+from minitaur_hil.cli.common import ExitCode, FoxgloveOpt, fail, live_view
+
+if TYPE_CHECKING:
+    from minitaur_hil.logs.live import LiveView
 
 DEFAULT_SOCKETCAND_PORT = 29536
 DEFAULT_CONTROL_PORT = 29537
@@ -114,6 +117,7 @@ def emulate(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print the addresses as one JSON line (for scripts).")
     ] = False,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Run the emulated robot until Ctrl-C, printing where to connect (CAN, NatNet, control).
 
@@ -172,13 +176,59 @@ def emulate(
         _announce(emulator, json_out)
         if write_robot is not None and not json_out:
             typer.echo(f"robot file: {write_robot} (try: minitaur-hil stand --robot {write_robot})")
-        _run(emulator, duration, live=not json_out and sys.stdout.isatty())
+        with live_view(foxglove) as view:
+            mirror = _Mirror(emulator, view) if view is not None else None
+            try:
+                _run(emulator, duration, live=not json_out and sys.stdout.isatty())
+            finally:
+                if mirror is not None:
+                    mirror.stop()
     except KeyboardInterrupt:
         pass
     finally:
         for signum, old in previous.items():
             signal.signal(signum, old)
         emulator.close()
+
+
+class _Mirror:
+    """The emulated robot's true pose and legs (``/base_pose``, ``/robot_scene``) on the live view at 50 Hz, from
+    a thread of its own: what the physics does, whoever drives the bus."""
+
+    PERIOD_S = 0.02
+
+    def __init__(self, emulator: Any, view: "LiveView") -> None:
+        import threading
+
+        self._emulator, self._view = emulator, view
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="foxglove-mirror", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import numpy as np
+
+        from minitaur_hil.logs import channels
+        from minitaur_hil.logs.scene import robot_scene
+
+        while not self._stopped.wait(self.PERIOD_S):
+            s = self._emulator.status()
+            if s["base_pos"] is None:
+                continue  # stopped physics: nothing true to show until `emulate reset`
+            (x, y, z), (qx, qy, qz, qw) = s["base_pos"], s["base_quat"]
+            pose = {"position": {"x": x, "y": y, "z": z}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
+            self._view.publish(
+                {
+                    channels.BASE_POSE: {"frame_id": "world", "pose": pose},
+                    channels.ROBOT_SCENE: robot_scene(
+                        np.array(s["base_pos"]), np.array(s["base_quat"]), np.array(s["motor_q"])
+                    ),
+                }
+            )
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self._thread.join(1.0)
 
 
 def _stop_on_signal(signum: int, frame: object) -> None:

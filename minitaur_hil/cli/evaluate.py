@@ -20,10 +20,12 @@ from rich.table import Table
 
 from minitaur_hil.cli.common import (
     ExitCode,
+    FoxgloveOpt,
     ResetCommandOpt,
     ResetTimeoutOpt,
     RobotOpt,
     fail,
+    live_view,
     load_robot,
     require_auto_reset_allowed,
     reset_command,
@@ -255,6 +257,7 @@ def evaluate(
     ] = False,
     reset_cmd: ResetCommandOpt = None,
     reset_timeout: ResetTimeoutOpt = 120.0,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Evaluate policies: run each deterministically for N episodes and report its speed, falls, return and gait.
 
@@ -323,7 +326,7 @@ def evaluate(
             if any(t.interrupted for _, trials in sweeps for t in trials):
                 raise typer.Exit(ExitCode.STOPPED)
             return
-        with _stdout_to_stderr() if as_json else contextlib.nullcontext():
+        with _stdout_to_stderr() if as_json else contextlib.nullcontext(), live_view(foxglove) as live:
             reports = evaluate_policies(
                 config,
                 files,
@@ -333,6 +336,7 @@ def evaluate(
                 push=None if push is None else PushSpec(push, push_at),
                 emulator_options=options,
                 reset_command=resets,
+                live=live,
                 say=lambda text: None if auto_reset else console.print(text, markup=False),
                 show_preflight=None
                 if auto_reset

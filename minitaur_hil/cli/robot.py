@@ -19,10 +19,12 @@ from rich.table import Table
 
 from minitaur_hil.cli.common import (
     ExitCode,
+    FoxgloveOpt,
     ResetCommandOpt,
     ResetTimeoutOpt,
     RobotOpt,
     fail,
+    live_view,
     load_robot,
     require_auto_reset_allowed,
     reset_command,
@@ -225,6 +227,7 @@ def stand(
     ] = None,
     clock: ClockOption = None,
     rt_priority: PriorityOption = 0,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Stand: hold the nominal pose with the paper's gains, with a live view of the robot.
 
@@ -240,7 +243,7 @@ def stand(
     operator = OperatorStop()
     # From the start: a Ctrl-C, kill or hangup during the opening or the pre-flight must not kill the process
     # while it holds the bus, and a stop asked for then means the stand never begins.
-    with operator.signals(), _open(config) as session:
+    with operator.signals(), live_view(foxglove) as live, _open(config) as session:
         if session.is_emulated:
             session.reset_robot()
         report = run_preflight(session)
@@ -250,7 +253,7 @@ def stand(
         if operator.requested:
             fail(f"stopped before the stand began ({operator.reason}): the motors were never enabled",
                  ExitCode.STOPPED)  # fmt: skip
-        loop = ControlLoop(config, session.io, session.clock, operator=operator)
+        loop = ControlLoop(config, session.io, session.clock, operator=operator, sink=live)
         _priority(rt_priority, session)
         if session.is_emulated:
             session.reset_robot()
@@ -295,6 +298,7 @@ def walk(
     rt_priority: PriorityOption = 0,
     reset_cmd: ResetCommandOpt = None,
     reset_timeout: ResetTimeoutOpt = 120.0,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Walk: run a trained policy for N episodes, with the live view of `stand`.
 
@@ -325,8 +329,8 @@ def walk(
             update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
         )
     first = config.legs.smoothing_episodes if smoothing_episode is None else smoothing_episode
-    with _open(config) as session:
-        loop = ControlLoop(config, session.io, session.clock)
+    with live_view(foxglove) as live, _open(config) as session:
+        loop = ControlLoop(config, session.io, session.clock, sink=live)
         _priority(rt_priority, session)
         with loop.operator.signals():
             run = run_episodes(

@@ -13,10 +13,12 @@ from rich.console import Console
 
 from minitaur_hil.cli.common import (
     ExitCode,
+    FoxgloveOpt,
     ResetCommandOpt,
     ResetTimeoutOpt,
     RobotOpt,
     fail,
+    live_view,
     load_robot,
     require_auto_reset_allowed,
     reset_command,
@@ -137,6 +139,7 @@ def train(
     ] = False,
     reset_cmd: ResetCommandOpt = None,
     reset_timeout: ResetTimeoutOpt = 120.0,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Train the robot (or the built-in emulator) to walk with SAC, the paper's Algorithm 1.
 
@@ -158,16 +161,18 @@ def train(
     try:
         if resume:
             _check_run_logs(run)
-        summary = train_in_process(
-            robot_cfg,
-            train_cfg,
-            run,
-            resume=resume,
-            auto_reset=_auto_reset(auto_reset, robot_cfg, resets is not None),
-            console=console,
-            schedule="sync" if sync else "overlap",
-            reset_command=resets,
-        )
+        with live_view(foxglove) as live:
+            summary = train_in_process(
+                robot_cfg,
+                train_cfg,
+                run,
+                resume=resume,
+                auto_reset=_auto_reset(auto_reset, robot_cfg, resets is not None),
+                console=console,
+                schedule="sync" if sync else "overlap",
+                reset_command=resets,
+                live=live,
+            )
     except TrainerError as exc:
         fail(str(exc), exc.exit_code)
     console.print(summary.text())
@@ -302,6 +307,7 @@ def collect(
     auto_reset: AutoResetOpt = None,
     reset_cmd: ResetCommandOpt = None,
     reset_timeout: ResetTimeoutOpt = 120.0,
+    foxglove: FoxgloveOpt = None,
 ) -> None:
     """Run the data-collection job on the robot's computer, for a learner on another host.
 
@@ -320,12 +326,13 @@ def collect(
         collector_id = default_collector_id(socket.gethostname())
     try:
         keys = _client_keys(key, server_key)
-        run_collector(
-            robot_cfg, _default_run_dir(run_dir), collector_id, LearnerEndpoints.on_host(learner, port),
-            keys=keys, max_episodes=episodes, seed=seed or 0,
-            auto_reset=_auto_reset(auto_reset, robot_cfg, resets is not None), stop=_stop_on_signals(),
-            console=console, reset_command=resets,
-        )  # fmt: skip
+        with live_view(foxglove) as live:
+            run_collector(
+                robot_cfg, _default_run_dir(run_dir), collector_id, LearnerEndpoints.on_host(learner, port),
+                keys=keys, max_episodes=episodes, seed=seed or 0,
+                auto_reset=_auto_reset(auto_reset, robot_cfg, resets is not None), stop=_stop_on_signals(),
+                console=console, reset_command=resets, live=live,
+            )  # fmt: skip
     except (LinkRefusedError, CurveKeyError, EndpointError) as exc:
         fail(str(exc), ExitCode.USAGE)
     except TrainerError as exc:

@@ -340,13 +340,14 @@ def run_policies(
     push: PushSpec | None = None,
     emulator_options: dict[str, Any] | None = None,
     reset_command: ResetCommand | None = None,
+    live: Callable[[StepRecord], None] | None = None,
 ) -> list[EvaluationReport]:
     """Evaluate each ``(name, env_steps, policy)`` for ``episodes`` episodes on one opened robot (the operator
     workflow: pre-flight, the reset prompt unless ``auto_reset``), past the action-smoothing schedule.
     ``make_ask`` builds the prompt reader from the loop's operator stop (default: ``input``). ``mass_kg`` (for
     the cost of transport) defaults to the emulated robot's own mass; on hardware it is unknown unless given.
     ``push`` pushes the emulated robot in every episode; ``emulator_options`` (``terrain``, ``randomization``,
-    ``seed``) go to the emulator when this opens it.
+    ``seed``) go to the emulator when this opens it. ``live`` (the live view) sees every step too.
 
     :raises ValueError: for a push on a robot that is not emulated.
 
@@ -357,6 +358,7 @@ def run_policies(
     from minitaur_hil.control.loop import ControlLoop
     from minitaur_hil.control.opened_robot import open_robot
     from minitaur_hil.control.operator_flow import run_episodes
+    from minitaur_hil.control.records import fan_out
 
     reports: list[EvaluationReport] = []
     opened = (
@@ -368,7 +370,7 @@ def run_policies(
                 "--push and --push-sweep need the emulator: nobody pushes a real robot by software"
             )
         meter = StepMeter(1.0 / config.rates.policy_hz, push, robot.emulator)
-        loop = ControlLoop(config, robot.io, robot.clock, sink=meter)
+        loop = ControlLoop(config, robot.io, robot.clock, sink=fan_out(meter, live))
         ask = make_ask(loop.operator) if make_ask is not None else input
         with loop.operator.signals():
             for name, env_steps, policy in policies:

@@ -187,9 +187,9 @@ class ControlLoop:
             while event is None and cycles < limit:
                 cycle = self._bus_cycle(self.nominal, gains.kp, gains.kd)
                 event = cycle.event
-                self._finish(cycle)
-                if cycles % self.bus_multiple == 0:
-                    self._publish("stand", 0, cycles // self.bus_multiple, cycle, self.nominal, event)
+                timing = self._finish(cycle)
+                if cycles % self.bus_multiple == 0 or event is not None:
+                    self._emit_stand(cycles // self.bus_multiple, cycle, timing, event)
                 cycles += 1
             reason = event.reason if event is not None else ReasonCode.TIME_LIMIT
             report = self.safestop.run(reason, event.message if event is not None else "stand finished")
@@ -448,6 +448,22 @@ class ControlLoop:
                 cycle.mocap_age_s,
             )
         )
+
+    def _emit_stand(self, step: int, cycle: _Cycle, timing: CycleTiming, event: SafetyEvent | None) -> None:
+        """A held pose's policy-rate record for the sink (the live view): the state, no action or reward."""
+        self._publish("stand", 0, step, cycle, self.nominal, event)
+        if self.sink is None:
+            return
+        obs = make_observation(
+            cycle.imu.roll, cycle.imu.pitch, cycle.imu.roll_rate, cycle.imu.pitch_rate, cycle.motors.q
+        )
+        gains = self.config.gains
+        self.sink(
+            StepRecord(
+                0, step, cycle.t, time.monotonic(), obs, np.empty(0), cycle.motors, cycle.imu, cycle.pose,
+                self.nominal, gains.kp, gains.kd, None, None, None, timing, event, cycle.mocap_age_s,
+            )
+        )  # fmt: skip
 
     def _publish(
         self, mode: str, episode: int, step: int, cycle: _Cycle, q_des: FloatArray, event: SafetyEvent | None

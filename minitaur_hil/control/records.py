@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from minitaur_hil.control.safestop import SafeStopReport
 from minitaur_hil.control.timing import CycleTiming, TimingSummary
 from minitaur_hil.logs import channels
+from minitaur_hil.logs.scene import robot_scene
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
 from minitaur_hil.robot.legs import CommandShaper
 from minitaur_hil.robot.mdp import RewardTerms
@@ -30,7 +31,7 @@ from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM
 from minitaur_hil.safety.reasons import ReasonCode
 from minitaur_hil.safety.supervisor import SafetyEvent
 
-__all__ = ["BoundedSink", "EpisodeBuilder", "EpisodeResult", "StepRecord"]
+__all__ = ["BoundedSink", "EpisodeBuilder", "EpisodeResult", "StepRecord", "fan_out"]
 
 LOG = logging.getLogger(__name__)
 
@@ -127,6 +128,10 @@ class StepRecord:
                         "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
                     },
                 }
+                if np.all(np.isfinite(self.pose.pos)) and np.all(np.isfinite(self.pose.quat)):
+                    messages[channels.ROBOT_SCENE] = robot_scene(
+                        np.asarray(self.pose.pos), np.asarray(self.pose.quat), m.q
+                    )
         if self.action is not None and self.q_des_next is not None:
             messages[channels.ACTION] = {
                 **ids,
@@ -281,6 +286,20 @@ class EpisodeBuilder:
             sink_drops=sink_drops,
             events=events,
         )
+
+
+def fan_out(*sinks: Callable[[StepRecord], None] | None) -> Callable[[StepRecord], None] | None:
+    """One sink for the loop that hands each record to every given sink (None ones left out), in order; each
+    must not block (BoundedSink, the live view)."""
+    given = [sink for sink in sinks if sink is not None]
+    if len(given) <= 1:
+        return given[0] if given else None
+
+    def both(record: StepRecord) -> None:
+        for sink in given:
+            sink(record)
+
+    return both
 
 
 class BoundedSink:

@@ -473,6 +473,29 @@ class MinitaurWorld:
         lin, _ = pb.getBaseVelocity(self.robot, physicsClientId=self._client)
         return (float(lin[0]), float(lin[1]), float(lin[2]))
 
+    def leg_link_points(self) -> tuple[FloatArray, FloatArray]:
+        """The knees (8, 3; motor order) and toes (4, 3; FL, BL, FR, BR: the midpoint of each toe's two
+        constraint pivots) where the physics has them, world frame, m: what the legs' forward kinematics must
+        reproduce from the base pose and the motor angles."""
+        c = self._client
+        knees = np.array(
+            [
+                pb.getLinkState(self.robot, k, computeForwardKinematics=1, physicsClientId=c)[4]
+                for k in self._knee_ids
+            ]
+        )
+        toes = np.zeros((4, 3))
+        for leg in range(4):
+            ends = []
+            for link, pivot in (
+                (self._knee_ids[2 * leg + 1], TOE_PIVOT_RIGHT),
+                (self._knee_ids[2 * leg], TOE_PIVOT_LEFT),
+            ):
+                ls = pb.getLinkState(self.robot, link, computeForwardKinematics=1, physicsClientId=c)
+                ends.append(pb.multiplyTransforms(ls[4], ls[5], pivot, (0, 0, 0, 1), physicsClientId=c)[0])
+            toes[leg] = np.mean(ends, axis=0)
+        return knees, toes
+
     def toe_gap_m(self) -> float:
         """Largest distance between the two pivots of a toe constraint (closed-chain check)."""
         c, gaps = self._client, []

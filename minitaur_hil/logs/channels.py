@@ -28,6 +28,7 @@ MOTORS: Final = "/motors"
 IMU: Final = "/imu"
 MOCAP: Final = "/mocap"
 BASE_POSE: Final = "/base_pose"
+ROBOT_SCENE: Final = "/robot_scene"
 OBSERVATION: Final = "/observation"
 ACTION: Final = "/action"
 REWARD: Final = "/reward"
@@ -104,6 +105,48 @@ class ChannelSpec:
         """The schema as it is stored in the MCAP Schema record (UTF-8 JSON)."""
         return json.dumps(self.schema, sort_keys=True).encode()
 
+
+_VECTOR3: dict[str, Any] = {
+    "type": "object",
+    "properties": {"x": _NUM, "y": _NUM, "z": _NUM},
+    "required": ["x", "y", "z"],
+}
+_POSE: dict[str, Any] = {
+    "type": "object",
+    "properties": {
+        "position": _VECTOR3,
+        "orientation": {
+            "type": "object",
+            "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM},
+            "required": ["x", "y", "z", "w"],
+        },
+    },
+    "required": ["position", "orientation"],
+}
+_COLOUR: dict[str, Any] = {
+    "type": "object",
+    "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM},
+    "required": ["r", "g", "b", "a"],
+}
+_PRIMITIVE: dict[str, Any] = {  # Foxglove's CubePrimitive and SpherePrimitive
+    "type": "object",
+    "properties": {"pose": _POSE, "size": _VECTOR3, "color": _COLOUR},
+    "required": ["pose", "size", "color"],
+}
+_LINE: dict[str, Any] = {  # Foxglove's LinePrimitive
+    "type": "object",
+    "properties": {
+        "type": {**_INT, "description": "0 line strip"},
+        "pose": _POSE,
+        "thickness": _NUM,
+        "scale_invariant": _BOOL,
+        "points": _array(_VECTOR3, "hip, knee, toe, knee, hip"),
+        "color": _COLOUR,
+        "colors": _array(_COLOUR, "unused"),
+        "indices": _array(_INT, "unused"),
+    },
+    "required": ["type", "pose", "thickness", "points", "color"],
+}
 
 _EPISODE_STEP: dict[str, Any] = {
     "episode": {**_INT, "description": "episode index"},
@@ -213,6 +256,46 @@ _SPECS: tuple[ChannelSpec, ...] = (
             ["frame_id", "pose"],
         ),
         "the base pose for Foxglove's 3D panel",
+    ),
+    ChannelSpec(
+        ROBOT_SCENE,
+        # Foxglove's own schema name: its 3D panel draws the entities with no configuration.
+        "foxglove.SceneUpdate",
+        _object(
+            "SceneUpdate",
+            "The whole robot as Foxglove's SceneUpdate, in the world frame (Z up): the chassis as a box at the "
+            "base pose, each leg as a line strip hip → knee → toe → knee → hip from the legs' forward "
+            "kinematics on the measured motor angles, each toe as a sphere.",
+            {
+                "deletions": _array(
+                    {"type": "object", "properties": {}}, "none: the one entity is replaced each step"
+                ),
+                "entities": _array(
+                    {
+                        "type": "object",
+                        "properties": {
+                            "timestamp": _TIME,
+                            "frame_id": _STR,
+                            "id": _STR,
+                            "lifetime": _TIME,
+                            "frame_locked": _BOOL,
+                            "metadata": _array({"type": "object", "properties": {}}, "unused"),
+                            "cubes": _array(_PRIMITIVE, "the chassis"),
+                            "spheres": _array(_PRIMITIVE, "the toes"),
+                            "lines": _array(_LINE, "the legs"),
+                            **{
+                                name: _array({"type": "object", "properties": {}}, "unused")
+                                for name in ("arrows", "cylinders", "triangles", "texts", "models")
+                            },
+                        },
+                        "required": ["timestamp", "frame_id", "id", "cubes", "spheres", "lines"],
+                    },
+                    "one entity, the robot",
+                ),
+            },
+            ["entities"],
+        ),
+        "the robot (chassis, legs, toes) for Foxglove's 3D panel",
     ),
     ChannelSpec(
         OBSERVATION,

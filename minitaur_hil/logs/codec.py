@@ -45,9 +45,15 @@ def finite_only(value: Any) -> Any:
 
 
 def encode_message(message: dict[str, Any], t_ns: int) -> bytes:
-    """Encode one message as compact UTF-8 JSON, adding ``timestamp`` from ``t_ns`` when it has none."""
+    """Encode one message as compact UTF-8 JSON, adding ``timestamp`` from ``t_ns`` when it has none (and to
+    each entity of a scene update: Foxglove's SceneUpdate carries its times there)."""
     if "timestamp" not in message:
         message = {"timestamp": timestamp(t_ns), **message}
+    if "entities" in message:
+        stamp = timestamp(t_ns)
+        message["entities"] = [
+            e if "timestamp" in e else {"timestamp": stamp, **e} for e in message["entities"]
+        ]
     try:
         text = json.dumps(message, separators=(",", ":"), allow_nan=False, default=_default)
     except ValueError:  # a NaN or infinity somewhere: rare, so the slow walk is fine

@@ -1,7 +1,8 @@
 """A Foxglove layout for the episode logs: import it once (Layouts → Import from file), then open any
 ``episodes/NNNNNN.mcap`` with it. ``minitaur-hil log layout > minitaur.json`` writes it.
 
-Panels: the 3D view of the base pose (``/base_pose``, Foxglove's PoseInFrame, drawn as an arrow), plots of the
+Panels: the 3D view of the whole robot (``/robot_scene``, Foxglove's SceneUpdate: chassis, legs, toes from the
+measured joint angles) and its base pose (``/base_pose``, PoseInFrame, drawn as an arrow), plots of the
 motor angles and torques (the eight motors, in motor order), IMU roll and pitch, the mocap position, the reward,
 the safety events as state transitions, and the episode markers.
 
@@ -46,8 +47,11 @@ def layout() -> dict[str, Any]:
     configs: dict[str, Any] = {
         "3D!base": {
             "followTf": "world",
-            "topics": {channels.BASE_POSE: {"visible": True, "type": "arrow"}},
-            "cameraState": {"distance": 4.0, "perspective": True, "phi": 60.0, "thetaOffset": 45.0},
+            "topics": {
+                channels.ROBOT_SCENE: {"visible": True},
+                channels.BASE_POSE: {"visible": True, "type": "arrow"},
+            },
+            "cameraState": {"distance": 1.6, "perspective": True, "phi": 60.0, "thetaOffset": 45.0},
         },
         "Plot!angles": _plot("Motor angles (rad)", motors),
         "Plot!torques": _plot("Motor torques (N·m)", torques),

@@ -9,6 +9,7 @@ bus's frame tap).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +18,7 @@ import numpy as np
 from minitaur_hil.config import RobotConfig
 from minitaur_hil.control.loop import ControlLoop, Policy
 from minitaur_hil.control.opened_robot import OpenedRobot
-from minitaur_hil.control.records import BoundedSink, EpisodeResult, StepRecord
+from minitaur_hil.control.records import BoundedSink, EpisodeResult, StepRecord, fan_out
 from minitaur_hil.mocap.sample import MocapSample
 from minitaur_hil.safety.operator import OperatorStop
 from minitaur_hil.system.clock import monotonic_to_common
@@ -43,6 +44,7 @@ class Collector:
     """Runs episodes on one robot session. One caller thread (the loop is not thread-safe).
 
     :param recorder: an :class:`~minitaur_hil.logs.recorder.EpisodeRecorder`, or None for no MCAP logs.
+    :param live: a second sink of the loop's records that must not block (the ``--foxglove`` live view).
     """
 
     def __init__(
@@ -52,6 +54,7 @@ class Collector:
         collector_id: str,
         recorder: Any | None = None,
         operator: OperatorStop | None = None,
+        live: Callable[[StepRecord], None] | None = None,
     ) -> None:
         self.session = session
         self.robot = robot
@@ -59,7 +62,9 @@ class Collector:
         self.collector_id = collector_id
         self.recorder = recorder
         self._sink: BoundedSink | None = BoundedSink(self._record_step) if recorder is not None else None
-        self.loop = ControlLoop(robot, session.io, session.clock, sink=self._sink, operator=operator)
+        self.loop = ControlLoop(
+            robot, session.io, session.clock, sink=fan_out(self._sink, live), operator=operator
+        )
         body = robot.mocap.body
         self._body: str | int = int(body) if body.isdigit() else body
         if recorder is not None:

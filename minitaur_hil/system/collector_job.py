@@ -37,6 +37,9 @@ from minitaur_hil.system.zmq_clients import CollectorClient
 from minitaur_hil.system.zmq_link import LearnerEndpoints
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from minitaur_hil.control.records import StepRecord
     from minitaur_hil.control.reset_command import ResetCommand
     from minitaur_hil.system.collector import CollectedEpisode
 
@@ -126,6 +129,7 @@ def run_collector(
     flush_timeout_s: float = 5.0,
     handshake_wait_s: float = 2.0,
     reset_command: ResetCommand | None = None,
+    live: Callable[[StepRecord], None] | None = None,
 ) -> int:
     """Collect until stopped (or ``max_episodes``); returns the number of episodes collected."""
     from minitaur_hil.control.operator_flow import RunStopError, check_auto_reset
@@ -167,7 +171,7 @@ def run_collector(
                 run_collection(
                     robot, collector_id=collector_id, seed=seed, emulator_seed=collector_seed(seed, collector_id) + seq,
                     recorder=recorder, operator=OperatorStop(), source=job, sink=job, auto_reset=auto_reset, say=say,
-                    announce=False, reset_command=reset_command,
+                    announce=False, reset_command=reset_command, live=live,
                 )  # fmt: skip
             finally:
                 client.flush(flush_timeout_s)

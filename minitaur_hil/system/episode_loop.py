@@ -25,6 +25,7 @@ from minitaur_hil.safety.operator import OperatorStop
 
 if TYPE_CHECKING:
     from minitaur_hil.control.preflight import PreflightReport
+    from minitaur_hil.control.records import StepRecord
     from minitaur_hil.control.reset_command import ResetCommand
     from minitaur_hil.system.collector import CollectedEpisode
     from minitaur_hil.system.timing_split import TimeSplit
@@ -147,6 +148,7 @@ def run_collection(
     announce: bool = True,
     split: TimeSplit | None = None,
     reset_command: ResetCommand | None = None,
+    live: Callable[[StepRecord], None] | None = None,
 ) -> LoopOutcome:
     """Collect episodes until the sink wants no more or the operator stops; the robot is parked by SafeStop
     after every episode and closed on every exit path.
@@ -176,7 +178,7 @@ def run_collection(
             flow = OperatorFlow(
                 session, operator, auto_reset, ask, say, show_preflight, announce, reset_command=reset_command
             )
-            collector = Collector(session, robot, collector_id, recorder, operator=operator)
+            collector = Collector(session, robot, collector_id, recorder, operator=operator, live=live)
             try:
                 flow.before_first()
                 while sink.wants_more():

@@ -35,6 +35,9 @@ from minitaur_hil.system.schedules import LearnerSide, Schedule
 from minitaur_hil.system.timing_split import TimeSplit
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from minitaur_hil.control.records import StepRecord
     from minitaur_hil.control.reset_command import ResetCommand
     from minitaur_hil.system.collector import CollectedEpisode
 
@@ -189,6 +192,7 @@ def train_in_process(
     max_episodes: int | None = None,
     schedule: Schedule = "sync",
     reset_command: ResetCommand | None = None,
+    live: Callable[[StepRecord], None] | None = None,
 ) -> TrainSummary:
     """Train until ``train.total_steps`` control steps were collected (or ``max_episodes`` more episodes).
 
@@ -237,7 +241,7 @@ def train_in_process(
                     outcome = run_collection(
                         robot, collector_id=COLLECTOR_ID, seed=train.seed, emulator_seed=train.seed,
                         recorder=recorder, operator=operator, source=learner, sink=learner, auto_reset=auto_reset,
-                        ask=progress.ask, say=progress.say, announce=False, split=split, reset_command=reset_command,
+                        ask=progress.ask, say=progress.say, announce=False, split=split, reset_command=reset_command, live=live,
                         show_preflight=None if console is None else lambda report: console.print(preflight_table(report)),
                     )  # fmt: skip
                 with split.measure(LEARNER_SPLIT):
