@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pybullet as pb
 import pytest
 from mcap.reader import make_reader
 
@@ -20,7 +21,7 @@ from minitaur_hil.logs import channels
 from minitaur_hil.logs.recorder import EpisodeRecorder
 from minitaur_hil.logs.scene import robot_scene
 from minitaur_hil.robot.gaits import OpenLoopTrot
-from minitaur_hil.robot.kinematics import leg_points
+from minitaur_hil.robot.kinematics import knee_joint_angles, leg_points
 
 MM = 1e-3
 
@@ -52,6 +53,10 @@ def test_the_kinematics_put_knees_and_toes_where_the_physics_has_them() -> None:
             assert np.abs(points.knees.reshape(8, 3) - knees).max() < 0.5 * MM
             assert np.abs(points.toes - toes).max() < 3 * MM
             assert np.isfinite(points.hips).all()
+            # The passive knees a replay sets (render) are the physics' own, closing each leg's linkage.
+            physics_knees = [pb.getJointState(world.robot, k, physicsClientId=world._client)[0]
+                             for k in world._knee_ids]  # fmt: skip
+            assert np.abs(knee_joint_angles(world.q) - physics_knees).max() < 0.01
 
 
 def test_a_leg_with_an_unknown_angle_is_left_out_not_drawn_wrong() -> None:

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from minitaur_hil.can.stand_rig import StandRig
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.reset_command import ResetCommand
+    from minitaur_hil.emulator.render import VideoTape
     from minitaur_hil.logs.live import LiveView
     from minitaur_hil.target import BusConnection, RobotTarget
 
@@ -34,6 +35,7 @@ __all__ = [
     "ExitCode",
     "FoxgloveOpt",
     "RobotOpt",
+    "VideoOpt",
     "YesOpt",
     "connected",
     "fail",
@@ -44,6 +46,7 @@ __all__ = [
     "reply_timeout_option",
     "require_auto_reset_allowed",
     "resolve",
+    "video_tape",
     "warn",
 ]
 
@@ -108,6 +111,46 @@ def live_view(address: str | None) -> Iterator[LiveView | None]:
         view.close()
         if view.drops:
             warn(f"live view: {view.drops} steps dropped (the viewer fell behind; the logs have them all)")
+
+
+VideoOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--video",
+        metavar="FILE.mp4",
+        dir_okay=False,
+        help="Also write a video of every episode, in order (H.264 MP4, 480x360, real time at 50 fps): the "
+        "robot replayed from each step's measured pose and joint angles in pybullet's headless renderer, as "
+        "`minitaur-hil render` draws an episode log; rendered after the episodes, so the loop never waits on "
+        "it. Needs the 'video' extra (imageio-ffmpeg).",
+    ),
+]
+
+
+@contextmanager
+def video_tape(path: Path | None) -> Iterator[VideoTape | None]:
+    """The ``--video`` sink while the command runs (None without the option); at the end, the video."""
+    if path is None:
+        yield None
+        return
+    from minitaur_hil.emulator.render import RenderError, VideoTape, write_video
+
+    tape = VideoTape()
+    try:
+        yield tape
+    finally:
+        stills = tape.stills()
+        if stills:
+            info(f"rendering {len(stills)} steps to {path} ...")
+            try:
+                video = write_video(stills, path)
+            except RenderError as exc:
+                warn(f"no video: {exc}")
+            else:
+                info(f"{video.path}: {video.frames} frames, {video.frames / video.fps:.1f} s "
+                     f"(rendered in {video.seconds:.1f} s)")  # fmt: skip
+        else:
+            warn(f"no video written to {path}: no step had a tracked pose")
 
 
 def reset_command(command: str | None, timeout_s: float, auto_reset: bool | None) -> ResetCommand | None:

@@ -24,11 +24,13 @@ from minitaur_hil.cli.common import (
     ResetCommandOpt,
     ResetTimeoutOpt,
     RobotOpt,
+    VideoOpt,
     fail,
     live_view,
     load_robot,
     require_auto_reset_allowed,
     reset_command,
+    video_tape,
 )
 from minitaur_hil.cli.robot import _ask, _preflight_table
 from minitaur_hil.rl.config import SEED_MAX
@@ -258,6 +260,7 @@ def evaluate(
     reset_cmd: ResetCommandOpt = None,
     reset_timeout: ResetTimeoutOpt = 120.0,
     foxglove: FoxgloveOpt = None,
+    video: VideoOpt = None,
 ) -> None:
     """Evaluate policies: run each deterministically for N episodes and report its speed, falls, return and gait.
 
@@ -269,6 +272,7 @@ def evaluate(
     Without --robot it runs the built-in emulator (lockstep); its episodes start from slightly different poses
     (reproducibly, from --seed) unless --deterministic-start."""
     from minitaur_hil.control.evaluation import PushSpec, evaluate_policies
+    from minitaur_hil.control.records import fan_out
     from minitaur_hil.logs.codec import finite_only
     from minitaur_hil.system.rundir import run_policy_files
 
@@ -326,7 +330,11 @@ def evaluate(
             if any(t.interrupted for _, trials in sweeps for t in trials):
                 raise typer.Exit(ExitCode.STOPPED)
             return
-        with _stdout_to_stderr() if as_json else contextlib.nullcontext(), live_view(foxglove) as live:
+        with (
+            _stdout_to_stderr() if as_json else contextlib.nullcontext(),
+            video_tape(video) as tape,
+            live_view(foxglove) as live,
+        ):
             reports = evaluate_policies(
                 config,
                 files,
@@ -336,7 +344,7 @@ def evaluate(
                 push=None if push is None else PushSpec(push, push_at),
                 emulator_options=options,
                 reset_command=resets,
-                live=live,
+                live=fan_out(live, tape),
                 say=lambda text: None if auto_reset else console.print(text, markup=False),
                 show_preflight=None
                 if auto_reset

@@ -27,6 +27,7 @@ from minitaur_hil.cli import (
     mocap,
     motors,
     plot,
+    render,
     robot,
     train,
 )
@@ -111,6 +112,7 @@ for _module in (
     evaluate,
     train,
     plot,
+    render,
     log,
     calibrate,
     curve_keys,

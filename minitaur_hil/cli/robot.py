@@ -23,11 +23,13 @@ from minitaur_hil.cli.common import (
     ResetCommandOpt,
     ResetTimeoutOpt,
     RobotOpt,
+    VideoOpt,
     fail,
     live_view,
     load_robot,
     require_auto_reset_allowed,
     reset_command,
+    video_tape,
 )
 
 if TYPE_CHECKING:
@@ -299,6 +301,7 @@ def walk(
     reset_cmd: ResetCommandOpt = None,
     reset_timeout: ResetTimeoutOpt = 120.0,
     foxglove: FoxgloveOpt = None,
+    video: VideoOpt = None,
 ) -> None:
     """Walk: run a trained policy for N episodes, with the live view of `stand`.
 
@@ -307,6 +310,7 @@ def walk(
     from minitaur_hil.config import RobotConfig
     from minitaur_hil.control.loop import ControlLoop
     from minitaur_hil.control.operator_flow import run_episodes
+    from minitaur_hil.control.records import fan_out
     from minitaur_hil.rl.numpy_policy import NumpyPolicy
     from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM
     from minitaur_hil.safety.reasons import ReasonCode
@@ -329,8 +333,8 @@ def walk(
             update={"episode": config.episode.model_copy(update={"max_steps": max_steps})}
         )
     first = config.legs.smoothing_episodes if smoothing_episode is None else smoothing_episode
-    with live_view(foxglove) as live, _open(config) as session:
-        loop = ControlLoop(config, session.io, session.clock, sink=live)
+    with video_tape(video) as tape, live_view(foxglove) as live, _open(config) as session:
+        loop = ControlLoop(config, session.io, session.clock, sink=fan_out(live, tape))
         _priority(rt_priority, session)
         with loop.operator.signals():
             run = run_episodes(

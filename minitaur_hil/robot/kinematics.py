@@ -18,7 +18,7 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["LEG_MOTORS", "LegPoints", "leg_points", "quat_to_matrix"]
+__all__ = ["LEG_MOTORS", "LegPoints", "knee_joint_angles", "leg_points", "quat_to_matrix"]
 
 FloatArray = NDArray[np.float64]
 
@@ -33,6 +33,8 @@ _HIP_X: Final = 0.21  # motor axis ahead of (front) or behind (back) the centre,
 #: Each motor's offset along its side plate's y (the URDF's joint origins): the L motor of a left leg and the
 #: R motor of a right leg sit on the outside.
 _MOTOR_Y: Final = (0.025, -0.04, 0.025, -0.04, 0.04, -0.025, 0.04, -0.025)
+#: How each knee joint turns with the bend from its upper to its lower link (the L motors' knees the other way).
+_KNEE_SENSE: Final = (-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0)
 _UPPER_M: Final = 0.115  # motor axis to knee, in the leg's plane (0.06 + 0.055 in the URDF)
 _UPPER_AXIAL_M: Final = 0.015 + 0.01  # and along the motor axis, away from the plate (the link's thickness)
 _LOWER_M: Final = 0.2  # knee to toe
@@ -102,6 +104,30 @@ def leg_points(base_pos: FloatArray, base_quat: FloatArray, motor_q: FloatArray)
         if toe_plate is not None:
             toes[leg] = origin + rotation @ (np.array([0.0, side * _SIDE_Y, 0.0]) + plate @ toe_plate)
     return LegPoints(hips, knees, toes)
+
+
+def knee_joint_angles(motor_q: FloatArray) -> FloatArray:
+    """The eight passive knee angles (rad, the URDF's joints, motor order) that close each leg's linkage at
+    these motor angles: what a replay must set for the lower links to meet at the toe (NaN for a leg left
+    out). The knee turns by the angle between its upper and lower link, in each motor's own sense."""
+    q = np.asarray(motor_q, dtype=np.float64)
+    angles = np.full(8, np.nan)
+    for motors in LEG_MOTORS:
+        knees = []
+        for m in motors:
+            link = _LINK_SENSE[m] * q[m] - math.pi / 2
+            knees.append(np.array([_UPPER_M * math.cos(link), 0.0, -_UPPER_M * math.sin(link)]))
+        if not all(np.all(np.isfinite(k)) for k in knees):
+            continue
+        toe = _toe(knees[0], knees[1], 0.0)
+        if toe is None:
+            continue
+        for k, m in enumerate(motors):
+            upper = _LINK_SENSE[m] * q[m] - math.pi / 2
+            lower = math.atan2(-(toe - knees[k])[2], (toe - knees[k])[0])
+            bend = (lower - upper + math.pi) % (2 * math.pi) - math.pi
+            angles[m] = _KNEE_SENSE[m] * bend
+    return angles
 
 
 def _toe(knee_a: FloatArray, knee_b: FloatArray, y: float) -> FloatArray | None:
