@@ -281,6 +281,10 @@ def evaluate(
         fail("give exactly one of --policy FILE or --run-dir RUN", ExitCode.USAGE)
     if checkpoints and run_dir is None:
         fail("--checkpoints goes with --run-dir", ExitCode.USAGE)
+    gym_env = _gym_env_of(run_dir) if run_dir is not None else None
+    if gym_env is not None and run_dir is not None and MINITAUR_ENV not in gym_env:
+        _evaluate_gym_run(gym_env, run_dir, checkpoints, episodes, seed, as_json, console)
+        return
     resets = reset_command(reset_cmd, reset_timeout, auto_reset)
     config = load_robot(robot) if robot is not None or run_dir is None else _run_robot(run_dir)
     if auto_reset is None:
@@ -381,6 +385,54 @@ def evaluate(
         raise typer.Exit(ExitCode.STOPPED)
 
 
+#: The Gymnasium id of the emulated robot: a run of `train --env` on it evaluates as a robot run does.
+MINITAUR_ENV = "minitaur_hil/Minitaur-v0"
+
+
+def _gym_env_of(run_dir: Path) -> str | None:
+    """The ``--env`` of a `train --env gymnasium:ID` run (its config.toml's ``env``), None for a robot run."""
+    import tomllib
+
+    path = run_dir / "config.toml"
+    try:
+        env = tomllib.loads(path.read_text(encoding="utf-8")).get("env")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None  # _run_robot says what is wrong with it
+    return str(env) if env is not None else None
+
+
+def _evaluate_gym_run(
+    env: str, run_dir: Path, checkpoints: bool, episodes: int, seed: int, as_json: bool, console: Console
+) -> None:
+    """A gymnasium run's policies on their own task: the deterministic return, mean and 95 % interval."""
+    from rich.table import Table
+
+    from minitaur_hil.control.evaluation import interval95
+    from minitaur_hil.logs.codec import finite_only
+    from minitaur_hil.rl.gym_trainer import evaluate_policy_file
+    from minitaur_hil.system.rundir import run_policy_files
+
+    try:
+        files = run_policy_files(run_dir, checkpoints)
+        rows: list[dict[str, Any]] = []
+        for name, steps, path in files:
+            returns = evaluate_policy_file(env, path, episodes, seed)
+            mean, half = interval95(returns)
+            rows.append({"policy": name, "env": env, "env_steps": steps, "episodes": episodes,
+                         "mean_return": mean, "interval95": half, "returns": returns})  # fmt: skip
+    except ValueError as exc:
+        fail(str(exc), ExitCode.USAGE)
+    table = Table(title=f"{env}: deterministic return over {episodes} episode(s), seeds {seed}…")
+    for column in ("policy", "steps", "mean return", "95 % interval"):
+        table.add_column(column, justify="left" if column == "policy" else "right")
+    for row in rows:
+        table.add_row(Path(row["policy"]).name, "-" if row["env_steps"] is None else str(row["env_steps"]),
+                      f"{row['mean_return']:.1f}", f"± {row['interval95']:.1f}")  # fmt: skip
+    console.print(table)
+    if as_json:
+        sys.stdout.write(json.dumps(finite_only(rows), indent=2, allow_nan=False) + "\n")
+
+
 def _run_robot(run_dir: Path) -> "RobotConfig":
     """The robot config a run was trained with (RUN/config.toml), so its policies run with their own leg
     mapping, rates and reward; the built-in emulator for a folder without one."""
@@ -392,7 +444,10 @@ def _run_robot(run_dir: Path) -> "RobotConfig":
     if not path.is_file():
         return load_robot_config(None)
     try:
-        return parse_robot_config(tomllib.loads(path.read_text(encoding="utf-8"))["robot"])
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        if "env" in doc and "robot" not in doc:  # `train --env` on the emulated robot's Gymnasium env
+            return load_robot_config(None)
+        return parse_robot_config(doc["robot"])
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, KeyError, TypeError) as exc:
         fail(f"{path}: not a run's config.toml ({exc}); give --robot", ExitCode.USAGE)
     except RobotConfigError as exc:

@@ -65,6 +65,43 @@ AllowOpt = Annotated[
 ]
 
 
+def write_gym_run_config(run: Path, env: str, cfg: Any, resume: bool) -> str:
+    """A gymnasium run's config.toml (the task, the training config and their hash), or on resume the check
+    that it is the same run; returns the hash.
+
+    :raises ValueError: another run there, or nothing to resume.
+    """
+    import hashlib
+    import json
+    import tomllib
+
+    import tomli_w
+
+    from minitaur_hil.system.config import NOT_HASHED
+
+    train = cfg.model_dump(mode="json", exclude_none=True)
+    hashed = {"env": env, "train": {k: v for k, v in train.items() if k not in NOT_HASHED}}
+    run_hash = hashlib.sha256(json.dumps(hashed, sort_keys=True).encode()).hexdigest()[:16]
+    path = run / "config.toml"
+    if path.exists():
+        try:
+            found = tomllib.loads(path.read_text(encoding="utf-8")).get("run_config_hash")
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise ValueError(f"{path}: unreadable ({exc}): choose another --run-dir") from None
+        if found != run_hash:
+            raise ValueError(f"{path} belongs to another run (config hash {found}, this one {run_hash}): use "
+                             "the same --env and training config to resume, or another --run-dir")  # fmt: skip
+        if not resume:
+            raise ValueError(f"{run} already holds a run: pass --resume or choose another --run-dir")
+    elif resume:
+        raise ValueError(f"nothing to resume in {run} (no config.toml)")
+    run.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        tomli_w.dumps({"run_config_hash": run_hash, "env": env, "train": train}), encoding="utf-8"
+    )
+    return run_hash
+
+
 def _default_run_dir(run_dir: Path | None) -> Path:
     if run_dir is not None:
         return run_dir
@@ -151,7 +188,7 @@ def train(
     Exit codes: 0 done, 1 failure, 2 configuration error, 3 stopped by a safety trip or the operator.
     """
     if env is not None:
-        _train_gymnasium(env, run_dir, config, steps, seed)
+        _train_gymnasium(env, run_dir, config, steps, seed, resume)
         return
     from minitaur_hil.system.trainer import TrainerError, train_in_process
 
@@ -217,7 +254,7 @@ def _check_run_logs(run: Path) -> None:
 
 
 def _train_gymnasium(
-    env: str, run_dir: Path | None, config: Path | None, steps: int | None, seed: int | None
+    env: str, run_dir: Path | None, config: Path | None, steps: int | None, seed: int | None, resume: bool
 ) -> None:
     from minitaur_hil.rl.gym_trainer import train_gymnasium
     from minitaur_hil.system.config import TrainConfigError, load_train_config
@@ -228,6 +265,12 @@ def _train_gymnasium(
         cfg = load_train_config(config, total_steps=steps or 20_000, seed=seed)
     except TrainConfigError as exc:
         fail(f"configuration: {exc}", ExitCode.USAGE)
+    run = _default_run_dir(run_dir)
+    try:
+        run_hash = write_gym_run_config(run, env, cfg, resume)
+    except ValueError as exc:
+        fail(str(exc), ExitCode.USAGE)
+    console.print(f"run directory: {run}")
     from rich.progress import Progress
 
     with Progress(console=console) as bar:
@@ -241,8 +284,8 @@ def _train_gymnasium(
         result = train_gymnasium(
             env.removeprefix("gymnasium:"), total_steps=cfg.total_steps, seed=cfg.seed, cfg=cfg.sac_config(),
             eval_every=max(cfg.total_steps // 10, 1000), device=cfg.device, precision=cfg.precision,
-            torch_threads=cfg.torch_threads,
-            run_dir=run_dir, on_metrics=on_metrics,
+            torch_threads=cfg.torch_threads, run_dir=run, on_metrics=on_metrics,
+            policy_snapshot_steps=cfg.policy_snapshot_steps, config_hash=run_hash,
         )  # fmt: skip
     for ev in result.evals:
         console.print(f"steps {ev.env_steps:>7d}: mean return {ev.mean_return:9.1f} ± {ev.std_return:.1f}")

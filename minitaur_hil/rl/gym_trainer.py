@@ -72,6 +72,20 @@ class _ActionScaler:
         return self.low + 0.5 * (np.asarray(a, dtype=np.float64) + 1.0) * (self.high - self.low)
 
 
+def _keep_rows(path: Path, key: str, below: int) -> None:
+    """Rewrite a CSV file with only the rows whose ``key`` column is below ``below``."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        fields = reader.fieldnames or []
+        rows = [row for row in reader if row.get(key) and float(row[key]) < below]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def evaluate(agent: SACAgent, env: Any, episodes: int, seed: int, scale: _ActionScaler) -> list[float]:
     """Returns of ``episodes`` deterministic episodes, reset with seeds seed, seed+1, ..."""
     returns = []
@@ -106,6 +120,8 @@ def train_gymnasium(
     on_metrics: MetricsSink | None = None,
     keep_update_metrics_every: int = 0,
     env_kwargs: Mapping[str, Any] | None = None,
+    policy_snapshot_steps: int = 0,
+    config_hash: str = "",
 ) -> TrainResult:
     """Train on ``env_id`` ("Pendulum-v1" or "gymnasium:Pendulum-v1") for ``total_steps`` environment steps.
 
@@ -119,6 +135,9 @@ def train_gymnasium(
         ``run_dir/checkpoints/latest.pt`` every ``checkpoint_every_episodes`` episodes, per-episode metrics go
         to ``run_dir/metrics.csv``, and an existing checkpoint there is resumed: the run goes on from that
         checkpoint's episode (a simulated task's episodes are cheap to collect again, and seeded by index).
+        As a robot run's: ``updates.csv`` (one row per gradient step), ``policy/latest.npz`` (the numpy
+        policy, exported with every checkpoint and at the end, its action spec the env's bounds) and
+        ``policy/steps_NNNNNNN.npz`` each time the steps pass a multiple of ``policy_snapshot_steps``.
     :param on_metrics: called with ("update" | "episode" | "eval", values) as they happen.
     :param keep_update_metrics_every: keep every k-th update's metrics in the result (0 keeps none).
     """
@@ -151,6 +170,9 @@ def train_gymnasium(
         info = load_checkpoint(ckpt_path, agent, replay=replay)
         counters.update(info.counters)
         warmup_rng.bit_generator.state = info.extra["warmup_rng"]
+        if root is not None:  # the episodes and updates past the checkpoint run again: keep their rows once
+            _keep_rows(root / "metrics.csv", "episode", counters["episodes"])
+            _keep_rows(root / "updates.csv", "update", counters["updates"] + 1)
     result = TrainResult(agent=agent, evals=[], episode_metrics=[])
     eval_points = set(eval_at)
     if eval_every:
@@ -161,6 +183,20 @@ def train_gymnasium(
         root.mkdir(parents=True, exist_ok=True)
     csv_file = (root / "metrics.csv").open("a", newline="") if root else None
     writer: Any = None
+    updates_file = (root / "updates.csv").open("a", newline="") if root else None
+    updates_writer: Any = None
+    if updates_file is not None:
+        updates_writer = csv.DictWriter(updates_file, fieldnames=["update", *METRIC_KEYS, "update_time_s"],
+                                        extrasaction="ignore")  # fmt: skip
+        if updates_file.tell() == 0:
+            updates_writer.writeheader()
+    obs_spec = {"dim": obs_dim, "env": _env_id(env_id)}
+    action_spec = {"dim": act_dim, "low": scale.low.tolist(), "high": scale.high.tolist()}
+
+    def export(path: Path) -> None:
+        from minitaur_hil.rl.export import export_policy
+
+        export_policy(agent, path, obs_spec, action_spec, config_hash)
 
     def emit(kind: str, values: Mapping[str, float]) -> None:
         if on_metrics is not None:
@@ -174,6 +210,8 @@ def train_gymnasium(
                 if not math.isnan(v):
                     sums[k] = sums.get(k, 0.0) + v
                     sums[f"n_{k}"] = sums.get(f"n_{k}", 0.0) + 1.0
+            if updates_writer is not None:
+                updates_writer.writerow({"update": counters["updates"], **m})
             if keep_update_metrics_every and counters["updates"] % keep_update_metrics_every == 0:
                 result.update_metrics.append({"update": float(counters["updates"]), **m})
             emit("update", m)
@@ -205,6 +243,12 @@ def train_gymnasium(
                 ep_return += float(reward)
                 ep_len += 1
                 counters["env_steps"] += 1
+                if (
+                    root is not None
+                    and policy_snapshot_steps
+                    and counters["env_steps"] % policy_snapshot_steps == 0
+                ):
+                    export(root / "policy" / f"steps_{counters['env_steps']:07d}.npz")
                 at_end = counters["env_steps"] >= total_steps
                 done = bool(terminated or truncated)
                 # A run cut short by total_steps ends its last episode as a time-limit truncation.
@@ -221,6 +265,7 @@ def train_gymnasium(
             record: dict[str, float] = {
                 "episode": float(counters["episodes"] - 1),  # the episode's index, from 0
                 "env_steps": float(counters["env_steps"]),
+                "total_steps": float(counters["env_steps"]),  # a robot run's name for it (evaluate, plot)
                 "updates": float(counters["updates"]),
                 "return": ep_return,
                 "length": float(ep_len),
@@ -239,6 +284,8 @@ def train_gymnasium(
                         writer.writeheader()
                 writer.writerow(record)
                 csv_file.flush()
+            if updates_file is not None:
+                updates_file.flush()
             if ckpt_path is not None and counters["episodes"] % checkpoint_every_episodes == 0:
                 save_checkpoint(
                     ckpt_path,
@@ -248,13 +295,52 @@ def train_gymnasium(
                     counters=counters,
                     extra={"warmup_rng": warmup_rng.bit_generator.state, "env_id": env_id},
                 )
+                if root is not None:
+                    export(root / "policy" / "latest.npz")
+        if root is not None:
+            export(root / "policy" / "latest.npz")
     finally:
         agent.close()
         if csv_file is not None:
             csv_file.close()
+        if updates_file is not None:
+            updates_file.close()
         env.close()
         eval_env.close()
     result.env_steps = counters["env_steps"]
     result.updates = counters["updates"]
     result.wall_time_s = time.perf_counter() - t_start
     return result
+
+
+def evaluate_policy_file(
+    env_id: str, path: str | Path, episodes: int, seed: int, env_kwargs: Mapping[str, Any] | None = None
+) -> list[float]:
+    """Returns of ``episodes`` episodes of an exported policy (deterministic, rescaled to the env's bounds),
+    reset with seeds seed, seed+1, ...: how `evaluate --run-dir` scores a gymnasium run's policies.
+
+    :raises ValueError: a policy file that does not fit the env (the message names both).
+    """
+    import gymnasium as gym
+
+    from minitaur_hil.rl.numpy_policy import NumpyPolicy
+
+    policy = NumpyPolicy.load(path)
+    env = gym.make(_env_id(env_id), **dict(env_kwargs or {}))
+    try:
+        obs_dim = int(np.prod(env.observation_space.shape or ()))
+        if policy.obs_dim != obs_dim:
+            raise ValueError(f"policy {path} takes {policy.obs_dim} inputs, {env_id} observes {obs_dim}")
+        returns = []
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            total, done = 0.0, False
+            while not done:
+                action = policy.env_action(np.asarray(obs, dtype=np.float32).reshape(-1))
+                obs, reward, terminated, truncated, _ = env.step(action.reshape(env.action_space.shape or ()))
+                total += float(reward)
+                done = bool(terminated or truncated)
+            returns.append(total)
+        return returns
+    finally:
+        env.close()

@@ -143,6 +143,6 @@ def _latest_steps(run_dir: Path) -> int | None:
     path = run_dir / "metrics.csv"
     try:
         rows = read_csv(path) if path.exists() else []
-        return int(rows[-1]["total_steps"]) if rows else None
+        return int(float(rows[-1]["total_steps"])) if rows else None
     except (OSError, ValueError, KeyError, TypeError):
         return None
