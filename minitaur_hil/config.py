@@ -205,11 +205,12 @@ class RewardConfig(_Section):
     w_front: float = Field(default=1.0, ge=0.0, le=100.0)
     front_threshold_rad: float = Field(default=-0.3, ge=-3.2, le=3.2, description="q̄, rad")
     w_joint_limit: float = Field(
-        default=1.0,
+        default=2.0,
         ge=0.0,
         le=100.0,
         description="joint-limit cost per motor where the joint_limit watchdog trips; it grows as the square "
-        "of the distance past legs.joint_min_rad/joint_max_rad (0 inside them, not in the paper); 0 = off",
+        "of the way from the edge of the commandable range (nominal extension ± extension and swing scale, "
+        "inside legs.joint_min_rad/joint_max_rad) to the trip angle (0 inside, not in the paper); 0 = off",
     )
     accel_norm: Literal["mean_abs", "sum_abs", "l2"] = Field(
         default="mean_abs", description="norm of ä (not in the paper)"

@@ -206,6 +206,7 @@ def test_emulator_records_validate_against_the_log_schemas(fresh: OpenedRobot) -
         "/mocap",
         "/base_pose",
         "/robot_scene",
+        "/tf",
         "/observation",
         "/action",
         "/reward",

@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.recorder import EpisodeRecorder
-from minitaur_hil.logs.scene import robot_scene
+from minitaur_hil.logs.scene import base_transform, robot_scene
 
 # One message per channel as the control loop, the supervisor and the drivers produce them: numpy arrays and
 # scalars, booleans, NaN (a mocap dropout), optional fields present.
@@ -67,6 +67,7 @@ SAMPLES: dict[str, dict[str, Any]] = {
     channels.ROBOT_SCENE: robot_scene(
         np.array([1.0, -0.5, 0.2]), np.array([0.0, 0.0, 0.0, 1.0]), np.full(8, np.pi / 2)
     ),
+    channels.TF: base_transform(np.array([1.0, -0.5, 0.2]), np.array([0.0, 0.0, 0.0, 1.0])),
     channels.OBSERVATION: {
         "episode": 3,
         "step": 4,

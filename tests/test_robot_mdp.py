@@ -108,11 +108,18 @@ def test_episode_rewards_match_step_rewards(forward: str) -> None:
         assert np.isclose(batch[t], terms.total)
 
 
-def test_joint_limit_cost_is_zero_inside_the_limits_and_w_per_motor_at_the_trip() -> None:
+def test_joint_limit_cost_is_zero_inside_the_commandable_range_and_w_per_motor_at_the_trip() -> None:
     robot = RobotConfig()
     band = JointBand.for_robot(robot)
-    low, high = robot.legs.joint_min_rad, robot.legs.joint_max_rad
-    trip_high = high + robot.safety.joint_margin_rad
+    legs = robot.legs
+    reach = legs.extension_scale_rad + legs.swing_scale_rad
+    # The band starts where the action mapping can no longer command (nominal 2.0 ± 1.0 rad), inside the
+    # joint limits [0.5, 3.2]; it reaches w per motor where the watchdog trips (the limits ± 0.25 rad).
+    assert (band.low, band.high) == (legs.nominal_extension_rad - reach, legs.nominal_extension_rad + reach)
+    assert (band.trip_low, band.trip_high) == (
+        legs.joint_min_rad - robot.safety.joint_margin_rad,
+        legs.joint_max_rad + robot.safety.joint_margin_rad,
+    )
     z = np.zeros(8)
 
     def cost(angles: np.ndarray, w: float = 1.0) -> float:
@@ -121,13 +128,14 @@ def test_joint_limit_cost_is_zero_inside_the_limits_and_w_per_motor_at_the_trip(
             motor_angles=angles, joint_band=band,
         ).joint  # fmt: skip
 
-    assert cost(np.linspace(low, high, 8)) == 0.0  # every angle inside the limits, the edges included
+    assert cost(np.linspace(band.low, band.high, 8)) == 0.0  # all a policy can command, the edges included
+    assert cost(np.full(8, legs.joint_max_rad)) > 0.0  # past the commandable range: pushed there, costed
     at_trip = np.full(8, 2.0)
-    at_trip[3] = trip_high
+    at_trip[3] = band.trip_high
     assert np.isclose(cost(at_trip), 1.0) and np.isclose(cost(at_trip, w=2.5), 2.5)
     halfway = np.full(8, 2.0)
-    halfway[[0, 5]] = [low - robot.safety.joint_margin_rad / 2, high + robot.safety.joint_margin_rad / 2]
-    assert np.isclose(cost(halfway), 2 * 0.25)  # quadratic: half the margin costs a quarter, per motor
+    halfway[[0, 5]] = [(band.low + band.trip_low) / 2, (band.high + band.trip_high) / 2]
+    assert np.isclose(cost(halfway), 2 * 0.25)  # quadratic: half the way costs a quarter, per motor
     assert cost(at_trip, w=0.0) == 0.0  # off
     nan = at_trip.copy()
     nan[0] = np.nan  # a missed reply costs nothing, and does not hide the motor past its limit
@@ -136,7 +144,8 @@ def test_joint_limit_cost_is_zero_inside_the_limits_and_w_per_motor_at_the_trip(
         RewardConfig(), policy_dt_s=DT, x_next=0, x_prev=0, actions=(z, z, z), roll=0.0, motor_angles=at_trip,
         joint_band=band,
     )  # fmt: skip
-    assert np.isclose(terms.total, -1.0)  # the default weight is 1: the reward pays it
+    assert np.isclose(terms.total, -RewardConfig().w_joint_limit)  # the reward pays it at its default weight
+    assert RewardConfig().w_joint_limit == 2.0
 
 
 def test_fall_and_outcome() -> None:

@@ -192,7 +192,7 @@ def emulate(
 
 
 class _Mirror:
-    """The emulated robot's true pose and legs (``/base_pose``, ``/robot_scene``) on the live view at 50 Hz, from
+    """The emulated robot's true pose and legs (``/base_pose``, ``/robot_scene``, ``/tf``) on the live view at 50 Hz, from
     a thread of its own: what the physics does, whoever drives the bus."""
 
     PERIOD_S = 0.02
@@ -209,7 +209,7 @@ class _Mirror:
         import numpy as np
 
         from minitaur_hil.logs import channels
-        from minitaur_hil.logs.scene import robot_scene
+        from minitaur_hil.logs.scene import base_transform, robot_scene
 
         while not self._stopped.wait(self.PERIOD_S):
             s = self._emulator.status()
@@ -223,6 +223,7 @@ class _Mirror:
                     channels.ROBOT_SCENE: robot_scene(
                         np.array(s["base_pos"]), np.array(s["base_quat"]), np.array(s["motor_q"])
                     ),
+                    channels.TF: base_transform(np.array(s["base_pos"]), np.array(s["base_quat"])),
                 }
             )
 

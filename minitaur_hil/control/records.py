@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from minitaur_hil.control.safestop import SafeStopReport
 from minitaur_hil.control.timing import CycleTiming, TimingSummary
 from minitaur_hil.logs import channels
-from minitaur_hil.logs.scene import robot_scene
+from minitaur_hil.logs.scene import base_transform, robot_scene
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
 from minitaur_hil.robot.legs import CommandShaper
 from minitaur_hil.robot.mdp import RewardTerms
@@ -129,9 +129,9 @@ class StepRecord:
                     },
                 }
                 if np.all(np.isfinite(self.pose.pos)) and np.all(np.isfinite(self.pose.quat)):
-                    messages[channels.ROBOT_SCENE] = robot_scene(
-                        np.asarray(self.pose.pos), np.asarray(self.pose.quat), m.q
-                    )
+                    pos, quat = np.asarray(self.pose.pos), np.asarray(self.pose.quat)
+                    messages[channels.ROBOT_SCENE] = robot_scene(pos, quat, m.q)
+                    messages[channels.TF] = base_transform(pos, quat)
         if self.action is not None and self.q_des_next is not None:
             messages[channels.ACTION] = {
                 **ids,

@@ -29,6 +29,7 @@ IMU: Final = "/imu"
 MOCAP: Final = "/mocap"
 BASE_POSE: Final = "/base_pose"
 ROBOT_SCENE: Final = "/robot_scene"
+TF: Final = "/tf"
 OBSERVATION: Final = "/observation"
 ACTION: Final = "/action"
 REWARD: Final = "/reward"
@@ -256,6 +257,39 @@ _SPECS: tuple[ChannelSpec, ...] = (
             ["frame_id", "pose"],
         ),
         "the base pose for Foxglove's 3D panel",
+    ),
+    ChannelSpec(
+        TF,
+        # Foxglove's own schema name: the 3D panel can follow the robot's frame ("base").
+        "foxglove.FrameTransforms",
+        _object(
+            "FrameTransforms",
+            "The tracked base pose as the transform world → base, for a 3D view that follows the robot.",
+            {
+                "transforms": _array(
+                    {
+                        "type": "object",
+                        "properties": {
+                            "timestamp": _TIME,
+                            "parent_frame_id": {**_STR, "description": "'world'"},
+                            "child_frame_id": {**_STR, "description": "'base'"},
+                            "translation": _VECTOR3,
+                            "rotation": _POSE["properties"]["orientation"],
+                        },
+                        "required": [
+                            "timestamp",
+                            "parent_frame_id",
+                            "child_frame_id",
+                            "translation",
+                            "rotation",
+                        ],
+                    },
+                    "one transform, world → base",
+                ),
+            },
+            ["transforms"],
+        ),
+        "the robot's frame for Foxglove's 3D panel to follow",
     ),
     ChannelSpec(
         ROBOT_SCENE,

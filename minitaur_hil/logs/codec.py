@@ -46,14 +46,15 @@ def finite_only(value: Any) -> Any:
 
 def encode_message(message: dict[str, Any], t_ns: int) -> bytes:
     """Encode one message as compact UTF-8 JSON, adding ``timestamp`` from ``t_ns`` when it has none (and to
-    each entity of a scene update: Foxglove's SceneUpdate carries its times there)."""
+    each entity of a scene update and each frame transform: Foxglove's SceneUpdate and FrameTransforms carry
+    their times there). The caller's message is not changed."""
     if "timestamp" not in message:
         message = {"timestamp": timestamp(t_ns), **message}
-    if "entities" in message:
-        stamp = timestamp(t_ns)
-        message["entities"] = [
-            e if "timestamp" in e else {"timestamp": stamp, **e} for e in message["entities"]
-        ]
+    for key in ("entities", "transforms"):
+        if key in message:
+            stamp = timestamp(t_ns)
+            items = [e if "timestamp" in e else {"timestamp": stamp, **e} for e in message[key]]
+            message = {**message, key: items}
     try:
         text = json.dumps(message, separators=(",", ":"), allow_nan=False, default=_default)
     except ValueError:  # a NaN or infinity somewhere: rare, so the slow walk is fine

@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 from minitaur_hil.logs import channels
+from minitaur_hil.logs.scene import BASE_FRAME
 
 __all__ = ["layout", "layout_topics"]
 
@@ -46,7 +47,8 @@ def layout() -> dict[str, Any]:
     torques = [(f"{channels.MOTORS}.tau[{i}]", name) for i, name in enumerate(MOTOR_NAMES)]
     configs: dict[str, Any] = {
         "3D!base": {
-            "followTf": "world",
+            "followTf": BASE_FRAME,  # /tf: the camera travels with the robot, not its heading
+            "followMode": "follow-position",
             "topics": {
                 channels.ROBOT_SCENE: {"visible": True},
                 channels.BASE_POSE: {"visible": True, "type": "arrow"},

@@ -15,7 +15,9 @@ from numpy.typing import NDArray
 
 from minitaur_hil.robot.kinematics import leg_points
 
-__all__ = ["ENTITY_ID", "robot_scene"]
+__all__ = ["BASE_FRAME", "ENTITY_ID", "base_transform", "robot_scene"]
+
+BASE_FRAME: Final = "base"
 
 ENTITY_ID: Final = "minitaur"
 _CHASSIS_SIZE: Final = {"x": 0.46, "y": 0.16, "z": 0.05}  # m, the box between the side plates
@@ -31,6 +33,19 @@ _IDENTITY: Final = {
 
 def _point(p: NDArray[np.float64]) -> dict[str, float]:
     return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+
+
+def base_transform(pos: NDArray[np.float64], quat: NDArray[np.float64]) -> dict[str, Any]:
+    """The FrameTransforms message world → base for a base pose (the encoder fills the timestamp)."""
+    x, y, z = (float(v) for v in pos)
+    qx, qy, qz, qw = (float(v) for v in quat)
+    transform = {
+        "parent_frame_id": "world",
+        "child_frame_id": BASE_FRAME,
+        "translation": {"x": x, "y": y, "z": z},
+        "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+    }
+    return {"transforms": [transform]}
 
 
 def robot_scene(

@@ -70,26 +70,42 @@ class RewardTerms:
 
 @dataclass(frozen=True, slots=True)
 class JointBand:
-    """Where the joint-limit cost starts (the joint limits, rad) and its scale (the watchdog's margin, rad)."""
+    """Where the joint-limit cost starts on each side (rad) and where the watchdog trips (rad): the cost is
+    0 inside [low, high] and grows as the square of the way to the trip angle, 1 per motor there.
+
+    The band starts at the edge of what the action mapping can command (nominal extension ± extension and
+    swing scale, inside the joint limits), not at the joint limits: on these soft motors a measured angle past
+    the commandable range is a leg pushed there by the load, and the trips of trained policies came that way,
+    commands well inside the range, the motor at full torque against a back leg folding over 5–7 steps
+    (``scripts/joint_limit_trips.py``, README "The MDP"). A cost from the limits alone came 1–2 steps before the
+    trip, too late to act on.
+    """
 
     low: float
     high: float
-    margin: float
+    trip_low: float
+    trip_high: float
 
     @classmethod
     def for_robot(cls, config: RobotConfig) -> JointBand:
-        return cls(config.legs.joint_min_rad, config.legs.joint_max_rad, config.safety.joint_margin_rad)
+        legs, margin = config.legs, config.safety.joint_margin_rad
+        reach = legs.extension_scale_rad + legs.swing_scale_rad
+        low = min(max(legs.nominal_extension_rad - reach, legs.joint_min_rad), legs.joint_max_rad)
+        high = max(min(legs.nominal_extension_rad + reach, legs.joint_max_rad), legs.joint_min_rad)
+        return cls(low, high, legs.joint_min_rad - margin, legs.joint_max_rad + margin)
 
 
 def joint_limit_penalty(motor_angles: FloatArray, band: JointBand) -> FloatArray:
-    """Σ over motors of (distance outside [low, high] / margin)²: 0 inside the limits, 1 per motor at the trip.
+    """Σ over motors of (distance outside [low, high] / its distance to the trip)²: 0 inside, 1 per motor at
+    the trip angle (and more past it).
 
     Works on one step (8,) or an episode (T, 8); a NaN angle (a missed reply) costs nothing.
     """
     q = np.asarray(motor_angles, dtype=np.float64)
-    outside = np.maximum(q - band.high, 0.0) + np.maximum(band.low - q, 0.0)
-    outside = np.where(np.isfinite(outside), outside, 0.0)
-    return np.asarray(np.sum((outside / max(band.margin, 1e-6)) ** 2, axis=-1))
+    above = np.maximum(q - band.high, 0.0) / max(band.trip_high - band.high, 1e-6)
+    below = np.maximum(band.low - q, 0.0) / max(band.low - band.trip_low, 1e-6)
+    cost = np.where(np.isfinite(q), above**2 + below**2, 0.0)
+    return np.asarray(np.sum(cost, axis=-1))
 
 
 def _norm(values: FloatArray, norm: str) -> FloatArray:
