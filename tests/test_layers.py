@@ -22,6 +22,7 @@ LAYERS: list[set[str]] = [
     {"robot"},
     {"emulator"},
     {"control"},
+    {"gym_env"},
     {"system"},
     {"plots"},
     {"cli", "__main__"},

@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.recorder import EpisodeRecorder
-from minitaur_hil.logs.scene import base_transform, robot_scene
+from minitaur_hil.robot.scene import base_transform, robot_scene
 
 # One message per channel as the control loop, the supervisor and the drivers produce them: numpy arrays and
 # scalars, booleans, NaN (a mocap dropout), optional fields present.

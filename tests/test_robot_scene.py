@@ -19,9 +19,9 @@ from minitaur_hil.control.records import StepRecord
 from minitaur_hil.emulator.world import MinitaurWorld, WorldConfig
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.recorder import EpisodeRecorder
-from minitaur_hil.logs.scene import robot_scene
 from minitaur_hil.robot.gaits import OpenLoopTrot
 from minitaur_hil.robot.kinematics import knee_joint_angles, leg_points
+from minitaur_hil.robot.scene import robot_scene
 
 MM = 1e-3
 

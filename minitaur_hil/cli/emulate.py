@@ -209,7 +209,7 @@ class _Mirror:
         import numpy as np
 
         from minitaur_hil.logs import channels
-        from minitaur_hil.logs.scene import base_transform, robot_scene
+        from minitaur_hil.robot.scene import base_transform, robot_scene
 
         while not self._stopped.wait(self.PERIOD_S):
             s = self._emulator.status()

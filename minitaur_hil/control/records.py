@@ -23,11 +23,11 @@ from numpy.typing import NDArray
 from minitaur_hil.control.safestop import SafeStopReport
 from minitaur_hil.control.timing import CycleTiming, TimingSummary
 from minitaur_hil.logs import channels
-from minitaur_hil.logs.scene import base_transform, robot_scene
 from minitaur_hil.robot.io import ImuReading, MotorReadings, PoseReading
 from minitaur_hil.robot.legs import CommandShaper
 from minitaur_hil.robot.mdp import RewardTerms
 from minitaur_hil.robot.observation import ACT_DIM, INPUT_DIM, OBS_DIM
+from minitaur_hil.robot.scene import base_transform, robot_scene
 from minitaur_hil.safety.reasons import ReasonCode
 from minitaur_hil.safety.supervisor import SafetyEvent
 

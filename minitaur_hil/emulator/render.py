@@ -15,7 +15,7 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Self
+from typing import TYPE_CHECKING, Any, Protocol, Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,8 +23,19 @@ from numpy.typing import NDArray
 from minitaur_hil.robot.kinematics import knee_joint_angles
 
 if TYPE_CHECKING:
-    from minitaur_hil.control.records import StepRecord
     from minitaur_hil.logs.reader import LogFile
+
+
+class StepRecord(Protocol):
+    """What a video needs of a step (``control.records.StepRecord`` is one): the pose the loop used (None,
+    or with ``tracked``, ``pos``, ``quat``) and the motors' readings (``q``)."""
+
+    @property
+    def pose(self) -> Any: ...
+
+    @property
+    def motors(self) -> Any: ...
+
 
 __all__ = [
     "EpisodeRenderer",

@@ -30,6 +30,8 @@ MOCAP: Final = "/mocap"
 BASE_POSE: Final = "/base_pose"
 ROBOT_SCENE: Final = "/robot_scene"
 TF: Final = "/tf"
+#: The robot's frame in ``/tf`` (world → base), which the layout's 3D panel follows.
+BASE_FRAME: Final = "base"
 OBSERVATION: Final = "/observation"
 ACTION: Final = "/action"
 REWARD: Final = "/reward"

@@ -14,7 +14,6 @@ from __future__ import annotations
 from typing import Any
 
 from minitaur_hil.logs import channels
-from minitaur_hil.logs.scene import BASE_FRAME
 
 __all__ = ["layout", "layout_topics"]
 
@@ -47,7 +46,7 @@ def layout() -> dict[str, Any]:
     torques = [(f"{channels.MOTORS}.tau[{i}]", name) for i, name in enumerate(MOTOR_NAMES)]
     configs: dict[str, Any] = {
         "3D!base": {
-            "followTf": BASE_FRAME,  # /tf: the camera travels with the robot, not its heading
+            "followTf": channels.BASE_FRAME,  # /tf: the camera travels with the robot, not its heading
             "followMode": "follow-position",
             "topics": {
                 channels.ROBOT_SCENE: {"visible": True},

@@ -16,13 +16,17 @@ import logging
 import queue
 import threading
 import time
-from typing import TYPE_CHECKING, Any, Self
+from typing import Any, Protocol, Self
 
 from minitaur_hil.logs import channels
 from minitaur_hil.logs.codec import encode_message
 
-if TYPE_CHECKING:
-    from minitaur_hil.control.records import StepRecord
+
+class StepRecord(Protocol):
+    """What the view needs of a step (``control.records.StepRecord`` is one): its messages by topic."""
+
+    def to_messages(self) -> dict[str, dict[str, Any]]: ...
+
 
 log = logging.getLogger(__name__)
 

@@ -29,7 +29,7 @@ from minitaur_hil.system.join import interpolate_poses
 from minitaur_hil.system.metrics import CsvLog
 from minitaur_hil.system.rundir import RunDir
 from minitaur_hil.system.spool import Inbox
-from minitaur_hil.system.tensorboard_log import open_tensorboard
+from minitaur_hil.system.tensorboard_log import TensorBoardLog, open_tensorboard
 from minitaur_hil.system.wire import PROTOCOL_VERSION, WireError
 
 log = logging.getLogger(__name__)
@@ -206,7 +206,7 @@ class Learner:
         self.updates_log = CsvLog(run.updates, UPDATE_COLUMNS)
         self._rows_done = _episodes_written(run.metrics)
         self._updates_done = _last_int(run.updates, "update")
-        self.tensorboard = open_tensorboard(run.root, train.tensorboard)
+        self.tensorboard: TensorBoardLog | None = None
         self.resume_extra: dict[str, Any] = {}
         if resume:
             self._resume()
@@ -214,6 +214,8 @@ class Learner:
             raise FileExistsError(
                 f"{run.root} already holds a run; pass --resume or choose another --run-dir"
             )
+        # Only once the run is known good: a refused resume (a damaged checkpoint) must change nothing.
+        self.tensorboard = open_tensorboard(run.root, train.tensorboard)
         if catch_up:
             self.ingest_stored()
 

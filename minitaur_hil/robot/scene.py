@@ -13,11 +13,10 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
+from minitaur_hil.logs.channels import BASE_FRAME
 from minitaur_hil.robot.kinematics import leg_points
 
-__all__ = ["BASE_FRAME", "ENTITY_ID", "base_transform", "robot_scene"]
-
-BASE_FRAME: Final = "base"
+__all__ = ["ENTITY_ID", "base_transform", "robot_scene"]
 
 ENTITY_ID: Final = "minitaur"
 _CHASSIS_SIZE: Final = {"x": 0.46, "y": 0.16, "z": 0.05}  # m, the box between the side plates
