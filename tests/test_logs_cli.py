@@ -141,7 +141,12 @@ def test_export_of_a_damaged_file_salvages_what_it_can_and_says_so(tmp_path: Pat
         rec.end_episode({"end_reason": "time_limit"}, t_ns=2_000)
     log_file = path / "000000.mcap"
     data = log_file.read_bytes()
-    log_file.write_bytes(data[: len(data) // 4])  # cut in the middle of the messages
+    # Cut in the middle of the messages: half way to the summary section, which the footer locates (the
+    # summary repeats every channel's schema, so a fraction of the whole file may fall past the messages).
+    footer = data[-8 - 29 : -8]  # opcode, length, summary_start, summary_offset_start, crc; then the magic
+    assert footer[0] == 0x02
+    summary_start = int.from_bytes(footer[9:17], "little")
+    log_file.write_bytes(data[: summary_start // 2])
     out = tmp_path / "out"
     result = runner.invoke(app, ["log", "export", str(log_file), "--out", str(out)], env={"COLUMNS": "200"})
     assert result.exit_code == 1, result.output
