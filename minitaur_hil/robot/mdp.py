@@ -75,10 +75,10 @@ class JointBand:
 
     The band starts at the edge of what the action mapping can command (nominal extension ± extension and
     swing scale, inside the joint limits), not at the joint limits: on these soft motors a measured angle past
-    the commandable range is a leg pushed there by the load, and the trips of trained policies came that way,
-    commands well inside the range, the motor at full torque against a back leg folding over 5–7 steps
-    (``scripts/joint_limit_trips.py``, README "The MDP"). A cost from the limits alone came 1–2 steps before the
-    trip, too late to act on.
+    the commandable range is a leg pushed there by the load, and the trips of trained policies came that way:
+    36 of 39 with the command well inside the range, the motor pulling back at 1.3–5.7 N·m as the ground and the
+    body carried the leg past the limit over the last few steps (``scripts/joint_limit_trips.py``, README
+    "Results"). A cost from the joint limits alone came 1–2 steps before the trip, too late to act on.
     """
 
     low: float
