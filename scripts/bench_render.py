@@ -2,8 +2,8 @@
 
 Uses an episode log given with ``--log`` (e.g. ``runs/NAME/episodes/000120.mcap``), or else logs a 500-step
 scripted trot in the built-in emulator first. Renders it ``--reps`` times per setting (rendering and H.264
-encoding, as the command does) and prints the median wall time, frames per second and the ratio against the
-default setting measured in the same run.
+encoding, as the command does) and prints the median wall time, frames per second and the ratio against one
+process at the default size, measured in the same run.
 
     python scripts/bench_render.py --reps 3
 """
@@ -15,7 +15,14 @@ import statistics
 import tempfile
 from pathlib import Path
 
-SETTINGS = ((480, 360, False), (640, 480, False), (640, 480, True), (320, 240, False))
+# (width, height, shadows, rendering processes); the first is the baseline of the ratios.
+SETTINGS = (
+    (480, 360, False, 1),
+    (480, 360, False, 2),
+    (640, 480, False, 2),
+    (640, 480, True, 2),
+    (320, 240, False, 2),
+)
 
 
 def trot_log(directory: Path) -> Path:
@@ -67,12 +74,12 @@ def main() -> None:
                 print(f"rep {rep + 1} {width}x{height} shadows={shadows}: {video.seconds:.1f} s")
     base = statistics.median(times[SETTINGS[0]])
     print(f"\nmedian of {args.reps}, {len(stills)} frames:")
-    print("| frame size | shadows | render + encode | frames/s | against 480x360 |")
-    print("|---|---|---|---|---|")
-    for (width, height, shadows), values in times.items():
+    print("| frame size | shadows | processes | render + encode | frames/s | against the first |")
+    print("|---|---|---|---|---|---|")
+    for (width, height, shadows, workers), values in times.items():
         median = statistics.median(values)
-        print(f"| {width}x{height} | {'yes' if shadows else 'no'} | {median:.1f} s | {len(stills) / median:.1f} | "
-              f"{median / base:.2f}× |")  # fmt: skip
+        print(f"| {width}x{height} | {'yes' if shadows else 'no'} | {workers} | {median:.1f} s | "
+              f"{len(stills) / median:.1f} | {median / base:.2f}× |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -100,3 +100,15 @@ def test_evaluate_records_a_video_while_it_runs(policy_file: Path, tmp_path: Pat
     size, frames = _frames(out)
     assert size == (480, 360)
     assert len(frames) == 2 * 21  # both episodes, in order, every step
+
+
+def test_frames_drawn_by_several_processes_are_the_ones_one_process_draws() -> None:
+    from minitaur_hil.emulator.render import Still, _frames
+
+    rng = np.random.default_rng(0)
+    stills = [Still(np.array([0.01 * k, 0.0, 0.18]), np.array([0.0, 0.0, 0.0, 1.0]),
+                    np.pi / 2 + rng.uniform(-0.4, 0.4, 8)) for k in range(23)]  # fmt: skip
+    alone = list(_frames(stills, 64, 48, False, 1))
+    shared = list(_frames(stills, 64, 48, False, 2))
+    assert len(alone) == len(shared) == 23
+    assert all(np.array_equal(a, b) for a, b in zip(alone, shared, strict=True))  # same frames, same order

@@ -24,7 +24,11 @@ def render(
     out: Annotated[Path, typer.Option("--out", "-o", help="The MP4 file to write (H.264).", dir_okay=False)],
     width: Annotated[int, typer.Option(help="Frame width, pixels (even).", min=16, max=3840)] = 480,
     height: Annotated[int, typer.Option(help="Frame height, pixels (even).", min=16, max=2160)] = 360,
-    shadows: Annotated[bool, typer.Option(help="Draw shadows (about twice the rendering time).")] = False,
+    shadows: Annotated[bool, typer.Option(help="Draw shadows (about 1.6 times the rendering time).")] = False,
+    workers: Annotated[
+        int | None,
+        typer.Option(help="Rendering processes [default: one per core, at most 4].", min=1, max=64),
+    ] = None,
     fps: Annotated[
         float,
         typer.Option(help="Frames per second; the default, the policy rate, plays in real time.", min=1.0),
@@ -50,7 +54,9 @@ def render(
     if not stills:
         fail(f"{episode}: no steps with a tracked pose to render", ExitCode.USAGE)
     try:
-        video = write_video(stills, out, fps=fps, width=width, height=height, shadows=shadows)
+        video = write_video(
+            stills, out, fps=fps, width=width, height=height, shadows=shadows, workers=workers
+        )
     except RenderError as exc:
         fail(str(exc), ExitCode.FAILURE)
     info(

@@ -43,6 +43,7 @@ __all__ = [
     "RenderedVideo",
     "Still",
     "VideoTape",
+    "default_workers",
     "episode_stills",
     "record_stills",
     "write_video",
@@ -204,6 +205,45 @@ class EpisodeRenderer:
         self.close()
 
 
+_WORKER: EpisodeRenderer | None = None  # a rendering process's own scene
+_BATCH = 10  # stills per hand-over to a rendering process
+
+
+def _start_worker(width: int, height: int, shadows: bool) -> None:
+    global _WORKER
+    _WORKER = EpisodeRenderer(width, height, shadows=shadows)
+
+
+def _render_batch(batch: list[Still]) -> list[NDArray[np.uint8]]:
+    assert _WORKER is not None, "a rendering process starts with its scene"
+    return [_WORKER.frame(still) for still in batch]
+
+
+def _frames(stills: Iterable[Still], width: int, height: int, shadows: bool, workers: int) -> Iterator[Any]:
+    """The rendered frames in order, from ``workers`` processes (one scene each) or from this one."""
+    if workers <= 1:
+        with EpisodeRenderer(width, height, shadows=shadows) as renderer:
+            for still in stills:
+                yield renderer.frame(still)
+        return
+    import multiprocessing
+
+    listed = list(stills)
+    batches = [listed[i : i + _BATCH] for i in range(0, len(listed), _BATCH)]
+    # spawn, not fork: the caller may hold threads (the live view) or a physics client of its own.
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers, initializer=_start_worker, initargs=(width, height, shadows)) as pool:
+        for frames in pool.imap(_render_batch, batches):
+            yield from frames
+
+
+def default_workers() -> int:
+    """Rendering processes: one per core, at most 4 (the renderer is single-threaded CPU work)."""
+    import os
+
+    return max(1, min(4, os.cpu_count() or 1))
+
+
 def write_video(
     stills: Iterable[Still],
     out: Path,
@@ -212,10 +252,12 @@ def write_video(
     width: int = 480,
     height: int = 360,
     shadows: bool = False,
+    workers: int | None = None,
 ) -> RenderedVideo:
-    """Render every still and encode them as an H.264 MP4 at ``fps`` (the policy rate: real time). The
-    renderer is pybullet's CPU one, whose cost grows with the pixels drawn: 480x360 without shadows is about
-    a fifth of 640x480 with them (scripts/bench_render.py).
+    """Render every still and encode them as an H.264 MP4 at ``fps`` (the policy rate: real time), the frames
+    drawn by ``workers`` processes (default: one per core, at most 4) while ffmpeg encodes. The renderer is
+    pybullet's CPU one, whose cost grows with the pixels drawn: 640x480 with shadows costs about 2.5 times
+    480x360 without (scripts/bench_render.py).
 
     :raises RenderError: no stills, no ffmpeg (the ``video`` extra), or ffmpeg failed.
     """
@@ -225,22 +267,24 @@ def write_video(
         raise RenderError(
             "videos need ffmpeg: pip install 'minitaur-hil[video]' (or imageio-ffmpeg)"
         ) from None
+    if not (16 <= width <= 3840 and 16 <= height <= 2160) or width % 2 or height % 2:
+        raise RenderError(f"frame size {width}x{height}: expected even sizes, 16..3840 by 16..2160 pixels")
     start = time.perf_counter()
     frames = 0
     out.parent.mkdir(parents=True, exist_ok=True)
     writer: Any = None
     try:
-        with EpisodeRenderer(width, height, shadows=shadows) as renderer:
-            for still in stills:
-                image = renderer.frame(still)
-                if writer is None:
-                    writer = imageio_ffmpeg.write_frames(
-                        str(out), (width, height), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
-                        macro_block_size=2, quality=7, ffmpeg_log_level="error",
-                    )  # fmt: skip
-                    writer.send(None)  # start the generator
-                writer.send(image)
-                frames += 1
+        for image in _frames(
+            stills, width, height, shadows, default_workers() if workers is None else workers
+        ):
+            if writer is None:
+                writer = imageio_ffmpeg.write_frames(
+                    str(out), (width, height), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
+                    macro_block_size=2, quality=7, ffmpeg_log_level="error",
+                )  # fmt: skip
+                writer.send(None)  # start the generator
+            writer.send(image)
+            frames += 1
     except (OSError, RuntimeError) as exc:
         raise RenderError(f"cannot write {out}: {exc}") from None
     finally:
