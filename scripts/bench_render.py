@@ -64,14 +64,15 @@ def main() -> None:
         log = args.log or trot_log(Path(tmp))
         stills = episode_stills(read_episode(log, topics=[channels.MOTORS, channels.BASE_POSE]))
         print(f"{log}: {len(stills)} steps ({len(stills) / 50:.1f} s at 50 Hz)")
-        times: dict[tuple[int, int, bool], list[float]] = {s: [] for s in SETTINGS}
+        times: dict[tuple[int, int, bool, int], list[float]] = {s: [] for s in SETTINGS}
         for rep in range(args.reps):
-            for width, height, shadows in SETTINGS:
-                video = write_video(
-                    stills, Path(tmp) / "bench.mp4", width=width, height=height, shadows=shadows
+            for width, height, shadows, workers in SETTINGS:
+                video = write_video(stills, Path(tmp) / "bench.mp4", width=width, height=height, shadows=shadows,
+                                    workers=workers)  # fmt: skip
+                times[(width, height, shadows, workers)].append(video.seconds)
+                print(
+                    f"rep {rep + 1} {width}x{height} shadows={shadows} processes={workers}: {video.seconds:.1f} s"
                 )
-                times[(width, height, shadows)].append(video.seconds)
-                print(f"rep {rep + 1} {width}x{height} shadows={shadows}: {video.seconds:.1f} s")
     base = statistics.median(times[SETTINGS[0]])
     print(f"\nmedian of {args.reps}, {len(stills)} frames:")
     print("| frame size | shadows | processes | render + encode | frames/s | against the first |")
