@@ -484,32 +484,24 @@ class MinitaurWorld:
                 for k in self._knee_ids
             ]
         )
-        toes = np.zeros((4, 3))
-        for leg in range(4):
-            ends = []
-            for link, pivot in (
-                (self._knee_ids[2 * leg + 1], TOE_PIVOT_RIGHT),
-                (self._knee_ids[2 * leg], TOE_PIVOT_LEFT),
-            ):
-                ls = pb.getLinkState(self.robot, link, computeForwardKinematics=1, physicsClientId=c)
-                ends.append(pb.multiplyTransforms(ls[4], ls[5], pivot, (0, 0, 0, 1), physicsClientId=c)[0])
-            toes[leg] = np.mean(ends, axis=0)
+        toes = np.array([np.mean(self._toe_pivots(leg), axis=0) for leg in range(4)])
         return knees, toes
+
+    def _toe_pivots(self, leg: int) -> tuple[FloatArray, FloatArray]:
+        """Where the two lower links of a leg put its toe constraint's pivots (world frame, m)."""
+        c, ends = self._client, []
+        for link, pivot in (
+            (self._knee_ids[2 * leg + 1], TOE_PIVOT_RIGHT),
+            (self._knee_ids[2 * leg], TOE_PIVOT_LEFT),
+        ):
+            ls = pb.getLinkState(self.robot, link, computeForwardKinematics=1, physicsClientId=c)
+            p, _ = pb.multiplyTransforms(ls[0], ls[1], pivot, (0, 0, 0, 1), physicsClientId=c)
+            ends.append(np.array(p))
+        return ends[0], ends[1]
 
     def toe_gap_m(self) -> float:
         """Largest distance between the two pivots of a toe constraint (closed-chain check)."""
-        c, gaps = self._client, []
-        for leg in range(4):
-            ends = []
-            for link, pivot in (
-                (self._knee_ids[2 * leg + 1], TOE_PIVOT_RIGHT),
-                (self._knee_ids[2 * leg], TOE_PIVOT_LEFT),
-            ):
-                ls = pb.getLinkState(self.robot, link, computeForwardKinematics=1, physicsClientId=c)
-                p, _ = pb.multiplyTransforms(ls[0], ls[1], pivot, (0, 0, 0, 1), physicsClientId=c)
-                ends.append(np.array(p))
-            gaps.append(float(np.linalg.norm(ends[0] - ends[1])))
-        return max(gaps)
+        return max(float(np.linalg.norm(np.subtract(*self._toe_pivots(leg)))) for leg in range(4))
 
     def total_mass_kg(self) -> float:
         """The robot's mass, base and every link (after any mass randomisation)."""
