@@ -105,6 +105,10 @@ def live_view(address: str | None) -> Iterator[LiveView | None]:
     except LiveViewError as exc:
         fail(str(exc), ExitCode.USAGE)
     info(f"live view: {view.url} (Foxglove: Open connection)")
+    if view.host not in ("127.0.0.1", "localhost", "::1"):
+        # Foxglove's WebSocket protocol has no authentication: off loopback, anyone who reaches the port watches.
+        warn(f"live view on {view.host}: no authentication, anyone on that network can watch the robot; "
+             "use PORT alone (loopback) and an SSH tunnel where the network is not yours")  # fmt: skip
     try:
         yield view
     finally:
