@@ -71,4 +71,4 @@ def test_a_gymnasium_run_has_a_robot_runs_directory(tmp_path: Path) -> None:
     again = runner.invoke(app, args)
     assert again.exit_code == 2 and "already holds a run: pass --resume" in again.output
     other = runner.invoke(app, [*args, "--seed", "5", "--resume"])
-    assert other.exit_code == 2 and "belongs to another run" in other.output
+    assert other.exit_code == 2 and "belongs to a run with config hash" in other.output

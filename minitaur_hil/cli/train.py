@@ -66,39 +66,22 @@ AllowOpt = Annotated[
 
 
 def write_gym_run_config(run: Path, env: str, cfg: Any, resume: bool) -> str:
-    """A gymnasium run's config.toml (the task, the training config and their hash), or on resume the check
-    that it is the same run; returns the hash.
+    """A gymnasium run's config.toml (the task, the training config and their hash), under the same identity
+    rules as a robot run's; returns the hash.
 
-    :raises ValueError: another run there, or nothing to resume.
+    :raises TrainerError: another run there, or nothing to resume (exit 2).
     """
     import hashlib
     import json
-    import tomllib
-
-    import tomli_w
 
     from minitaur_hil.system.config import NOT_HASHED
+    from minitaur_hil.system.rundir import RunDir
+    from minitaur_hil.system.trainer import claim_run_config
 
     train = cfg.model_dump(mode="json", exclude_none=True)
     hashed = {"env": env, "train": {k: v for k, v in train.items() if k not in NOT_HASHED}}
     run_hash = hashlib.sha256(json.dumps(hashed, sort_keys=True).encode()).hexdigest()[:16]
-    path = run / "config.toml"
-    if path.exists():
-        try:
-            found = tomllib.loads(path.read_text(encoding="utf-8")).get("run_config_hash")
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-            raise ValueError(f"{path}: unreadable ({exc}): choose another --run-dir") from None
-        if found != run_hash:
-            raise ValueError(f"{path} belongs to another run (config hash {found}, this one {run_hash}): use "
-                             "the same --env and training config to resume, or another --run-dir")  # fmt: skip
-        if not resume:
-            raise ValueError(f"{run} already holds a run: pass --resume or choose another --run-dir")
-    elif resume:
-        raise ValueError(f"nothing to resume in {run} (no config.toml)")
-    run.mkdir(parents=True, exist_ok=True)
-    path.write_text(
-        tomli_w.dumps({"run_config_hash": run_hash, "env": env, "train": train}), encoding="utf-8"
-    )
+    claim_run_config(RunDir(run), {"run_config_hash": run_hash, "env": env, "train": train}, resume)
     return run_hash
 
 
@@ -266,10 +249,12 @@ def _train_gymnasium(
     except TrainConfigError as exc:
         fail(f"configuration: {exc}", ExitCode.USAGE)
     run = _default_run_dir(run_dir)
+    from minitaur_hil.system.trainer import TrainerError
+
     try:
         run_hash = write_gym_run_config(run, env, cfg, resume)
-    except ValueError as exc:
-        fail(str(exc), ExitCode.USAGE)
+    except TrainerError as exc:
+        fail(str(exc), exc.exit_code)
     console.print(f"run directory: {run}")
     from rich.progress import Progress
 

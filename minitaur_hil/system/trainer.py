@@ -108,8 +108,6 @@ def lock_run(run: RunDir, command: str, *, new_run: bool) -> RunLock:
 
 def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume: bool) -> str:
     """Write config.toml (or, when resuming, check it is the same run); returns the run's config hash."""
-    import tomli_w
-
     run_hash = run_config_hash(robot, train)
     doc = {
         "run_config_hash": run_hash,
@@ -117,6 +115,20 @@ def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume
         "robot": robot.model_dump(mode="json", exclude_none=True),
         "train": train.model_dump(mode="json", exclude_none=True),
     }
+    claim_run_config(run, doc, resume)
+    return run_hash
+
+
+def claim_run_config(run: RunDir, doc: dict[str, Any], resume: bool) -> None:
+    """Write a run's config.toml ``doc`` (with its ``run_config_hash``): a new run only where none is, a resume
+    only of the run with the same hash (then rewritten, e.g. for a longer total_steps). Every kind of run,
+    the robot's and a gymnasium task's, keeps its identity this way.
+
+    :raises TrainerError: (exit 2) another run there, a run there without --resume, or nothing to resume.
+    """
+    import tomli_w
+
+    run_hash = doc["run_config_hash"]
     if run.config.exists():
         found = _stored_run_hash(run.config)
         if found != run_hash:
@@ -129,12 +141,10 @@ def write_run_config(run: RunDir, robot: RobotConfig, train: TrainConfig, resume
             raise TrainerError(
                 f"{run.root} already holds a run: pass --resume or choose another --run-dir", ExitCode.USAGE
             )
-        run.config.write_text(tomli_w.dumps(doc))  # e.g. a longer total_steps
-    else:
-        if resume:
-            raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", ExitCode.USAGE)
-        run.config.write_text(tomli_w.dumps(doc))
-    return run_hash
+    elif resume:
+        raise TrainerError(f"nothing to resume in {run.root} (no config.toml)", ExitCode.USAGE)
+    run.root.mkdir(parents=True, exist_ok=True)
+    run.config.write_text(tomli_w.dumps(doc))
 
 
 class _LearnerSink:
